@@ -1,0 +1,1 @@
+"""Reference controllers of mg-envs: Koopman-DMPC, droop, consensus, NMPC."""

@@ -1,0 +1,45 @@
+"""mg-envs: reinforcement-learning and control testbed for voltage control of a droop-controlled
+islanded microgrid (Toro et al., Koopman-based distributed MPC).
+
+Importing the package registers ``mg_envs/Microgrid-v0`` with Gymnasium (``gym.make``,
+``gym.make_vec``) and with PettingZoo (``pettingzoo.make("parallel" | "aec", ...)``). It does
+not import torch, stable-baselines3 or matplotlib.
+"""
+
+from __future__ import annotations
+
+__version__ = "0.1.0"
+
+ENV_ID = "mg_envs/Microgrid-v0"
+
+
+def _register() -> None:
+    import gymnasium
+
+    if ENV_ID not in gymnasium.registry:
+        gymnasium.register(
+            id=ENV_ID,
+            entry_point="mg_envs.gym_env:MicrogridEnv",
+            vector_entry_point="mg_envs.vector_env:MicrogridVectorEnv",
+        )
+    try:
+        import pettingzoo
+        from pettingzoo.env_registry.registration import aec_registry, parallel_registry
+    except ImportError:  # pragma: no cover - PettingZoo < 1.27 has no registry
+        return
+    if ENV_ID not in parallel_registry:
+        pettingzoo.register("parallel", ENV_ID, entry_point="mg_envs.microgrid_v0:parallel_env")
+    if ENV_ID not in aec_registry:
+        pettingzoo.register("aec", ENV_ID, entry_point="mg_envs.microgrid_v0:env")
+
+
+_register()
+
+from mg_envs.grid import Grid, load_grid  # noqa: E402
+from mg_envs.presets import PRESETS, Preset, get_preset  # noqa: E402
+from mg_envs.scenarios import Scenario, load_scenario, scenario_path, shipped_scenarios  # noqa: E402
+
+__all__ = [
+    "ENV_ID", "Grid", "load_grid", "PRESETS", "Preset", "get_preset", "Scenario", "load_scenario",
+    "scenario_path", "shipped_scenarios", "__version__",
+]

@@ -1,0 +1,351 @@
+"""Evaluation metrics (DESIGN §7), defined once for the CLI, the tests and the RL evaluation.
+
+Pure numpy functions on one episode's arrays. Conventions (units in the names):
+
+- ``t_s`` (T,): sample times in s on a uniform control grid. The value at ``t_s[k]`` is the state
+  at the END of control step k, so ``t_s[0]`` is normally one control period. An event at time t
+  takes effect at the start of the interval that begins at t (DESIGN §2), hence the sample at
+  ``t_s[k] == t`` is still the pre-event state.
+- ``v_v`` (T, n_inv): inverter voltages in V; ``v_ref_v``: scalar or (n_inv,) in V.
+- ``q_var`` (T, n_inv): reactive powers in var; ``n_v_per_var`` (n_inv,): droop gains in V/var.
+- ``u_v`` (T, n_inv): secondary input applied during step k, in V.
+- ``lv_v`` (T, n_inv): consensus error (L V)_i of the sample ``v_v[k]``, in V.
+
+Non-finite voltages (a failed episode) are allowed. The single-metric functions propagate NaN,
+except the band-based ones (settling, time outside band), which count a non-finite sample as
+outside the band. :func:`compute_metrics` computes the other metrics over the finite prefix (the
+rows before the first non-finite value) and reports ``failed`` and ``n_steps_finite``.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from typing import NamedTuple
+
+import numpy as np
+
+from mg_envs.reward import RewardWeights, outside_band, stage_cost
+
+
+def _as_2d(name: str, x) -> np.ndarray:
+    a = np.asarray(x, dtype=float)
+    if a.ndim != 2:
+        raise ValueError(f"expected {name} with 2 dims (T, n_inv) but found {a.ndim}")
+    return a
+
+
+def _like(name: str, x, ref: np.ndarray) -> np.ndarray:
+    a = _as_2d(name, x)
+    if a.shape != ref.shape:
+        raise ValueError(f"expected {name} with shape {ref.shape} (T, n_inv) like v_v but found {a.shape}")
+    return a
+
+
+def _per_inverter(name: str, x, n_inv: int, allow_scalar: bool = True) -> np.ndarray:
+    a = np.asarray(x, dtype=float)
+    if not ((allow_scalar and a.ndim == 0) or a.shape == (n_inv,)):
+        found = a.shape if a.ndim else "a scalar"
+        what = "scalar or shape" if allow_scalar else "shape"
+        raise ValueError(f"expected {name} {what} ({n_inv},) but found {found}")
+    return np.broadcast_to(a, (n_inv,))
+
+
+def _v_ref(v_ref_v, n_inv: int) -> np.ndarray:
+    ref = _per_inverter("v_ref_v", v_ref_v, n_inv)
+    if not np.all(np.isfinite(ref) & (ref > 0)):
+        raise ValueError(f"expected v_ref_v finite and > 0 but found {ref}")
+    return ref
+
+
+def _times(t_s, n_rows: int) -> np.ndarray:
+    t = np.asarray(t_s, dtype=float)
+    if t.shape != (n_rows,):
+        raise ValueError(f"expected t_s with shape ({n_rows},) like v_v's rows but found {t.shape}")
+    if t.size > 1 and not np.all(np.diff(t) > 0):
+        raise ValueError("expected t_s strictly increasing; sort the record or drop duplicate samples")
+    return t
+
+
+def _control_period_s(t: np.ndarray) -> float:
+    if t.size < 2:
+        raise ValueError(f"cannot infer the control period from t_s with {t.size} sample(s); pass dt_s")
+    steps = np.diff(t)
+    dt = float(np.median(steps))
+    if not np.allclose(steps, dt, rtol=1e-6, atol=0.0):
+        raise ValueError(
+            f"expected a uniform control period in t_s but found steps from {steps.min()} to {steps.max()} s"
+        )
+    return dt
+
+
+def _rms(x, axis=None):
+    x = np.asarray(x, dtype=float)
+    if x.size == 0:
+        return math.nan if axis is None else np.full(np.delete(x.shape, axis), np.nan)
+    return np.sqrt(np.mean(np.square(x), axis=axis))
+
+
+def _deviation_pct(v_v, v_ref_v) -> np.ndarray:
+    v = _as_2d("v_v", v_v)
+    ref = _v_ref(v_ref_v, v.shape[1])
+    return (v - ref) / ref * 100.0
+
+
+def voltage_rms_deviation_pct(v_v, v_ref_v, axis: int | None = None):
+    """RMS of the relative voltage deviation, in % of V_ref: sqrt(mean(((V - V_ref) / V_ref * 100)^2)).
+
+    ``axis=None`` averages over time and inverters (a float); ``axis=0`` over time only, giving
+    one value per inverter (n_inv,). NaN in ``v_v`` gives NaN; an empty record gives NaN.
+    """
+    return _rms(_deviation_pct(v_v, v_ref_v), axis=axis)
+
+
+def voltage_max_deviation_pct(v_v, v_ref_v, axis: int | None = None):
+    """Largest |V - V_ref| / V_ref * 100 (in %), over everything or along ``axis`` (0: per inverter).
+
+    NaN in ``v_v`` gives NaN; an empty record gives NaN.
+    """
+    dev = np.abs(_deviation_pct(v_v, v_ref_v))
+    if dev.size == 0:
+        return _rms(dev, axis=axis)  # NaN of the right shape
+    return float(np.max(dev)) if axis is None else np.max(dev, axis=axis)
+
+
+def settling_times_per_inverter_s(t_s, v_v, v_ref_v, event_times_s: Sequence[float],
+                                  tol_frac: float = 0.005, window_end_s: float | None = None) -> np.ndarray:
+    """Settling time of each inverter after each event, in s, shape (n_events, n_inv).
+
+    The window of an event at t_e holds the samples k with t_e <= t_s[k] < (next event's time),
+    the last window ending at the record's end, or at ``window_end_s`` (samples t_s[k] <= it).
+    Times are compared with a tolerance of 1e-6 control periods. The sample AT t_e counts (it is
+    the pre-event state). Inside means |V - V_ref| <= tol_frac * V_ref; a non-finite sample is
+    outside. The settling instant is the first t_s[k] of the window from which every sample up to
+    the window's end is inside, and the result is t_s[k] - t_e; 0.0 if no sample of the window is
+    outside; ``inf`` if the window's last sample is outside; NaN if the window holds no sample
+    (an event after the record's end, or two events within one control period).
+    Event times must be non-decreasing, in s.
+    """
+    v = _as_2d("v_v", v_v)
+    t, ref = _times(t_s, v.shape[0]), _v_ref(v_ref_v, v.shape[1])
+    events = np.asarray(event_times_s, dtype=float).ravel()
+    if np.any(np.diff(events) < 0) or not np.all(np.isfinite(events)):
+        raise ValueError(f"expected finite, non-decreasing event_times_s but found {events.tolist()}")
+    eps = 1e-6 * (_control_period_s(t) if t.size > 1 else 1.0)
+    inside = np.abs(v - ref) <= tol_frac * ref
+    end = t.size if window_end_s is None else int(np.searchsorted(t, window_end_s + eps, side="right"))
+    starts = np.searchsorted(t, events - eps, side="left")
+    out = np.full((events.size, v.shape[1]), np.nan)
+    for e, a in enumerate(starts):
+        b = min(int(starts[e + 1]), end) if e + 1 < events.size else end
+        if a >= b:
+            continue
+        outside = ~inside[a:b]
+        k = b - np.argmax(outside[::-1], axis=0)  # one past the last outside sample
+        out[e] = np.where(k < b, t[np.minimum(k, b - 1)] - events[e], np.inf)
+        out[e, ~outside.any(axis=0)] = 0.0
+    return out
+
+
+def settling_times_s(t_s, v_v, v_ref_v, event_times_s: Sequence[float],
+                     tol_frac: float = 0.005, window_end_s: float | None = None) -> np.ndarray:
+    """Settling time of the whole grid after each event, in s, shape (n_events,).
+
+    The first instant from which EVERY inverter stays inside +-tol_frac * V_ref until the window's
+    end: the max over inverters of :func:`settling_times_per_inverter_s` (same windows and edge
+    cases: 0.0 if nobody leaves the band, ``inf`` if someone is outside at the window's end).
+    """
+    per_inverter = settling_times_per_inverter_s(t_s, v_v, v_ref_v, event_times_s, tol_frac, window_end_s)
+    if per_inverter.shape[1] == 0:
+        return np.zeros(per_inverter.shape[0])
+    return np.max(per_inverter, axis=1)
+
+
+def time_outside_band_s(t_s, v_v, v_ref_v, band_frac: float = 0.05, dt_s: float | None = None,
+                        per_inverter: bool = False):
+    """Time outside the band |V - V_ref| > band_frac * V_ref (0.95-1.05 V_ref), in s.
+
+    Counts samples times the control period ``dt_s`` (inferred from ``t_s`` if None): the samples
+    where ANY inverter is outside (a float), or per inverter (n_inv,) with ``per_inverter=True``.
+    A non-finite voltage counts as outside.
+    """
+    v = _as_2d("v_v", v_v)
+    t, ref = _times(t_s, v.shape[0]), _v_ref(v_ref_v, v.shape[1])
+    dt = _control_period_s(t) if dt_s is None else float(dt_s)
+    out = outside_band(v, ref, band_frac) | ~np.isfinite(v)
+    return np.sum(out, axis=0) * dt if per_inverter else float(np.sum(out.any(axis=1)) * dt)
+
+
+def q_sharing_error(q_var, n_v_per_var, adjacency=None) -> tuple[float, float]:
+    """Reactive-power sharing error: (error in V, error relative to mean |n_i Q_i|).
+
+    Proportional sharing means x_i = n_i Q_i (V) is equal for all i. Without ``adjacency`` the
+    spread at sample k is the population standard deviation of x_k across inverters; with an
+    (n_inv, n_inv) ``adjacency`` it is the weighted RMS of the neighbour differences,
+    sqrt(sum_{i<j} w_ij (x_i - x_j)^2 / sum_{i<j} w_ij), w_ij = (a_ij + a_ji) / 2. The error is
+    the RMS over time of the spread; the relative error divides it by mean_{k,i} |x_ki| (0.0 when
+    that mean is 0, which implies x == 0). NaN in ``q_var`` gives NaN; empty gives NaN.
+    """
+    q = _as_2d("q_var", q_var)
+    x = q * _per_inverter("n_v_per_var", n_v_per_var, q.shape[1], allow_scalar=False)
+    if adjacency is None:
+        sq_spread = np.var(x, axis=1) if x.size else np.zeros(0)
+    else:
+        a = np.asarray(adjacency, dtype=float)
+        if a.shape != (q.shape[1],) * 2:
+            raise ValueError(f"expected adjacency with shape {(q.shape[1],) * 2} but found {a.shape}")
+        w = np.triu((a + a.T) / 2.0, k=1)
+        if not w.sum() > 0:
+            raise ValueError("expected adjacency with at least one edge of positive weight but found none")
+        diff = x[:, :, None] - x[:, None, :]
+        sq_spread = np.einsum("ij,kij->k", w, diff * diff) / w.sum()
+    err = math.sqrt(np.mean(sq_spread)) if sq_spread.size else math.nan
+    scale = float(np.mean(np.abs(x))) if x.size else math.nan
+    return float(err), (0.0 if scale == 0.0 else float(err / scale))
+
+
+def consensus_error_v(lv_v, axis: int | None = None):
+    """RMS of the consensus error (L V)_i in V, over everything or along ``axis`` (0: per inverter)."""
+    return _rms(_as_2d("lv_v", lv_v), axis=axis)
+
+
+class ControlEffort(NamedTuple):
+    """Control effort of an episode (see :func:`control_effort`)."""
+
+    per_inverter_v2s: np.ndarray  # (n_inv,) sum_k u_ki^2 dt, V^2 s
+    total_v2s: float  # sum over inverters of per_inverter_v2s, V^2 s
+    du_rms_v: float  # RMS over steps and inverters of u_k - u_{k-1}, V
+
+
+def control_effort(u_v, dt_s: float, u_initial_v=0.0) -> ControlEffort:
+    """Energy of the secondary input, sum_k u_k^2 dt (V^2 s), and the RMS of its increments (V).
+
+    ``u_v`` (T, n_inv) in V, ``dt_s`` the control period in s. Increments are u_k - u_{k-1} with
+    u_{-1} = ``u_initial_v`` (scalar or (n_inv,), V), as in the cost's ``delta_u`` term.
+    """
+    u = _as_2d("u_v", u_v)
+    per_inverter = np.sum(u * u, axis=0) * float(dt_s)
+    du = np.diff(u, axis=0, prepend=_per_inverter("u_initial_v", u_initial_v, u.shape[1])[None, :])
+    return ControlEffort(per_inverter, float(np.sum(per_inverter)), float(_rms(du)))
+
+
+def episode_cost(v_v, u_v, lv_v, v_ref_v, weights: RewardWeights | dict | None = None, u_initial_v=0.0) -> float:
+    """Sum over steps and inverters of :func:`mg_envs.reward.stage_cost` (V^2, not scaled).
+
+    Step k uses v_v[k], u_v[k], lv_v[k] and u_prev = u_v[k-1] (``u_initial_v`` for k = 0). The
+    band penalty and ``cost_scale_v2`` of the reward are not included. NaN propagates.
+    """
+    v = _as_2d("v_v", v_v)
+    u, lv = _like("u_v", u_v, v), _like("lv_v", lv_v, v)
+    u_prev = np.concatenate([_per_inverter("u_initial_v", u_initial_v, v.shape[1])[None, :], u[:-1]])
+    cost = stage_cost(v, u, u_prev, lv, _v_ref(v_ref_v, v.shape[1]), RewardWeights.from_any(weights))
+    return float(np.sum(cost))
+
+
+def timing_stats(times_s) -> dict[str, float]:
+    """Median, p99 (numpy's default linear percentile), mean and max of durations in s.
+
+    Returns keys ``median_s``, ``p99_s``, ``mean_s``, ``max_s``; all NaN for an empty input.
+    """
+    x = np.asarray([] if times_s is None else times_s, dtype=float).ravel()
+    if x.size == 0:
+        return dict.fromkeys(("median_s", "p99_s", "mean_s", "max_s"), math.nan)
+    return {"median_s": float(np.median(x)), "p99_s": float(np.percentile(x, 99)),
+            "mean_s": float(np.mean(x)), "max_s": float(np.max(x))}
+
+
+METRIC_UNITS: dict[str, str] = {
+    "failed": "bool: a non-finite value in the record",
+    "n_steps": "samples",
+    "n_steps_finite": "samples before the first non-finite value",
+    "v_rms_dev_pct": "% of V_ref",
+    "v_max_dev_pct": "% of V_ref",
+    "settling_time_s": "s per event (+-0.5 % V_ref)",
+    "settling_time_max_s": "s",
+    "time_outside_band_s": "s (any inverter outside 0.95-1.05 V_ref)",
+    "q_sharing_err_v": "V (RMS spread of n_i Q_i)",
+    "q_sharing_err_rel": "1 (per mean |n_i Q_i|)",
+    "consensus_err_rms_v": "V (RMS of (L V)_i)",
+    "control_effort_v2s": "V^2 s (sum u^2 dt)",
+    "du_rms_v": "V (RMS of u_k - u_{k-1})",
+    "episode_cost": "V^2 (sum of stage_cost)",
+    "solver_time_median_s": "s",
+    "solver_time_p99_s": "s",
+    "cycle_time_median_s": "s",
+    "cycle_time_p99_s": "s",
+}
+
+
+def compute_metrics(t_s, v_v, q_var, u_v, lv_v, v_ref_v, n_v_per_var, event_times_s: Sequence[float] = (),
+                    weights: RewardWeights | dict | None = None, solver_time_s=None,
+                    cycle_time_s=None, dt_s: float | None = None) -> dict[str, float | list]:
+    """Every metric of one episode in a flat JSON-serialisable dict; keys and units in METRIC_UNITS.
+
+    Arrays as in the module docstring; ``solver_time_s`` / ``cycle_time_s`` are per-step durations
+    in s (None: NaN); ``dt_s`` the control period in s (None: inferred from ``t_s``, which then
+    needs >= 2 samples). ``weights`` sets the cost and the band (``band_frac``). Settling and time
+    outside the band use the full record (non-finite counts as outside, so a failure gives
+    ``inf``); the other metrics use the finite prefix (the rows before the first non-finite value
+    of v_v, q_var, u_v or lv_v; ``failed`` is True if there is one) and are NaN if it is empty.
+    """
+    v = _as_2d("v_v", v_v)
+    q, u, lv = _like("q_var", q_var, v), _like("u_v", u_v, v), _like("lv_v", lv_v, v)
+    t, ref = _times(t_s, v.shape[0]), _v_ref(v_ref_v, v.shape[1])
+    gains = _per_inverter("n_v_per_var", n_v_per_var, v.shape[1], allow_scalar=False)
+    w = RewardWeights.from_any(weights)
+    dt = _control_period_s(t) if dt_s is None else float(dt_s)
+    bad = ~np.all(np.isfinite(v) & np.isfinite(q) & np.isfinite(u) & np.isfinite(lv), axis=1)
+    n = int(np.argmax(bad)) if bad.any() else v.shape[0]
+    settling = settling_times_s(t, v, ref, event_times_s)
+    q_err_v, q_err_rel = q_sharing_error(q[:n], gains)
+    effort = control_effort(u[:n], dt)
+    solver, cycle = timing_stats(solver_time_s), timing_stats(cycle_time_s)
+    return {
+        "failed": bool(bad.any()),
+        "n_steps": int(v.shape[0]),
+        "n_steps_finite": n,
+        "v_rms_dev_pct": float(voltage_rms_deviation_pct(v[:n], ref)),
+        "v_max_dev_pct": float(voltage_max_deviation_pct(v[:n], ref)),
+        "settling_time_s": [float(s) for s in settling],
+        "settling_time_max_s": float(np.max(settling)) if settling.size else math.nan,
+        "time_outside_band_s": time_outside_band_s(t, v, ref, w.band_frac, dt),
+        "q_sharing_err_v": q_err_v,
+        "q_sharing_err_rel": q_err_rel,
+        "consensus_err_rms_v": float(consensus_error_v(lv[:n])),
+        "control_effort_v2s": effort.total_v2s if n else math.nan,
+        "du_rms_v": effort.du_rms_v,
+        "episode_cost": episode_cost(v[:n], u[:n], lv[:n], ref, w) if n else math.nan,
+        "solver_time_median_s": solver["median_s"],
+        "solver_time_p99_s": solver["p99_s"],
+        "cycle_time_median_s": cycle["median_s"],
+        "cycle_time_p99_s": cycle["p99_s"],
+    }
+
+
+def _cell(key: str, value) -> str:
+    if isinstance(value, (list, tuple, np.ndarray)):
+        return " / ".join(_cell(key, x) for x in value) or "-"
+    if isinstance(value, (bool, np.bool_)):
+        return "yes" if value else "no"
+    if value is None or (isinstance(value, float) and math.isnan(value)):
+        return "-"
+    if isinstance(value, float) and math.isinf(value):
+        return "never" if key.startswith("settling") and value > 0 else str(value)
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+
+def format_table(rows: dict[str, dict]) -> str:
+    """Plain-text table of metrics dicts side by side: one column per policy, one row per metric.
+
+    ``rows`` maps a policy name to a :func:`compute_metrics` dict. Metrics follow METRIC_UNITS's
+    order, then any other key; a missing value is "-", NaN is "-", an infinite settling time is
+    "never" (other infinities "inf"), lists are joined with " / ".
+    """
+    keys = [k for k in METRIC_UNITS if any(k in m for m in rows.values())]
+    keys += sorted({k for m in rows.values() for k in m} - set(keys))
+    header = ["metric", "unit", *rows]
+    body = [[k, METRIC_UNITS.get(k, ""), *(_cell(k, m[k]) if k in m else "-" for m in rows.values())] for k in keys]
+    widths = [max(len(str(r[c])) for r in [header, *body]) for c in range(len(header))]
+    lines = ["  ".join(str(c).ljust(wd) for c, wd in zip(r, widths)).rstrip() for r in [header, *body]]
+    lines.insert(1, "  ".join("-" * wd for wd in widths))
+    return "\n".join(lines)

@@ -1,0 +1,170 @@
+"""PettingZoo environment ``mg_envs/Microgrid-v0``: every droop-controlled inverter is an agent.
+
+Description:
+    Five grid-forming inverters with P-f / Q-V droop on the IEEE 14-bus topology (Toro et al.,
+    "Data-Driven Distributed Voltage Control for Microgrids: A Koopman-based Approach").
+    Each agent sets its own secondary voltage input u_i; the goal is to bring every voltage
+    back to V_ref after load steps, line switching and communication-graph changes, while the
+    voltages agree with the neighbours' (consensus) and reactive power stays shared.
+
+Agents:
+    ``inverter_1`` ... ``inverter_N`` (N = 5 on the paper's grid), in the paper's numbering.
+
+Action space (per agent):
+    ``Box(-1, 1, (1,), float32)``; u_i = u_max * a_i with u_max = 0.1 V_ref (about 17 V).
+    Out-of-range values are clipped and counted in ``infos[agent]["clip_count"]``; NaN/inf,
+    a wrong shape or a missing agent raise :class:`mg_envs.errors.ActionError`.
+
+Observation space (per agent):
+    ``Box(-100, 100, (9,), float32)``: v_dev, p, q, omega, u_last, v_nbr_dev, consensus_err,
+    q_share_err, degree (table with units and scales in :mod:`mg_envs.observation` and
+    docs/env_api.md). ``env.obs_spec.decode(obs)`` returns physical quantities.
+
+Reward (per agent):
+    -(Q (V_i - V_ref)^2 + R (u_i - u_i,prev)^2 + S ((L V)_i)^2) / 2.88 V^2, minus 10 while V_i is
+    outside 0.95-1.05 V_ref (:mod:`mg_envs.reward`; weights via ``reward_weights``).
+
+Termination and truncation:
+    Terminated when the state is non-finite or a voltage leaves 0.5-1.5 V_ref (reason in
+    ``infos[agent]["failure"]``); truncated after ``max_cycles`` steps (default: the
+    scenario's duration / T_s, 100 steps of 0.1 s).
+
+Arguments:
+    scenario, preset, physics, grid, max_cycles, reward_weights, u_max_frac, max_substep_s,
+    backend, render_mode (see :class:`mg_envs.core.MicrogridCore`). Unknown keywords are an error.
+
+Version history:
+    v0: first release.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium.error import ResetNeeded
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec
+
+from mg_envs._faces import (
+    agent_action_space, agent_info, agent_observation_space, check_keywords, check_render_mode,
+)
+from mg_envs.core import MicrogridCore
+from mg_envs.errors import ActionError, did_you_mean
+from mg_envs.render import ansi_table, rgb_plot
+
+ENV_ID = "mg_envs/Microgrid-v0"
+
+
+class raw_env(ParallelEnv):
+    """The PettingZoo ParallelEnv (see the module docstring for spaces, reward and arguments)."""
+
+    metadata = {"name": "microgrid_v0", "render_modes": ["human", "ansi", "rgb_array"],
+                "is_parallelizable": True, "render_fps": 10}
+
+    def __init__(self, render_mode: str | None = None, **kwargs):
+        check_keywords(kwargs, "mg_envs.microgrid_v0")
+        check_render_mode(render_mode)
+        self.render_mode = render_mode
+        self.core = MicrogridCore(1, **kwargs)
+        self.possible_agents = list(self.core.agents)
+        self.agents: list[str] = []
+        self._index = {a: i for i, a in enumerate(self.possible_agents)}
+        self._obs_space = agent_observation_space()
+        self._act_space = agent_action_space()
+        self._actions = np.zeros((1, self.core.n_inv))
+        self._history: list[tuple[float, np.ndarray]] = []
+        self.obs_spec = self.core.obs_spec
+
+    # spaces: the same object every call (PettingZoo caches them)
+    def observation_space(self, agent):
+        return self._obs_space
+
+    def action_space(self, agent):
+        return self._act_space
+
+    @property
+    def max_cycles(self) -> int:
+        return self.core.max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self.core.max_cycles = value
+
+    def _observe(self) -> dict:
+        obs = self.core.observations()[0]
+        return {a: obs[i] for i, a in enumerate(self.possible_agents)}
+
+    def reset(self, seed=None, options=None):
+        labels = self.core.reset_row(0, seed)
+        self.agents = list(self.possible_agents)
+        self._history = [(0.0, self.core.v[0].copy())]
+        infos = {a: agent_info(self.core, 0, i, labels, False, self.core.dropped[0])
+                 for i, a in enumerate(self.possible_agents)}
+        if self.render_mode == "human":
+            self.render()
+        return self._observe(), infos
+
+    def step(self, actions):
+        if self.core.needs_reset[0] or not self.agents:
+            raise ResetNeeded("mg_envs/Microgrid-v0: call reset() before step() (the episode has ended or not started)")
+        if not isinstance(actions, dict):
+            raise ActionError(f"expected a dict {{agent: action}} for {self.agents}, got {type(actions).__name__}")
+        for agent in actions:
+            if agent not in self._index:
+                raise ActionError(f"unknown agent {agent!r}{did_you_mean(str(agent), self.possible_agents)}; agents are {self.agents}")
+        buf = self._actions
+        for i, agent in enumerate(self.possible_agents):
+            if agent not in actions:
+                raise ActionError(f"missing action for agent {agent!r}; expected one action for each of {self.agents}")
+            a = np.asarray(actions[agent], dtype=np.float64)
+            if a.shape not in ((1,), ()):
+                raise ActionError(f"action for agent {agent!r} has shape {a.shape}; expected shape (1,)")
+            buf[0, i] = a.reshape(())
+        rew, term, trunc, events, clipped = self.core.step(buf)
+        obs = self._observe()
+        t, tr = bool(term[0]), bool(trunc[0])
+        dropped = self.core.dropped[0]
+        infos = {a: agent_info(self.core, 0, i, events[0], clipped[0, i], dropped)
+                 for i, a in enumerate(self.possible_agents)}
+        rewards = {a: float(rew[0, i]) for i, a in enumerate(self.possible_agents)}
+        terminations = {a: t for a in self.possible_agents}
+        truncations = {a: tr for a in self.possible_agents}
+        if self.render_mode is not None:
+            self._history.append((self.core.time_s(0), self.core.v[0].copy()))
+        if t or tr:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return obs, rewards, terminations, truncations, infos
+
+    def render(self):
+        if self.render_mode is None:
+            import gymnasium
+
+            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='ansi', 'human' or 'rgb_array'")
+            return None
+        if self.core.compiled[0] is None:
+            raise ResetNeeded("call reset() before render()")
+        if self.render_mode == "rgb_array":
+            return rgb_plot(self.core, self._history)
+        text = ansi_table(self.core)
+        if self.render_mode == "human":
+            print(text, end="")
+            return None
+        return text
+
+    def state(self) -> np.ndarray:
+        """Global state: every agent's observation, concatenated (float32)."""
+        return self.core.observations()[0].reshape(-1)
+
+    def close(self):
+        pass
+
+
+def parallel_env(**kwargs) -> raw_env:
+    """The PettingZoo ParallelEnv."""
+    return raw_env(**kwargs)
+
+
+def env(**kwargs):
+    """The AEC form (``parallel_to_aec``) of :func:`parallel_env`."""
+    return parallel_to_aec(raw_env(**kwargs))

@@ -1,0 +1,132 @@
+"""Network algebra: bus admittance matrix, constant-impedance loads, Kron reduction, Laplacians.
+
+All functions are pure; arrays are indexed from 0 (bus b of a file is row b - 1).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+
+from mg_envs.grid import Grid
+
+
+def line_admittances(grid: Grid) -> np.ndarray:
+    """Series admittance y_k = 1 / (r_k + j*2*pi*f0*L_k) of every line (S), shape (n_lines,)."""
+    omega0 = 2.0 * math.pi * grid.f0_hz
+    z = np.array([ln.r_ohm + 1j * omega0 * ln.l_mh * 1e-3 for ln in grid.lines])
+    return 1.0 / z
+
+
+def load_admittances(p_w: np.ndarray, q_var: np.ndarray, v_ref_v: float) -> np.ndarray:
+    """Constant-impedance load admittance (P - jQ) / V_ref^2 (S) that draws P + jQ at V_ref."""
+    return (np.asarray(p_w, dtype=float) - 1j * np.asarray(q_var, dtype=float)) / v_ref_v**2
+
+
+def admittance_matrix(
+    grid: Grid, line_closed: np.ndarray, bus_load_y: np.ndarray
+) -> np.ndarray:
+    """Bus admittance matrix Y (n_buses, n_buses) with the loads on its diagonal.
+
+    Args:
+        line_closed: bool (n_lines,), True where the line is in service.
+        bus_load_y: complex (n_buses,), shunt load admittance at every bus (S).
+    """
+    y_line = line_admittances(grid)
+    n = grid.n_buses
+    y = np.zeros((n, n), dtype=complex)
+    for k, ln in enumerate(grid.lines):
+        if not line_closed[k]:
+            continue
+        a, b = ln.from_bus - 1, ln.to_bus - 1
+        y[a, a] += y_line[k]
+        y[b, b] += y_line[k]
+        y[a, b] -= y_line[k]
+        y[b, a] -= y_line[k]
+    y[np.diag_indices(n)] += bus_load_y
+    return y
+
+
+def energized_buses(grid: Grid, line_closed: np.ndarray) -> np.ndarray:
+    """bool (n_buses,): True for buses connected, through closed lines, to some inverter."""
+    n = grid.n_buses
+    neighbours: list[list[int]] = [[] for _ in range(n)]
+    for k, ln in enumerate(grid.lines):
+        if line_closed[k]:
+            neighbours[ln.from_bus - 1].append(ln.to_bus - 1)
+            neighbours[ln.to_bus - 1].append(ln.from_bus - 1)
+    seen = np.zeros(n, dtype=bool)
+    stack = [b - 1 for b in grid.inverter_buses]
+    seen[stack] = True
+    while stack:
+        b = stack.pop()
+        for c in neighbours[b]:
+            if not seen[c]:
+                seen[c] = True
+                stack.append(c)
+    return seen
+
+
+def kron_reduce(y_bus: np.ndarray, keep: np.ndarray, eliminate: np.ndarray) -> np.ndarray:
+    """Kron reduction Y_red = Y_kk - Y_ke Y_ee^{-1} Y_ek onto the ``keep`` buses.
+
+    Exact for constant-impedance loads: the eliminated buses carry no current injection.
+    """
+    y_kk = y_bus[np.ix_(keep, keep)]
+    if eliminate.size == 0:
+        return y_kk.copy()
+    y_ke = y_bus[np.ix_(keep, eliminate)]
+    y_ee = y_bus[np.ix_(eliminate, eliminate)]
+    return y_kk - y_ke @ np.linalg.solve(y_ee, y_bus[np.ix_(eliminate, keep)])
+
+
+@dataclass(frozen=True)
+class ReducedNetwork:
+    """The network seen from the inverters.
+
+    Attributes:
+        y_red: complex (n_inverters, n_inverters) Kron-reduced admittance (S).
+        dropped_buses: 1-based buses cut off from every inverter (dropped with their loads).
+    """
+
+    y_red: np.ndarray
+    dropped_buses: tuple[int, ...]
+
+
+def reduce_network(
+    grid: Grid, line_closed: np.ndarray, load_p_w: np.ndarray, load_q_var: np.ndarray, v_ref_v: float
+) -> ReducedNetwork:
+    """Kron-reduce the grid onto its inverter buses for one line status and load level.
+
+    Args:
+        line_closed: bool (n_lines,).
+        load_p_w, load_q_var: (n_buses,) load at every bus at V_ref (W, var).
+        v_ref_v: the voltage at which the loads draw their rated power (V).
+
+    A bus isolated from every inverter by open lines is dropped with its load and reported.
+    """
+    alive = energized_buses(grid, line_closed)
+    y_bus = admittance_matrix(grid, line_closed, load_admittances(load_p_w, load_q_var, v_ref_v))
+    inv = np.array([b - 1 for b in grid.inverter_buses])
+    is_inv = np.zeros(grid.n_buses, dtype=bool)
+    is_inv[inv] = True
+    eliminate = np.flatnonzero(alive & ~is_inv)
+    dropped = tuple(int(b) + 1 for b in np.flatnonzero(~alive))
+    return ReducedNetwork(kron_reduce(y_bus, inv, eliminate), dropped)
+
+
+def laplacian(adjacency: np.ndarray) -> np.ndarray:
+    """Graph Laplacian L = D - A of a symmetric adjacency matrix."""
+    adjacency = np.asarray(adjacency, dtype=float)
+    return np.diag(adjacency.sum(axis=1)) - adjacency
+
+
+def is_connected(adjacency: np.ndarray) -> bool:
+    """True when the undirected graph has one component (second Laplacian eigenvalue > 0)."""
+    n = adjacency.shape[0]
+    if n <= 1:
+        return True
+    eig = np.linalg.eigvalsh(laplacian(adjacency))
+    return bool(eig[1] > 1e-9)

@@ -1,0 +1,80 @@
+"""The per-agent observation: one float32 vector of named, normalised fields.
+
+| index | name            | physical quantity                                  | unit  | scale           |
+|-------|-----------------|----------------------------------------------------|-------|-----------------|
+| 0     | v_dev           | V_i - V_ref,i                                      | V     | 0.05 V_ref,i    |
+| 1     | p               | P_i                                                | W     | 10 kW           |
+| 2     | q               | Q_i                                                | var   | 10 kvar         |
+| 3     | omega           | omega_i (frequency deviation)                      | rad/s | 1 rad/s         |
+| 4     | u_last          | u_i applied during the last step                   | V     | u_max,i         |
+| 5     | v_nbr_dev       | mean voltage of the neighbours - V_ref,i           | V     | 0.05 V_ref,i    |
+| 6     | consensus_err   | (L V)_i = sum_j a_ij (V_i - V_j)                   | V     | 0.05 V_ref,i    |
+| 7     | q_share_err     | (L (n * Q))_i, zero when Q is shared as n_i Q_i    | V     | 0.05 V_ref,i    |
+| 8     | degree          | number of communication neighbours                 | 1     | N - 1           |
+
+physical = normalised * scale (+ V_ref,i for the two voltages). An inverter without neighbours
+sees its own voltage as the neighbour mean. Values are clipped to [-OBS_CLIP, OBS_CLIP].
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+OBS_FIELDS = ("v_dev", "p", "q", "omega", "u_last", "v_nbr_dev", "consensus_err", "q_share_err", "degree")
+OBS_UNITS = ("V", "W", "var", "rad/s", "V", "V", "V", "V", "1")
+OBS_DIM = len(OBS_FIELDS)
+OBS_CLIP = 100.0
+P_SCALE_W = 1e4
+Q_SCALE_VAR = 1e4
+OMEGA_SCALE_RAD_S = 1.0
+
+
+@dataclass(frozen=True)
+class ObservationSpec:
+    """Scales of the observation fields for one grid and preset; decodes vectors."""
+
+    v_ref_v: np.ndarray  # (n_inv,)
+    u_max_v: np.ndarray  # (n_inv,)
+    n_inverters: int
+
+    @property
+    def fields(self) -> tuple[str, ...]:
+        return OBS_FIELDS
+
+    def scales(self) -> np.ndarray:
+        """(n_inv, OBS_DIM) physical units per normalised unit."""
+        v = 0.05 * self.v_ref_v
+        return np.stack(
+            [v, np.full_like(v, P_SCALE_W), np.full_like(v, Q_SCALE_VAR), np.full_like(v, OMEGA_SCALE_RAD_S),
+             self.u_max_v, v, v, v, np.full_like(v, max(1, self.n_inverters - 1))],
+            axis=-1,
+        )
+
+    def decode(self, obs, agent_index: int | None = None) -> dict[str, np.ndarray]:
+        """Physical quantities of observation(s): ``obs`` (..., OBS_DIM) of one agent or (n_inv, OBS_DIM).
+
+        Returns a dict with keys ``v`` (V), ``p`` (W), ``q`` (var), ``omega`` (rad/s), ``u_last`` (V),
+        ``v_nbr`` (V), ``consensus_err`` (V), ``q_share_err`` (V), ``degree``.
+        """
+        obs = np.asarray(obs, dtype=float)
+        if obs.shape[-1] != OBS_DIM:
+            raise ValueError(f"expected observations with last dimension {OBS_DIM} but found shape {obs.shape}")
+        scales = self.scales()
+        v_ref = self.v_ref_v
+        if agent_index is not None:
+            scales = scales[agent_index]
+            v_ref = v_ref[agent_index]
+        phys = obs * scales
+        return {
+            "v": phys[..., 0] + v_ref,
+            "p": phys[..., 1],
+            "q": phys[..., 2],
+            "omega": phys[..., 3],
+            "u_last": phys[..., 4],
+            "v_nbr": phys[..., 5] + v_ref,
+            "consensus_err": phys[..., 6],
+            "q_share_err": phys[..., 7],
+            "degree": np.rint(phys[..., 8]),
+        }

@@ -1,0 +1,128 @@
+"""The droop dynamics, written once: pure numpy, batch-first, plus a numba kernel of the same RK4.
+
+State per environment row b and inverter i: the unit phasor z_i = zr_i + j zi_i = e^{j theta_i}
+of the angle theta (rad), the frequency deviation omega (rad/s) and the voltage amplitude v (V). With E_i = v_i e^{j theta_i} and the Kron-reduced admittance
+Y_red = G + jB, the inverter injects P_i + jQ_i = E_i conj(sum_j Y_red,ij E_j) and (Schiffer's
+droop model with the secondary input u)::
+
+    theta_dot_i = omega_i
+    tau_i omega_dot_i = -omega_i - m_i (P_i - P_ref,i)
+    tau_i v_dot_i     = -v_i + V_ref,i + u_i - n_i (Q_i - Q_ref,i)
+
+``physics="paper"`` is the paper's voltage-only equation: the same network with every angle held
+at zero and no omega state, so Q_i = -v_i sum_j v_j B_ij.
+
+Shapes: ``zr, zi, omega, v, u`` are (n_envs, n_inv); ``g, b`` (real and imaginary part of Y_red)
+are (n_envs, n_inv, n_inv); the parameters are (n_inv,).
+
+The numpy functions are the reference; :func:`rk4_step` uses the numba kernel when numba is
+installed (the tests compare the two to 1e-9 V).
+"""
+
+from __future__ import annotations
+
+from typing import NamedTuple
+
+import numpy as np
+
+PHYSICS = ("phasor", "paper")
+
+
+class DroopParams(NamedTuple):
+    """Per-inverter parameter arrays (n_inv,), float64, in SI units."""
+
+    p_ref_w: np.ndarray
+    q_ref_var: np.ndarray
+    m_rad_s_per_w: np.ndarray
+    n_v_per_var: np.ndarray
+    v_ref_v: np.ndarray
+    tau_s: np.ndarray
+
+
+def bus_powers(zr, zi, v, g, b):
+    """Active and reactive power injected by every inverter (W, var), each (n_envs, n_inv).
+
+    ``zr + j zi`` is the unit phasor e^{j theta} of every inverter, so E = v (zr + j zi).
+    """
+    e_re = v * zr
+    e_im = v * zi
+    i_re = np.einsum("bij,bj->bi", g, e_re) - np.einsum("bij,bj->bi", b, e_im)
+    i_im = np.einsum("bij,bj->bi", g, e_im) + np.einsum("bij,bj->bi", b, e_re)
+    p = e_re * i_re + e_im * i_im
+    q = e_im * i_re - e_re * i_im
+    return p, q
+
+
+def droop_rhs(zr, zi, omega, v, u, g, b, params: DroopParams, phasor: bool = True):
+    """Time derivatives (zr_dot, zi_dot, omega_dot, v_dot) of the droop model, plus (P, Q).
+
+    The angle enters through its unit phasor z = e^{j theta}, whose derivative is j omega z; this
+    is Schiffer's model in other coordinates and keeps sin/cos out of the integrator.
+    """
+    p, q = bus_powers(zr, zi, v, g, b)
+    tau = params.tau_s
+    dv = (-v + params.v_ref_v + u - params.n_v_per_var * (q - params.q_ref_var)) / tau
+    if phasor:
+        dzr = -omega * zi
+        dzi = omega * zr
+        domega = (-omega - params.m_rad_s_per_w * (p - params.p_ref_w)) / tau
+    else:
+        dzr = np.zeros_like(v)
+        dzi = np.zeros_like(v)
+        domega = np.zeros_like(v)
+    return dzr, dzi, domega, dv, p, q
+
+
+def rk4_step_numpy(zr, zi, omega, v, u, g, b, params: DroopParams, dt_s: float, n_sub: int,
+                   phasor: bool = True):
+    """Advance every row by ``dt_s`` with ``n_sub`` classical RK4 substeps (u held constant).
+
+    Returns the new (zr, zi, omega, v), with z renormalised to |z| = 1 at the end of the interval,
+    and (P, Q) there.
+    """
+    h = dt_s / n_sub
+    x = (zr, zi, omega, v)
+    for _ in range(n_sub):
+        k1 = droop_rhs(*x, u, g, b, params, phasor)
+        k2 = droop_rhs(*(x[i] + 0.5 * h * k1[i] for i in range(4)), u, g, b, params, phasor)
+        k3 = droop_rhs(*(x[i] + 0.5 * h * k2[i] for i in range(4)), u, g, b, params, phasor)
+        k4 = droop_rhs(*(x[i] + h * k3[i] for i in range(4)), u, g, b, params, phasor)
+        x = tuple(
+            x[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]) for i in range(4)
+        )
+    zr, zi, omega, v = x
+    norm = np.sqrt(zr * zr + zi * zi)
+    zr = zr / norm
+    zi = zi / norm
+    p, q = bus_powers(zr, zi, v, g, b)
+    return zr, zi, omega, v, p, q
+
+
+try:  # numba is a core dependency, but the numpy path keeps working without it
+    from mg_envs._kernel import rk4_kernel as _rk4_kernel
+    from mg_envs._kernel import rk4_kernel_parallel as _rk4_kernel_parallel
+
+    HAVE_NUMBA = True
+except ImportError:  # pragma: no cover - exercised only where numba is missing
+    _rk4_kernel = _rk4_kernel_parallel = None
+    HAVE_NUMBA = False
+
+#: Batches of at least this many rows run on all cores (the rows are independent, so the result
+#: is bit-identical to the serial kernel).
+PARALLEL_MIN_ROWS = 64
+
+
+def rk4_step(zr, zi, omega, v, u, g, b, params: DroopParams, dt_s: float, n_sub: int,
+             phasor: bool = True, backend: str = "auto"):
+    """Same contract as :func:`rk4_step_numpy`; ``backend`` is ``"auto"``, ``"numba"`` or ``"numpy"``."""
+    if backend == "numpy" or (backend == "auto" and not HAVE_NUMBA):
+        return rk4_step_numpy(zr, zi, omega, v, u, g, b, params, dt_s, n_sub, phasor)
+    if not HAVE_NUMBA:
+        raise ImportError("backend='numba' needs numba: pip install numba")
+    zr, zi, omega, v = (np.array(a, dtype=np.float64, order="C") for a in (zr, zi, omega, v))
+    p = np.empty_like(v)
+    q = np.empty_like(v)
+    kernel = _rk4_kernel_parallel if v.shape[0] >= PARALLEL_MIN_ROWS else _rk4_kernel
+    kernel(zr, zi, omega, v, np.ascontiguousarray(u, dtype=np.float64), g, b, *params,
+           float(dt_s), int(n_sub), bool(phasor), p, q)
+    return zr, zi, omega, v, p, q

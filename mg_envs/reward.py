@@ -1,0 +1,93 @@
+"""The stage cost, defined once: the env's reward and the evaluation metrics both call it.
+
+Per inverter i and control step k (volts in, V^2 out)::
+
+    cost_i = Q (V_i - V_ref,i)^2 + R (input term)_i^2 + S ((L V)_i)^2
+
+with the input term ``u`` (the paper's MPC) or ``delta_u`` = u_k - u_{k-1} (the default here:
+penalising u itself rewards leaving the droop offset in place). The reward is
+``-(cost / cost_scale_v2) - band_penalty * [V_i outside 0.95-1.05 V_ref]``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, fields
+
+import numpy as np
+
+from mg_envs.errors import did_you_mean
+
+INPUT_TERMS = ("u", "delta_u")
+
+
+@dataclass(frozen=True)
+class RewardWeights:
+    """Weights of the stage cost (the paper's Table "MPC Parameters": Q = 1, R = 5, S = 0.2).
+
+    Attributes:
+        q: weight of the voltage error (V - V_ref)^2.
+        r: weight of the input term.
+        s: weight of the consensus error ((L V)_i)^2.
+        input_term: ``"delta_u"`` (default) or ``"u"`` (the paper's).
+        band_penalty: reward subtracted per step while V is outside the band.
+        band_frac: half-width of the voltage band as a fraction of V_ref (0.05: 0.95-1.05).
+        cost_scale_v2: divides the cost so that a 1 % voltage error costs about 1 (V^2).
+    """
+
+    q: float = 1.0
+    r: float = 5.0
+    s: float = 0.2
+    input_term: str = "delta_u"
+    band_penalty: float = 10.0
+    band_frac: float = 0.05
+    cost_scale_v2: float = 2.88
+
+    def __post_init__(self) -> None:
+        if self.input_term not in INPUT_TERMS:
+            raise ValueError(
+                f"reward_weights.input_term={self.input_term!r}{did_you_mean(self.input_term, INPUT_TERMS)}; "
+                f"expected one of {INPUT_TERMS}"
+            )
+        for name in ("q", "r", "s", "band_penalty", "band_frac", "cost_scale_v2"):
+            value = getattr(self, name)
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"reward_weights.{name}={value!r}: expected a finite value >= 0")
+        if self.cost_scale_v2 <= 0:
+            raise ValueError(f"reward_weights.cost_scale_v2={self.cost_scale_v2}: expected > 0")
+
+    @classmethod
+    def from_any(cls, value: "RewardWeights | dict | None") -> "RewardWeights":
+        if value is None:
+            return cls()
+        if isinstance(value, cls):
+            return value
+        if isinstance(value, dict):
+            allowed = [f.name for f in fields(cls)]
+            for key in value:
+                if key not in allowed:
+                    raise ValueError(
+                        f"reward_weights: unknown key {key!r}{did_you_mean(key, allowed)}; "
+                        f"expected some of {allowed}"
+                    )
+            return cls(**value)
+        raise TypeError(f"reward_weights must be a dict or RewardWeights, got {type(value).__name__}")
+
+
+def stage_cost(v_v, u_v, u_prev_v, lv_v, v_ref_v, weights: RewardWeights):
+    """Quadratic stage cost per inverter (V^2); arrays broadcast, e.g. (n_envs, n_inv)."""
+    inp = u_v if weights.input_term == "u" else np.subtract(u_v, u_prev_v)
+    dv = np.subtract(v_v, v_ref_v)
+    return weights.q * dv * dv + weights.r * inp * inp + weights.s * np.square(lv_v)
+
+
+def outside_band(v_v, v_ref_v, band_frac: float = 0.05):
+    """True where |V - V_ref| > band_frac * V_ref."""
+    return np.abs(np.subtract(v_v, v_ref_v)) > band_frac * np.asarray(v_ref_v)
+
+
+def reward(v_v, u_v, u_prev_v, lv_v, v_ref_v, weights: RewardWeights):
+    """The env's per-inverter reward: minus the scaled stage cost minus the band penalty."""
+    cost = stage_cost(v_v, u_v, u_prev_v, lv_v, v_ref_v, weights)
+    return -cost / weights.cost_scale_v2 - weights.band_penalty * outside_band(
+        v_v, v_ref_v, weights.band_frac
+    )

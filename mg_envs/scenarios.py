@@ -1,0 +1,411 @@
+"""Scenarios as data: frozen dataclasses loaded from JSON files, validated, compiled to arrays.
+
+A scenario says what the grid looks like at t = 0 (loads, open lines, communication graph,
+initial voltages) and which timed events follow. The shipped files live in
+``mg_envs/data/scenarios/``; copy one, edit it and pass its path as ``scenario=``.
+
+Load levels are written as ``"base"``, ``"step"`` or ``"off"`` (the preset's base or step load,
+or nothing), as ``{"scale": x}`` (x times the base load) or as ``{"p_w": P, "q_var": Q}``.
+
+Events take effect at the start of the control interval that begins at their time; a time off
+the control grid is an error (never silently rounded).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from dataclasses import dataclass, field
+from importlib import resources
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mg_envs.errors import ScenarioError, did_you_mean, reject_unknown_keys
+
+SCENARIO_FORMAT_VERSION = 1
+EVENT_KINDS = ("load", "line", "comm")
+LEVEL_WORDS = ("base", "step", "off")
+VOLTAGE_KINDS = ("flat", "uniform")
+
+
+@dataclass(frozen=True)
+class LoadLevel:
+    """A load level: a preset word (``base``/``step``/``off``), a scale of base, or explicit P, Q."""
+
+    word: str | None = None
+    scale: float | None = None
+    p_w: float | None = None
+    q_var: float | None = None
+
+    def resolve(self, preset) -> tuple[float, float]:
+        """(P in W, Q in var) of this level on ``preset``."""
+        if self.word == "base":
+            return preset.base_load_p_w, preset.base_load_q_var
+        if self.word == "step":
+            return preset.step_load_p_w, preset.step_load_q_var
+        if self.word == "off":
+            return 0.0, 0.0
+        if self.scale is not None:
+            return self.scale * preset.base_load_p_w, self.scale * preset.base_load_q_var
+        return float(self.p_w), float(self.q_var)
+
+    def to_json(self):
+        if self.word is not None:
+            return self.word
+        if self.scale is not None:
+            return {"scale": self.scale}
+        return {"p_w": self.p_w, "q_var": self.q_var}
+
+
+@dataclass(frozen=True)
+class Event:
+    """A timed change. ``kind`` is ``load`` (buses, level), ``line`` (lines, closed) or ``comm`` (graph)."""
+
+    t_s: float
+    kind: str
+    buses: tuple[int, ...] = ()
+    level: LoadLevel | None = None
+    lines: tuple[str, ...] = ()
+    closed: bool | None = None
+    graph: str | None = None
+    edges: tuple[tuple[int, int], ...] | None = None
+
+    @property
+    def label(self) -> str:
+        if self.kind == "load":
+            return f"load {self.level.to_json()} at buses {list(self.buses)}"
+        if self.kind == "line":
+            return f"lines {list(self.lines)} {'closed' if self.closed else 'opened'}"
+        return f"communication graph -> {self.graph or 'custom'}"
+
+
+@dataclass(frozen=True)
+class Excitation:
+    """Identification excitation: u_i piecewise constant, redrawn in [low_v, high_v] every hold_s."""
+
+    hold_s: float = 1.7
+    low_v: float = -1.0
+    high_v: float = 1.0
+    n_windows: int = 20
+    validation_fraction: float = 0.25
+
+
+@dataclass(frozen=True)
+class RandomSpec:
+    """The randomized training distribution; one concrete scenario is drawn at every reset."""
+
+    split: str = "train"
+    salt: int = 0
+    load_scale: tuple[float, float] = (0.5, 1.5)
+    load_off_prob: float = 0.2
+    n_events: tuple[int, int] = (1, 3)
+    event_kinds: dict[str, float] = field(default_factory=lambda: {"load": 0.5, "line": 0.3, "comm": 0.2}, hash=False)
+    event_time_s: tuple[float, float] = (1.0, 8.0)
+    step_scale: tuple[float, float] = (0.5, 1.5)
+    max_open_lines: int = 2
+    comm_extra_edges: tuple[int, int] = (0, 3)
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """One scenario. Times in s; buses are 1-based; lines by name (``"B4"``)."""
+
+    name: str
+    duration_s: float = 10.0
+    control_period_s: float = 0.1
+    description: str = ""
+    paper_section: str = ""
+    default_load: LoadLevel = LoadLevel("base")
+    bus_loads: tuple[tuple[int, LoadLevel], ...] = ()
+    open_lines: tuple[str, ...] = ()
+    comm_graph: str | None = None
+    initial_voltage: str = "flat"
+    initial_voltage_frac: tuple[float, float] = (1.0, 1.0)
+    failure_band_frac: tuple[float, float] | None = (0.5, 1.5)
+    events: tuple[Event, ...] = ()
+    excitation: Excitation | None = None
+    random: RandomSpec | None = None
+    controller: dict[str, Any] = field(default_factory=dict, hash=False)
+
+    def __post_init__(self) -> None:
+        where = f"scenario {self.name!r}"
+        if not (math.isfinite(self.duration_s) and self.duration_s > 0):
+            raise ScenarioError(f"{where}: duration_s={self.duration_s!r}; expected a positive number of seconds")
+        if not (math.isfinite(self.control_period_s) and 0 < self.control_period_s <= self.duration_s):
+            raise ScenarioError(
+                f"{where}: control_period_s={self.control_period_s!r}; expected 0 < control_period_s <= duration_s"
+            )
+        if not _on_grid(self.duration_s, self.control_period_s):
+            raise ScenarioError(
+                f"{where}: duration_s={self.duration_s} is not a multiple of control_period_s="
+                f"{self.control_period_s}; make it one (e.g. {self.n_steps * self.control_period_s:g})"
+            )
+        if self.initial_voltage not in VOLTAGE_KINDS:
+            raise ScenarioError(
+                f"{where}: initial.voltage.kind={self.initial_voltage!r}{did_you_mean(self.initial_voltage, VOLTAGE_KINDS)}; "
+                f"expected one of {VOLTAGE_KINDS}"
+            )
+        lo, hi = self.initial_voltage_frac
+        if not (0 <= lo <= hi):
+            raise ScenarioError(f"{where}: initial voltage range {lo}..{hi} x V_ref; expected 0 <= low <= high")
+        for k, ev in enumerate(self.events):
+            loc = f"{where}: events[{k}]"
+            if not (math.isfinite(ev.t_s) and 0 <= ev.t_s < self.duration_s):
+                raise ScenarioError(f"{loc}.t_s={ev.t_s!r}; expected 0 <= t_s < duration_s={self.duration_s}")
+            if not _on_grid(ev.t_s, self.control_period_s):
+                raise ScenarioError(
+                    f"{loc}.t_s={ev.t_s!r} is not on the control grid (a multiple of control_period_s="
+                    f"{self.control_period_s}); events take effect at the start of a control interval, so "
+                    f"move it to {round(ev.t_s / self.control_period_s) * self.control_period_s:g}"
+                )
+
+    @property
+    def n_steps(self) -> int:
+        return int(round(self.duration_s / self.control_period_s))
+
+    def event_step(self, event: Event) -> int:
+        return int(round(event.t_s / self.control_period_s))
+
+
+def _on_grid(t: float, dt: float) -> bool:
+    k = t / dt
+    return abs(k - round(k)) < 1e-9 * max(1.0, abs(k))
+
+
+# ---------------------------------------------------------------- parsing from JSON structures
+_TOP_KEYS = {
+    "format_version", "name", "description", "paper_section", "duration_s", "control_period_s",
+    "initial", "events", "excitation", "random", "controller",
+}
+_INITIAL_KEYS = {"loads", "open_lines", "comm_graph", "voltage", "failure_band_frac"}
+
+
+def _level(value, where: str) -> LoadLevel:
+    if isinstance(value, str):
+        if value not in LEVEL_WORDS:
+            raise ScenarioError(
+                f"{where}={value!r}{did_you_mean(value, LEVEL_WORDS)}; expected one of {LEVEL_WORDS}, "
+                f'{{"scale": x}} or {{"p_w": P, "q_var": Q}}'
+            )
+        return LoadLevel(word=value)
+    if isinstance(value, dict):
+        if "scale" in value:
+            reject_unknown_keys(value, {"scale"}, where, ScenarioError)
+            s = _number(value["scale"], f"{where}.scale", minimum=0.0)
+            return LoadLevel(scale=s)
+        reject_unknown_keys(value, {"p_w", "q_var"}, where, ScenarioError)
+        if "p_w" not in value:
+            raise ScenarioError(f"{where}: missing 'p_w' (active load in W)")
+        return LoadLevel(
+            p_w=_number(value["p_w"], f"{where}.p_w", minimum=0.0),
+            q_var=_number(value.get("q_var", 0.0), f"{where}.q_var"),
+        )
+    raise ScenarioError(f"{where}={value!r}; expected 'base', 'step', 'off' or a dict")
+
+
+def _number(value, where: str, minimum: float | None = None) -> float:
+    if isinstance(value, bool) or not isinstance(value, (int, float)):
+        raise ScenarioError(f"{where}={value!r}; expected a number")
+    value = float(value)
+    if not math.isfinite(value):
+        raise ScenarioError(f"{where}={value!r}; expected a finite number")
+    if minimum is not None and value < minimum:
+        raise ScenarioError(f"{where}={value!r}; expected a number >= {minimum}")
+    return value
+
+
+def _pair(value, where: str, cast=float) -> tuple:
+    if not (isinstance(value, (list, tuple)) and len(value) == 2):
+        raise ScenarioError(f"{where}={value!r}; expected a [low, high] pair")
+    lo, hi = (cast(_number(x, where)) for x in value)
+    if lo > hi:
+        raise ScenarioError(f"{where}={value!r}; expected low <= high")
+    return lo, hi
+
+
+def _event(data: dict, where: str) -> Event:
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{where}={data!r}; expected an object with t_s and kind")
+    kind = data.get("kind")
+    if kind not in EVENT_KINDS:
+        raise ScenarioError(
+            f"{where}.kind={kind!r}{did_you_mean(str(kind), EVENT_KINDS)}; expected one of {EVENT_KINDS}"
+        )
+    if "t_s" not in data:
+        raise ScenarioError(f"{where}: missing 't_s' (event time in seconds)")
+    t = _number(data["t_s"], f"{where}.t_s", minimum=0.0)
+    if kind == "load":
+        reject_unknown_keys(data, {"t_s", "kind", "buses", "level"}, where, ScenarioError)
+        buses = data.get("buses")
+        if not isinstance(buses, list) or not buses:
+            raise ScenarioError(f"{where}.buses={buses!r}; expected a non-empty list of bus numbers")
+        return Event(t, kind, buses=tuple(int(b) for b in buses), level=_level(data.get("level"), f"{where}.level"))
+    if kind == "line":
+        reject_unknown_keys(data, {"t_s", "kind", "lines", "status"}, where, ScenarioError)
+        lines = data.get("lines")
+        if not isinstance(lines, list) or not lines:
+            raise ScenarioError(f"{where}.lines={lines!r}; expected a non-empty list of line names like ['B4']")
+        status = data.get("status")
+        if status not in ("open", "closed"):
+            raise ScenarioError(f"{where}.status={status!r}; expected 'open' or 'closed'")
+        return Event(t, kind, lines=tuple(str(x) for x in lines), closed=status == "closed")
+    reject_unknown_keys(data, {"t_s", "kind", "graph", "edges"}, where, ScenarioError)
+    if "graph" not in data and "edges" not in data:
+        raise ScenarioError(f"{where}: a comm event needs 'graph' (a name of the grid's graphs) or 'edges'")
+    edges = None
+    if "edges" in data:
+        edges = tuple((int(a), int(b)) for a, b in data["edges"])
+    return Event(t, kind, graph=data.get("graph"), edges=edges)
+
+
+def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario:
+    """Build a :class:`Scenario` from the JSON structure of a scenario file, with named errors."""
+    if not isinstance(data, dict):
+        raise ScenarioError(f"{source}: a scenario holds a JSON object, got {type(data).__name__}")
+    reject_unknown_keys(data, _TOP_KEYS, source, ScenarioError)
+    version = data.get("format_version", SCENARIO_FORMAT_VERSION)
+    if version != SCENARIO_FORMAT_VERSION:
+        raise ScenarioError(f"{source}: format_version={version!r}; expected {SCENARIO_FORMAT_VERSION}")
+    if "name" not in data:
+        raise ScenarioError(f"{source}: missing required field 'name'")
+    name = str(data["name"])
+    initial = data.get("initial", {})
+    reject_unknown_keys(initial, _INITIAL_KEYS, f"{source}: initial", ScenarioError)
+    loads = initial.get("loads", {})
+    reject_unknown_keys(loads, {"default", "buses"}, f"{source}: initial.loads", ScenarioError)
+    default = _level(loads.get("default", "base"), f"{source}: initial.loads.default")
+    bus_loads = []
+    for bus, level in loads.get("buses", {}).items():
+        try:
+            b = int(bus)
+        except ValueError:
+            raise ScenarioError(f"{source}: initial.loads.buses key {bus!r}; expected a bus number") from None
+        bus_loads.append((b, _level(level, f"{source}: initial.loads.buses[{bus}]")))
+    voltage = initial.get("voltage", {"kind": "flat"})
+    reject_unknown_keys(voltage, {"kind", "low_frac", "high_frac"}, f"{source}: initial.voltage", ScenarioError)
+    vkind = voltage.get("kind", "flat")
+    vfrac = (1.0, 1.0)
+    if vkind == "uniform":
+        vfrac = (
+            _number(voltage.get("low_frac", 0.0), f"{source}: initial.voltage.low_frac", 0.0),
+            _number(voltage.get("high_frac", 1.0), f"{source}: initial.voltage.high_frac", 0.0),
+        )
+    band = initial.get("failure_band_frac", [0.5, 1.5])
+    band = None if band is None else _pair(band, f"{source}: initial.failure_band_frac")
+    events = tuple(_event(e, f"{source}: events[{k}]") for k, e in enumerate(data.get("events", [])))
+    excitation = None
+    if data.get("excitation") is not None:
+        ex = data["excitation"]
+        reject_unknown_keys(ex, {"hold_s", "low_v", "high_v", "n_windows", "validation_fraction"},
+                            f"{source}: excitation", ScenarioError)
+        excitation = Excitation(
+            hold_s=_number(ex.get("hold_s", 1.7), f"{source}: excitation.hold_s", 1e-9),
+            low_v=_number(ex.get("low_v", -1.0), f"{source}: excitation.low_v"),
+            high_v=_number(ex.get("high_v", 1.0), f"{source}: excitation.high_v"),
+            n_windows=int(_number(ex.get("n_windows", 20), f"{source}: excitation.n_windows", 1)),
+            validation_fraction=_number(ex.get("validation_fraction", 0.25), f"{source}: excitation.validation_fraction", 0.0),
+        )
+        if excitation.low_v > excitation.high_v:
+            raise ScenarioError(f"{source}: excitation low_v={excitation.low_v} > high_v={excitation.high_v}")
+    random = None
+    if data.get("random") is not None:
+        random = _random_spec(data["random"], f"{source}: random")
+    controller = data.get("controller", {})
+    if not isinstance(controller, dict):
+        raise ScenarioError(f"{source}: controller={controller!r}; expected an object of controller settings")
+    try:
+        return Scenario(
+            name=name,
+            duration_s=_number(data.get("duration_s", 10.0), f"{source}: duration_s", 0.0),
+            control_period_s=_number(data.get("control_period_s", 0.1), f"{source}: control_period_s", 0.0),
+            description=str(data.get("description", "")),
+            paper_section=str(data.get("paper_section", "")),
+            default_load=default,
+            bus_loads=tuple(bus_loads),
+            open_lines=tuple(str(x) for x in initial.get("open_lines", [])),
+            comm_graph=initial.get("comm_graph"),
+            initial_voltage=vkind,
+            initial_voltage_frac=vfrac,
+            failure_band_frac=band,
+            events=events,
+            excitation=excitation,
+            random=random,
+            controller=dict(controller),
+        )
+    except ScenarioError as exc:
+        raise ScenarioError(f"{source}: {exc}") from None
+
+
+def _random_spec(data: dict, where: str) -> RandomSpec:
+    allowed = {"split", "salt", "load_scale", "load_off_prob", "n_events", "event_kinds",
+               "event_time_s", "step_scale", "max_open_lines", "comm_extra_edges"}
+    reject_unknown_keys(data, allowed, where, ScenarioError)
+    kinds = data.get("event_kinds", {"load": 0.5, "line": 0.3, "comm": 0.2})
+    for k, w in kinds.items():
+        if k not in EVENT_KINDS:
+            raise ScenarioError(f"{where}.event_kinds: unknown kind {k!r}{did_you_mean(k, EVENT_KINDS)}")
+        _number(w, f"{where}.event_kinds.{k}", 0.0)
+    if sum(kinds.values()) <= 0:
+        raise ScenarioError(f"{where}.event_kinds={kinds}; expected at least one positive weight")
+    prob = _number(data.get("load_off_prob", 0.2), f"{where}.load_off_prob", 0.0)
+    if prob > 1:
+        raise ScenarioError(f"{where}.load_off_prob={prob}; expected a probability in [0, 1]")
+    return RandomSpec(
+        split=str(data.get("split", "train")),
+        salt=int(data.get("salt", 0)),
+        load_scale=_pair(data.get("load_scale", [0.5, 1.5]), f"{where}.load_scale"),
+        load_off_prob=prob,
+        n_events=_pair(data.get("n_events", [1, 3]), f"{where}.n_events", int),
+        event_kinds={str(k): float(w) for k, w in kinds.items()},
+        event_time_s=_pair(data.get("event_time_s", [1.0, 8.0]), f"{where}.event_time_s"),
+        step_scale=_pair(data.get("step_scale", [0.5, 1.5]), f"{where}.step_scale"),
+        max_open_lines=int(_number(data.get("max_open_lines", 2), f"{where}.max_open_lines", 0)),
+        comm_extra_edges=_pair(data.get("comm_extra_edges", [0, 3]), f"{where}.comm_extra_edges", int),
+    )
+
+
+# ---------------------------------------------------------------- shipped files
+def _scenario_dir():
+    return resources.files("mg_envs") / "data" / "scenarios"
+
+
+def shipped_scenarios() -> list[str]:
+    """Names of the scenarios shipped with the package."""
+    return sorted(p.name[:-5] for p in _scenario_dir().iterdir() if p.name.endswith(".json"))
+
+
+#: Aliases: ``random`` is the training split.
+ALIASES = {"random": "random_train"}
+
+
+def scenario_path(name: str) -> Path:
+    """Path of a shipped scenario file (to copy and edit)."""
+    name = ALIASES.get(name, name)
+    if name not in shipped_scenarios():
+        raise ScenarioError(
+            f"unknown scenario {name!r}{did_you_mean(name, shipped_scenarios() + list(ALIASES))}; "
+            f"shipped scenarios are {shipped_scenarios() + list(ALIASES)}, or pass a path to a JSON file"
+        )
+    return Path(str(_scenario_dir() / f"{name}.json"))
+
+
+def load_scenario(scenario: "str | Path | Scenario | dict") -> Scenario:
+    """A :class:`Scenario` from a shipped name, a JSON file path, a dict, or as given."""
+    if isinstance(scenario, Scenario):
+        return scenario
+    if isinstance(scenario, dict):
+        return scenario_from_dict(scenario)
+    text = str(scenario)
+    if text.endswith(".json") or Path(text).is_file():
+        path = Path(text)
+        if not path.is_file():
+            raise ScenarioError(f"scenario file {path} does not exist")
+        try:
+            data = json.loads(path.read_text())
+        except json.JSONDecodeError as exc:
+            raise ScenarioError(f"scenario file {path} is not valid JSON: {exc}") from None
+        return scenario_from_dict(data, source=f"scenario file {path}")
+    path = scenario_path(text)
+    return scenario_from_dict(json.loads(path.read_text()), source=f"scenario file {path.name}")

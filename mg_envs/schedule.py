@@ -1,0 +1,213 @@
+"""Compile a scenario against a grid and a preset: initial network configuration and a table of
+events by control step. Also draws concrete scenarios from the randomized distribution.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, replace
+
+import numpy as np
+
+from mg_envs.errors import ScenarioError
+from mg_envs.grid import Grid, adjacency_from_edges
+from mg_envs.presets import Preset
+from mg_envs.scenarios import Event, LoadLevel, RandomSpec, Scenario
+
+
+@dataclass(frozen=True)
+class NetworkConfig:
+    """What the network looks like between two events.
+
+    Attributes:
+        load_p_w, load_q_var: (n_buses,) load at every bus, drawn at V_ref (W, var).
+        line_closed: bool (n_lines,).
+        adjacency: (n_inv, n_inv) 0/1 communication graph.
+        comm_graph: the graph's name (or ``"custom"``).
+    """
+
+    load_p_w: np.ndarray
+    load_q_var: np.ndarray
+    line_closed: np.ndarray
+    adjacency: np.ndarray
+    comm_graph: str
+
+    def network_key(self) -> bytes:
+        return self.load_p_w.tobytes() + self.load_q_var.tobytes() + self.line_closed.tobytes()
+
+
+@dataclass(frozen=True)
+class CompiledScenario:
+    """A scenario bound to a grid and preset. ``events_by_step[k]`` fire at the start of step k."""
+
+    scenario: Scenario
+    n_steps: int
+    initial: NetworkConfig
+    initial_labels: tuple[str, ...]
+    events_by_step: dict[int, tuple[Event, ...]]
+
+
+def _check_refs(scenario: Scenario, grid: Grid) -> None:
+    where = f"scenario {scenario.name!r} on grid {grid.name!r}"
+    loadable = set(grid.load_buses)
+    for bus, _ in scenario.bus_loads:
+        if bus not in loadable:
+            raise ScenarioError(
+                f"{where}: initial.loads.buses names bus {bus}, which is not a load bus; "
+                f"load buses are {sorted(loadable)}"
+            )
+    for name in scenario.open_lines:
+        _line(grid, name, f"{where}: initial.open_lines")
+    if scenario.comm_graph is not None:
+        _graph(grid, scenario.comm_graph, f"{where}: initial.comm_graph")
+    for k, ev in enumerate(scenario.events):
+        loc = f"{where}: events[{k}]"
+        if ev.kind == "load":
+            for bus in ev.buses:
+                if bus not in loadable:
+                    raise ScenarioError(
+                        f"{loc}.buses names bus {bus}, which is not a load bus; load buses are {sorted(loadable)}"
+                    )
+        elif ev.kind == "line":
+            for name in ev.lines:
+                _line(grid, name, f"{loc}.lines")
+        elif ev.graph is not None:
+            _graph(grid, ev.graph, f"{loc}.graph")
+        else:
+            for a, b in ev.edges:
+                if not (1 <= a <= grid.n_inverters and 1 <= b <= grid.n_inverters) or a == b:
+                    raise ScenarioError(
+                        f"{loc}.edges has ({a}, {b}); expected two different inverters in 1..{grid.n_inverters}"
+                    )
+
+
+def _line(grid: Grid, name: str, where: str) -> int:
+    try:
+        return grid.line_index(name)
+    except ValueError as exc:
+        raise ScenarioError(f"{where}: {exc}") from None
+
+
+def _graph(grid: Grid, name: str, where: str) -> np.ndarray:
+    try:
+        return grid.comm_adjacency(name)
+    except ValueError as exc:
+        raise ScenarioError(f"{where}: {exc}") from None
+
+
+def initial_config(scenario: Scenario, grid: Grid, preset: Preset) -> NetworkConfig:
+    p = np.zeros(grid.n_buses)
+    q = np.zeros(grid.n_buses)
+    for bus in grid.load_buses:
+        p[bus - 1], q[bus - 1] = scenario.default_load.resolve(preset)
+    for bus, level in scenario.bus_loads:
+        p[bus - 1], q[bus - 1] = level.resolve(preset)
+    closed = np.ones(grid.n_lines, dtype=bool)
+    for name in scenario.open_lines:
+        closed[grid.line_index(name)] = False
+    graph = scenario.comm_graph or grid.default_comm_graph
+    return NetworkConfig(p, q, closed, grid.comm_adjacency(graph), graph)
+
+
+def apply_event(config: NetworkConfig, event: Event, grid: Grid, preset: Preset) -> NetworkConfig:
+    """The configuration after ``event`` (a new object; ``config`` is not changed)."""
+    if event.kind == "load":
+        p = config.load_p_w.copy()
+        q = config.load_q_var.copy()
+        for bus in event.buses:
+            p[bus - 1], q[bus - 1] = event.level.resolve(preset)
+        return replace(config, load_p_w=p, load_q_var=q)
+    if event.kind == "line":
+        closed = config.line_closed.copy()
+        for name in event.lines:
+            closed[grid.line_index(name)] = event.closed
+        return replace(config, line_closed=closed)
+    if event.graph is not None:
+        return replace(config, adjacency=grid.comm_adjacency(event.graph), comm_graph=event.graph)
+    return replace(config, adjacency=adjacency_from_edges(grid.n_inverters, event.edges), comm_graph="custom")
+
+
+def compile_scenario(scenario: Scenario, grid: Grid, preset: Preset) -> CompiledScenario:
+    """Check every reference of ``scenario`` against ``grid`` and build the event table."""
+    _check_refs(scenario, grid)
+    config = initial_config(scenario, grid, preset)
+    labels = []
+    by_step: dict[int, list[Event]] = {}
+    for ev in sorted(scenario.events, key=lambda e: e.t_s):
+        k = scenario.event_step(ev)
+        if k == 0:
+            config = apply_event(config, ev, grid, preset)
+            labels.append(ev.label)
+        else:
+            by_step.setdefault(k, []).append(ev)
+    return CompiledScenario(
+        scenario, scenario.n_steps, config, tuple(labels), {k: tuple(v) for k, v in by_step.items()}
+    )
+
+
+# ---------------------------------------------------------------- the random distribution
+def random_connected_edges(n: int, n_extra: int, rng: np.random.Generator) -> tuple[tuple[int, int], ...]:
+    """A random connected graph on inverters 1..n: a random spanning tree plus ``n_extra`` edges."""
+    order = rng.permutation(n) + 1
+    edges = set()
+    for k in range(1, n):
+        parent = order[rng.integers(0, k)]
+        a, b = sorted((int(order[k]), int(parent)))
+        edges.add((a, b))
+    missing = [(a, b) for a in range(1, n + 1) for b in range(a + 1, n + 1) if (a, b) not in edges]
+    for idx in rng.permutation(len(missing))[: max(0, n_extra)]:
+        edges.add(missing[int(idx)])
+    return tuple(sorted(edges))
+
+
+def sample_scenario(base: Scenario, grid: Grid, rng: np.random.Generator) -> Scenario:
+    """Draw one concrete scenario from ``base.random`` (a :class:`RandomSpec`) with ``rng``.
+
+    Every draw comes from ``rng``: the same generator state gives the same scenario.
+    """
+    spec: RandomSpec = base.random
+    dt = base.control_period_s
+    bus_loads = []
+    for bus in grid.load_buses:
+        if rng.random() < spec.load_off_prob:
+            bus_loads.append((bus, LoadLevel("off")))
+        else:
+            bus_loads.append((bus, LoadLevel(scale=float(rng.uniform(*spec.load_scale)))))
+    comm_edges = None
+    if rng.random() < 0.5:
+        comm_edges = random_connected_edges(grid.n_inverters, int(rng.integers(spec.comm_extra_edges[0], spec.comm_extra_edges[1] + 1)), rng)
+    kinds = list(spec.event_kinds)
+    weights = np.array([spec.event_kinds[k] for k in kinds], dtype=float)
+    weights /= weights.sum()
+    n_events = int(rng.integers(spec.n_events[0], spec.n_events[1] + 1))
+    lo_k = max(1, int(np.ceil(spec.event_time_s[0] / dt - 1e-9)))
+    hi_k = min(base.n_steps - 1, int(np.floor(spec.event_time_s[1] / dt + 1e-9)))
+    steps = sorted(int(rng.integers(lo_k, hi_k + 1)) for _ in range(n_events)) if hi_k >= lo_k else []
+    closed = np.ones(grid.n_lines, dtype=bool)
+    events = []
+    for k in steps:
+        kind = kinds[int(rng.choice(len(kinds), p=weights))]
+        t = round(k * dt, 12)
+        if kind == "load":
+            n_b = int(rng.integers(1, min(3, len(grid.load_buses)) + 1))
+            buses = tuple(int(b) for b in rng.choice(grid.load_buses, size=n_b, replace=False))
+            level = LoadLevel(scale=float(rng.uniform(*spec.step_scale))) if rng.random() > 0.2 else LoadLevel("off")
+            events.append(Event(t, "load", buses=buses, level=level))
+        elif kind == "line":
+            line = int(rng.integers(0, grid.n_lines))
+            opening = bool(closed[line]) and (np.count_nonzero(~closed) < spec.max_open_lines)
+            if not opening and closed[line]:
+                continue  # already at the limit of open lines: skip rather than bias the draw
+            closed[line] = not opening
+            events.append(Event(t, "line", lines=(grid.lines[line].name,), closed=not opening))
+        else:
+            edges = random_connected_edges(grid.n_inverters, int(rng.integers(spec.comm_extra_edges[0], spec.comm_extra_edges[1] + 1)), rng)
+            events.append(Event(t, "comm", edges=edges))
+    if comm_edges is not None:
+        events.insert(0, Event(0.0, "comm", edges=comm_edges))
+    return replace(
+        base,
+        name=f"{base.name}",
+        bus_loads=tuple(bus_loads),
+        events=tuple(events),
+        random=None,
+    )

@@ -1,0 +1,106 @@
+"""A natively batched Gymnasium ``VectorEnv`` over the one simulator (``gym.make_vec``).
+
+Every row is an independent microgrid with the Gymnasium face's spaces; all rows are stepped
+by one call of the RK4 kernel. Autoreset is per row in Gymnasium's ``NEXT_STEP`` mode: the step
+after a row ends resets that row (its action is ignored, reward 0, not done). ``reset(seed=s)``
+seeds row r with ``s + r``, so row r of the vector env follows exactly the trajectory of a single
+env reset with seed ``s + r``.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium import spaces
+from gymnasium.error import ResetNeeded
+from gymnasium.vector import VectorEnv
+from gymnasium.vector.utils import batch_space
+
+from mg_envs._faces import check_keywords, check_render_mode
+from mg_envs.core import MicrogridCore
+from mg_envs.errors import ActionError
+from mg_envs.observation import OBS_CLIP, OBS_DIM
+from mg_envs.render import ansi_table
+
+try:
+    from gymnasium.vector import AutoresetMode
+
+    _NEXT_STEP = AutoresetMode.NEXT_STEP
+except ImportError:  # pragma: no cover - gymnasium 1.0 has no AutoresetMode
+    _NEXT_STEP = "NextStep"
+
+
+class MicrogridVectorEnv(VectorEnv):
+    """``num_envs`` microgrids stepped together (see the module docstring)."""
+
+    metadata = {"render_modes": ["ansi"], "autoreset_mode": _NEXT_STEP, "render_fps": 10}
+
+    def __init__(self, num_envs: int = 1, render_mode: str | None = None, **kwargs):
+        check_keywords(kwargs, "mg_envs/Microgrid-v0 (vector)")
+        check_render_mode(render_mode)
+        if render_mode not in (None, "ansi"):
+            raise ValueError(f"the vector env renders only render_mode='ansi' (a table per row), got {render_mode!r}")
+        self.render_mode = render_mode
+        self.core = MicrogridCore(num_envs, **kwargs)
+        n = self.core.n_inv
+        self.num_envs = self.core.n_envs
+        self.single_observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (n * OBS_DIM,), np.float32)
+        self.single_action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self.agents = self.core.agents
+        self.obs_spec = self.core.obs_spec
+        self._started = False
+
+    def _obs(self) -> np.ndarray:
+        return self.core.observations().reshape(self.num_envs, -1)
+
+    def _info(self, events, clipped) -> dict:
+        c = self.core
+        failure = np.array(c.failure, dtype=object)
+        return {
+            "v": c.v.copy(), "p": c.p.copy(), "q": c.q.copy(), "omega": c.omega.copy(), "u": c.u.copy(),
+            "t": c.steps * c.dt, "clipped": clipped.copy(), "clip_count": c.clip_total.copy(),
+            "events": np.array([list(e) for e in events] + [None], dtype=object)[:-1],
+            "failure": failure, "_failure": failure != None,  # noqa: E711 - elementwise test
+        }
+
+    def reset(self, *, seed=None, options=None):
+        if seed is None:
+            seeds = [None] * self.num_envs
+        elif isinstance(seed, (int, np.integer)):
+            seeds = [int(seed) + r for r in range(self.num_envs)]
+        else:
+            seeds = list(seed)
+            if len(seeds) != self.num_envs:
+                raise ValueError(f"expected {self.num_envs} seeds (one per row) but found {len(seeds)}")
+        labels = [self.core.reset_row(r, s) for r, s in enumerate(seeds)]
+        self._started = True
+        return self._obs(), self._info(labels, np.zeros((self.num_envs, self.core.n_inv), bool))
+
+    def step(self, actions):
+        if not self._started:
+            raise ResetNeeded("mg_envs/Microgrid-v0 (vector): call reset() before step()")
+        a = np.asarray(actions, dtype=np.float64)
+        if a.shape != (self.num_envs, self.core.n_inv):
+            raise ActionError(
+                f"expected actions of shape {(self.num_envs, self.core.n_inv)} (num_envs, n_inverters) but found {a.shape}"
+            )
+        autoreset = self.core.needs_reset.copy()
+        if autoreset.any():
+            a = np.where(autoreset[:, None], 0.0, a)  # ignored rows: keep a NaN there from raising
+        rew, term, trunc, events, clipped = self.core.step(a)
+        reward = rew.sum(axis=1)
+        for r in np.flatnonzero(autoreset):
+            events[r] = self.core.reset_row(int(r))
+            reward[r] = 0.0
+            term[r] = trunc[r] = False
+            clipped[r] = False
+        return self._obs(), reward, term, trunc, self._info(events, clipped)
+
+    def render(self):
+        if self.render_mode is None:
+            return None
+        return tuple(ansi_table(self.core, r) for r in range(self.num_envs))
+
+    def close_extras(self, **kwargs):
+        pass
