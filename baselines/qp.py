@@ -20,8 +20,7 @@ linear term and the bounds, then calls OSQP's ``update`` and ``solve`` (warm-sta
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass
-from typing import Any
+from typing import Any, NamedTuple
 
 import numpy as np
 import osqp
@@ -33,13 +32,13 @@ __all__ = ["INPUT_TERMS", "CondensedMpcQp", "QpResult"]
 
 INPUT_TERMS = ("u", "delta_u", "u_minus_target")
 _OK_STATUSES = ("solved", "solved inaccurate")
+_INF = 1e30  # OSQP's infinity; stored in the bound buffers so update() clips nothing
 _OSQP_SETTINGS = tuple(k for k in osqp.OSQP().ext.OSQPSettings.__dict__ if not k.startswith("_")) + (
     "solver_type",
 )
 
 
-@dataclass(frozen=True)
-class QpResult:
+class QpResult(NamedTuple):
     """Outcome of one MPC solve.
 
     Attributes:
@@ -148,6 +147,7 @@ class CondensedMpcQp:
             )
         self.horizon, self.input_term = int(horizon), input_term
         self.A, self.B, self.C = A, B, C
+        self._psi_shape = (n,)
         h = self.horizon
 
         # Prediction matrices, k = 1..H: V = phi_v psi0 + gamma_v u (+ offset); same for Vbar.
@@ -167,7 +167,6 @@ class CondensedMpcQp:
         # Input term e = E u - e0: E = I, or first differences for "delta_u".
         self._E = np.eye(h) - (np.eye(h, k=-1) if input_term == "delta_u" else 0.0)
         self._tracking_grad = 2.0 * self.q_weight * self.gamma_v.T  # (H, H), times (V - V_ref)
-        self._input_grad = -2.0 * self.r_weight * self._E.T  # (H, H), times e0
 
         # Fixed sparsity of P: dense upper triangle of the u block, diagonal slack block.
         iu_r, iu_c = np.triu_indices(h)
@@ -188,8 +187,8 @@ class CondensedMpcQp:
             format="csc",
         )
         self._q = np.concatenate([np.zeros(h), np.full(h, self.slack_linear_weight)])
-        self._l = np.concatenate([np.full(h, self.u_min), np.zeros(h), np.full(h, -np.inf), np.zeros(h)])
-        self._u = np.concatenate([np.full(h, self.u_max), np.full(h, np.inf), np.zeros(h), np.full(h, np.inf)])
+        self._l = np.concatenate([np.full(h, self.u_min), np.zeros(h), np.full(h, -_INF), np.zeros(h)])
+        self._u = np.concatenate([np.full(h, self.u_max), np.full(h, _INF), np.zeros(h), np.full(h, _INF)])
 
         settings: dict[str, Any] = dict(
             verbose=False, warm_starting=True, polishing=bool(polishing), eps_abs=eps_abs, eps_rel=eps_rel
@@ -199,7 +198,7 @@ class CondensedMpcQp:
                 raise ValueError(f"unknown OSQP setting {key!r}{did_you_mean(key, _OSQP_SETTINGS)}")
             settings[key] = value
         self._prob = osqp.OSQP()
-        self._prob.setup(P, self._q, Acon, np.maximum(self._l, -1e30), np.minimum(self._u, 1e30), **settings)
+        self._prob.setup(P, self._q, Acon, self._l, self._u, **settings)
         self._nan_u = np.full(h, np.nan)
 
     # ------------------------------------------------------------------ cost
@@ -213,7 +212,11 @@ class CondensedMpcQp:
         )
         self._p_uu = p_uu
         self._px[: self._p_nnz_u] = p_uu[self._pu_rows, self._pu_cols]
-        self._consensus_grad = 2.0 * cw * self._gamma_d.T  # (H, H), times d (V - Vbar) / d
+        self._consensus_grad = 2.0 * cw * self._gamma_d.T  # (H, H), times (V - Vbar)
+        # The gradient is affine in the data; fold the matrices so a solve does two mat-vecs.
+        self._grad_psi = self._tracking_grad @ self.phi_v + self._consensus_grad @ self._phi_d
+        self._grad_track_1 = self._tracking_grad.sum(axis=1)
+        self._grad_cons_1 = self._consensus_grad.sum(axis=1)
 
     def set_degree(self, degree: float) -> None:
         """Change the inverter's degree (the communication graph changed); keeps P's pattern."""
@@ -225,15 +228,22 @@ class CondensedMpcQp:
     ) -> tuple[np.ndarray, np.ndarray]:
         """Gradient of the cost in u at u = 0 ``(H,)`` and the free voltage response ``(H,)``."""
         psi0 = np.asarray(psi0, dtype=float)
-        if psi0.shape != (self.A.shape[0],):
-            raise ValueError(f"expected psi0 of shape ({self.A.shape[0]},) but found {psi0.shape}")
-        v_free = self.phi_v @ psi0 + offset
-        d_free = self._phi_d @ psi0 + (offset - np.asarray(offset_n, dtype=float))
-        grad = self._tracking_grad @ (v_free - v_ref) + self._consensus_grad @ d_free
+        if psi0.shape != self._psi_shape:
+            raise ValueError(f"expected psi0 of shape {self._psi_shape} but found {psi0.shape}")
+        v_free = self.phi_v @ psi0
+        grad = self._grad_psi @ psi0
+        if np.ndim(v_ref) == 0 and np.ndim(offset) == 0 and np.ndim(offset_n) == 0:
+            grad += self._grad_track_1 * (offset - v_ref) + self._grad_cons_1 * (offset - offset_n)
+        else:
+            h = self.horizon
+            off = np.broadcast_to(np.asarray(offset, dtype=float), (h,))
+            grad += self._tracking_grad @ (off - np.broadcast_to(v_ref, (h,)))
+            grad += self._consensus_grad @ (off - np.broadcast_to(offset_n, (h,)))
+        v_free += offset
         if self.input_term == "delta_u":
             grad[0] -= 2.0 * self.r_weight * float(u_prev)
         elif self.input_term == "u_minus_target":
-            grad += self._input_grad @ np.full(self.horizon, float(u_target))
+            grad -= 2.0 * self.r_weight * float(u_target)
         return grad, v_free
 
     # ----------------------------------------------------------------- solve

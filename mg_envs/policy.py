@@ -1,0 +1,260 @@
+"""One protocol for every controller, and a rollout that runs any policy on any scenario.
+
+A policy is told up front what a controller may know (:class:`PolicyContext`) and then maps the
+PettingZoo observation dict to an action dict. Distributed controllers are built from one
+:class:`LocalController` per inverter that sees only its own observation vector.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass, field
+from typing import Any, Callable, Protocol, runtime_checkable
+
+import numpy as np
+
+from mg_envs.network import reduce_network
+from mg_envs.observation import ObservationSpec
+from mg_envs.physics import DroopParams
+from mg_envs.scenarios import Scenario
+
+
+@dataclass(frozen=True)
+class NominalModel:
+    """The nominal network model, given only to model-based baselines (NMPC).
+
+    Attributes:
+        g, b: (n_inv, n_inv) real and imaginary parts of the Kron-reduced admittance at the
+            scenario's initial configuration (S).
+        params: the droop parameters.
+        physics: ``"phasor"`` or ``"paper"``.
+    """
+
+    g: np.ndarray
+    b: np.ndarray
+    params: DroopParams
+    physics: str
+
+
+@dataclass(frozen=True)
+class PolicyContext:
+    """What a controller may know before the episode starts.
+
+    Attributes:
+        agents: agent names in inverter order.
+        control_period_s: T_s (s).
+        u_max_v, v_ref_v: (n_inv,) action scale and voltage reference (V).
+        adjacency: (n_inv, n_inv) initial communication graph (0/1).
+        obs_spec: decodes observation vectors into physical quantities.
+        scenario: the scenario (its ``controller`` block carries per-scenario settings).
+        preset_name: ``"paper"``, ``"stressed"`` or a custom name.
+        model: the nominal network model, or None (only NMPC asks for it).
+    """
+
+    agents: tuple[str, ...]
+    control_period_s: float
+    u_max_v: np.ndarray
+    v_ref_v: np.ndarray
+    adjacency: np.ndarray
+    obs_spec: ObservationSpec
+    scenario: Scenario
+    preset_name: str
+    model: NominalModel | None = None
+
+    @property
+    def n_agents(self) -> int:
+        return len(self.agents)
+
+
+@runtime_checkable
+class Policy(Protocol):
+    """The interface of every controller: baselines and trained agents alike."""
+
+    name: str
+
+    def reset(self, context: PolicyContext) -> None: ...
+
+    def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]: ...
+
+
+class LocalController(Protocol):
+    """One inverter's controller: sees only its own observation vector."""
+
+    def reset(self, context: PolicyContext, index: int) -> None: ...
+
+    def act(self, observation: np.ndarray) -> float: ...
+
+
+class DistributedPolicy:
+    """A policy made of one :class:`LocalController` per inverter.
+
+    Records, per step and inverter, the whole-cycle time of each local controller
+    (``last_cycle_time_s``) and, when the controller reports one, its solver-only time
+    (``last_solver_time_s``, from the controller's ``last_solver_time_s`` attribute).
+    """
+
+    def __init__(self, name: str, make_local: Callable[[], Any]):
+        self.name = name
+        self._make_local = make_local
+        self.locals: list[Any] = []
+        self.agents: tuple[str, ...] = ()
+        self.last_cycle_time_s = np.zeros(0)
+        self.last_solver_time_s = np.zeros(0)
+
+    def reset(self, context: PolicyContext) -> None:
+        self.agents = context.agents
+        self.locals = [self._make_local() for _ in context.agents]
+        for i, ctrl in enumerate(self.locals):
+            ctrl.reset(context, i)
+        self.last_cycle_time_s = np.zeros(len(self.agents))
+        self.last_solver_time_s = np.full(len(self.agents), np.nan)
+
+    def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        actions = {}
+        for i, agent in enumerate(self.agents):
+            t0 = time.perf_counter()
+            a = self.locals[i].act(observations[agent])
+            self.last_cycle_time_s[i] = time.perf_counter() - t0
+            self.last_solver_time_s[i] = getattr(self.locals[i], "last_solver_time_s", np.nan)
+            actions[agent] = np.array([a], dtype=np.float32)
+        return actions
+
+
+def make_context(env, scenario: Scenario | None = None, with_model: bool = False) -> PolicyContext:
+    """The :class:`PolicyContext` of a (reset) PettingZoo env of this package."""
+    core = env.core
+    sc = core.compiled[0].scenario if core.compiled[0] is not None else core.scenario
+    model = None
+    if with_model:
+        cfg = core.config[0]
+        red = reduce_network(core.grid, cfg.line_closed, cfg.load_p_w, cfg.load_q_var, float(core.v_ref[0]))
+        model = NominalModel(red.y_red.real.copy(), red.y_red.imag.copy(), core.params, core.physics)
+    return PolicyContext(
+        agents=tuple(core.agents), control_period_s=core.dt, u_max_v=core.u_max.copy(),
+        v_ref_v=core.v_ref.copy(), adjacency=core.adjacency[0].copy(), obs_spec=core.obs_spec,
+        scenario=scenario or sc, preset_name=core.preset.name, model=model,
+    )
+
+
+@dataclass
+class Trajectory:
+    """Signals of one episode. Row 0 is t = 0 (after reset); row k the end of step k.
+
+    Arrays of shape (T + 1, n_inv) unless stated: ``v`` (V), ``p`` (W), ``q`` (var),
+    ``omega`` (rad/s), ``u`` (V), ``lv`` ((L V)_i, V), ``actions`` (normalised), ``rewards``.
+    ``t_s`` (T + 1,). ``events`` lists (t_s, label); ``solver_time_s`` / ``cycle_time_s``
+    are (T, n_inv) per-step controller times (NaN where not reported).
+    """
+
+    policy: str
+    scenario: str
+    preset: str
+    physics: str
+    seed: int | None
+    agents: tuple[str, ...]
+    v_ref_v: np.ndarray
+    n_v_per_var: np.ndarray
+    t_s: np.ndarray
+    v: np.ndarray
+    p: np.ndarray
+    q: np.ndarray
+    omega: np.ndarray
+    u: np.ndarray
+    lv: np.ndarray
+    actions: np.ndarray
+    rewards: np.ndarray
+    events: list[tuple[float, str]] = field(default_factory=list)
+    failure: str | None = None
+    solver_time_s: np.ndarray | None = None
+    cycle_time_s: np.ndarray | None = None
+
+    @property
+    def event_times_s(self) -> list[float]:
+        """Times of the events after t = 0 (those at t = 0 are part of the initial state)."""
+        return sorted({t for t, _ in self.events if t > 0})
+
+    def metrics(self, weights=None) -> dict:
+        """:func:`mg_envs.metrics.compute_metrics` over steps 1..T."""
+        from mg_envs.metrics import compute_metrics
+
+        return compute_metrics(
+            self.t_s[1:], self.v[1:], self.q[1:], self.u[1:], self.lv[1:], self.v_ref_v,
+            self.n_v_per_var, self.event_times_s, weights=weights,
+            solver_time_s=None if self.solver_time_s is None else self.solver_time_s.ravel(),
+            cycle_time_s=None if self.cycle_time_s is None else self.cycle_time_s.ravel(),
+            dt_s=float(self.t_s[1] - self.t_s[0]) if len(self.t_s) > 1 else None,
+        )
+
+
+def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = False,
+            with_model: bool | None = None, **env_kwargs) -> Trajectory:
+    """Run ``policy`` for one episode and return the :class:`Trajectory`.
+
+    Args:
+        policy: any object with ``reset(context)`` and ``act(observations)``.
+        env: a PettingZoo env of this package; if None one is made from ``env_kwargs``
+            (``scenario``, ``preset``, ``physics``, ``grid``, ``max_cycles``, ...).
+        seed: passed to ``env.reset``.
+        progress: show a tqdm progress bar.
+        with_model: give the policy the nominal network model (default: the policy's
+            ``needs_model`` attribute, False if absent).
+    """
+    if env is None:
+        from mg_envs.microgrid_v0 import parallel_env
+
+        env = parallel_env(**env_kwargs)
+    elif env_kwargs:
+        raise TypeError(f"rollout: pass either env or env keywords, not both (got {sorted(env_kwargs)})")
+    if not (hasattr(policy, "reset") and hasattr(policy, "act")):
+        raise TypeError(f"rollout: {policy!r} is not a policy; it needs reset(context) and act(observations)")
+    obs, infos = env.reset(seed=seed)
+    core = env.core
+    if with_model is None:
+        with_model = bool(getattr(policy, "needs_model", False))
+    policy.reset(make_context(env, with_model=with_model))
+    agents = tuple(env.possible_agents)
+    n_steps = core.max_cycles
+    spec = core.obs_spec
+    rows = {k: [] for k in ("v", "p", "q", "omega", "u", "lv")}
+    t_s, actions_log, rewards_log, events, solver_t, cycle_t = [], [], [], [], [], []
+
+    def record(obs, infos):
+        first = infos[agents[0]]
+        t_s.append(first["t"])
+        for key in ("v", "p", "q", "omega", "u"):
+            rows[key].append([infos[a][key] for a in agents])
+        rows["lv"].append([spec.decode(obs[a], i)["consensus_err"] for i, a in enumerate(agents)])
+        events.extend((first["t"] - core.dt if t_s[-1] > 0 else 0.0, e) for e in first["events"])
+
+    record(obs, infos)
+    failure = None
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=n_steps, desc=f"{policy.name} on {core.scenario.name}", leave=False)
+    while env.agents:
+        act = policy.act(obs)
+        obs, rew, term, trunc, infos = env.step(act)
+        actions_log.append([float(np.asarray(act[a]).reshape(-1)[0]) for a in agents])
+        rewards_log.append([rew[a] for a in agents])
+        solver_t.append(np.array(getattr(policy, "last_solver_time_s", np.full(len(agents), np.nan)), dtype=float))
+        cycle_t.append(np.array(getattr(policy, "last_cycle_time_s", np.full(len(agents), np.nan)), dtype=float))
+        record(obs, infos)
+        failure = failure or infos[agents[0]]["failure"]
+        if bar is not None:
+            bar.update(1)
+    if bar is not None:
+        bar.close()
+    sc = core.compiled[0].scenario
+    return Trajectory(
+        policy=getattr(policy, "name", type(policy).__name__), scenario=sc.name, preset=core.preset.name,
+        physics=core.physics, seed=seed, agents=agents, v_ref_v=core.v_ref.copy(),
+        n_v_per_var=core.params.n_v_per_var.copy(), t_s=np.array(t_s),
+        **{k: np.array(v, dtype=float) for k, v in rows.items()},
+        actions=np.array(actions_log, dtype=float).reshape(-1, len(agents)),
+        rewards=np.array(rewards_log, dtype=float).reshape(-1, len(agents)),
+        events=events, failure=failure,
+        solver_time_s=np.array(solver_t).reshape(-1, len(agents)),
+        cycle_time_s=np.array(cycle_t).reshape(-1, len(agents)),
+    )
