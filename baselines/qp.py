@@ -19,6 +19,7 @@ linear term and the bounds, then calls OSQP's ``update`` and ``solve`` (warm-sta
 
 from __future__ import annotations
 
+import math
 from collections.abc import Mapping
 from typing import Any, NamedTuple
 
@@ -32,6 +33,7 @@ __all__ = ["INPUT_TERMS", "CondensedMpcQp", "QpResult"]
 
 INPUT_TERMS = ("u", "delta_u", "u_minus_target")
 _OK_STATUSES = ("solved", "solved inaccurate")
+_SCALARS = (float, int, np.float64)
 _INF = 1e30  # OSQP's infinity; stored in the bound buffers so update() clips nothing
 _OSQP_SETTINGS = tuple(k for k in osqp.OSQP().ext.OSQPSettings.__dict__ if not k.startswith("_")) + (
     "solver_type",
@@ -217,6 +219,7 @@ class CondensedMpcQp:
         self._grad_psi = self._tracking_grad @ self.phi_v + self._consensus_grad @ self._phi_d
         self._grad_track_1 = self._tracking_grad.sum(axis=1)
         self._grad_cons_1 = self._consensus_grad.sum(axis=1)
+        self._stacked = np.vstack([self._grad_psi, self.phi_v])
 
     def set_degree(self, degree: float) -> None:
         """Change the inverter's degree (the communication graph changed); keeps P's pattern."""
@@ -230,12 +233,12 @@ class CondensedMpcQp:
         psi0 = np.asarray(psi0, dtype=float)
         if psi0.shape != self._psi_shape:
             raise ValueError(f"expected psi0 of shape {self._psi_shape} but found {psi0.shape}")
-        v_free = self.phi_v @ psi0
-        grad = self._grad_psi @ psi0
-        if np.ndim(v_ref) == 0 and np.ndim(offset) == 0 and np.ndim(offset_n) == 0:
+        h = self.horizon
+        stacked = self._stacked @ psi0  # one mat-vec: [gradient part; free voltage response]
+        grad, v_free = stacked[:h], stacked[h:]
+        if type(v_ref) in _SCALARS and type(offset) in _SCALARS and type(offset_n) in _SCALARS:
             grad += self._grad_track_1 * (offset - v_ref) + self._grad_cons_1 * (offset - offset_n)
         else:
-            h = self.horizon
             off = np.broadcast_to(np.asarray(offset, dtype=float), (h,))
             grad += self._tracking_grad @ (off - np.broadcast_to(v_ref, (h,)))
             grad += self._consensus_grad @ (off - np.broadcast_to(offset_n, (h,)))
@@ -274,7 +277,7 @@ class CondensedMpcQp:
         q[:h] = grad
         l[h : 2 * h] = self.v_min - v_free
         u[2 * h : 3 * h] = self.v_max - v_free
-        if not (np.isfinite(grad).all() and np.isfinite(v_free).all()):
+        if not math.isfinite(float(grad.sum()) + float(v_free.sum())):  # nan/inf anywhere
             return QpResult(self._nan_u.copy(), "non-finite problem data", False, 0.0, 0)
         self._prob.update(q=q, l=l, u=u)
         res = self._prob.solve(raise_error=False)
