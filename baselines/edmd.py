@@ -135,13 +135,19 @@ class EDMDc:
     Args:
         observables: an :class:`~baselines.observables.Observables` set or the name of one
             (``"paper"``, ``"paper+const"``, ``"rich"``).
-        ridge: Tikhonov weight on the column-scaled coefficients (dimensionless, ``>= 0``).
+        ridge: Tikhonov weight on the column-scaled coefficients of both fits, ``[A B]`` and
+            ``C`` (dimensionless, ``>= 0``; see ``_scaled_lstsq``). Keep it small (``<= 1e-6``)
+            if ``C`` should stay the exact projection onto ``V_i`` and ``Vbar``.
         rcond: cut-off of small singular values, relative to the largest, passed to
             ``numpy.linalg.lstsq`` (``None``: machine precision times the larger dimension).
 
     Attributes (after ``fit``):
         A_ ``(n_lift, n_lift)``, B_ ``(n_lift, n_u)``, C_ ``(n_x, n_lift)``; ``rank_``, the
         numerical rank of the scaled regressor matrix ``[Psi(X), U]``; ``n_samples_``, ``M``.
+
+    With the paper's basis ``V_i - Vbar`` is an exact combination of the first two columns, so
+    the rank is ``n_lift + n_u - 1``; every prediction ``A psi + B u`` then obeys the same
+    dependency (as ``Psi(Y)`` does), which gives ``A`` the zero eigenvalue the paper reports.
     """
 
     def __init__(self, observables: Observables | str = "paper", ridge: float = 0.0, rcond: float | None = None):

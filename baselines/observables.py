@@ -51,11 +51,12 @@ class Term:
     """One group of lifted coordinates. Subclasses set ``kind`` and implement ``_evaluate``."""
 
     kind: ClassVar[str] = ""
+    label: ClassVar[str] = ""  # name of the single coordinate of a plain term
 
     @property
     def names(self) -> list[str]:
         """Names of the coordinates this term produces, in order."""
-        raise NotImplementedError
+        return [self.label]
 
     def _evaluate(self, v: np.ndarray, vbar: np.ndarray) -> np.ndarray:
         raise NotImplementedError
@@ -75,10 +76,7 @@ class OwnVoltage(Term):
     """``V_i``, the inverter's own voltage (V)."""
 
     kind: ClassVar[str] = "own_voltage"
-
-    @property
-    def names(self) -> list[str]:
-        return ["V_i"]
+    label: ClassVar[str] = "V_i"
 
     def _evaluate(self, v: np.ndarray, vbar: np.ndarray) -> np.ndarray:
         return v
@@ -89,10 +87,7 @@ class NeighbourMean(Term):
     """``Vbar``, the mean voltage of the communication neighbours (V)."""
 
     kind: ClassVar[str] = "neighbour_mean"
-
-    @property
-    def names(self) -> list[str]:
-        return ["Vbar"]
+    label: ClassVar[str] = "Vbar"
 
     def _evaluate(self, v: np.ndarray, vbar: np.ndarray) -> np.ndarray:
         return vbar
@@ -103,10 +98,7 @@ class Difference(Term):
     """``V_i - Vbar`` (V): the local disagreement that the consensus term penalises."""
 
     kind: ClassVar[str] = "difference"
-
-    @property
-    def names(self) -> list[str]:
-        return ["V_i - Vbar"]
+    label: ClassVar[str] = "V_i - Vbar"
 
     def _evaluate(self, v: np.ndarray, vbar: np.ndarray) -> np.ndarray:
         return v - vbar
@@ -117,10 +109,7 @@ class Constant(Term):
     """The constant 1: lets the linear model carry the affine offset around V_ref."""
 
     kind: ClassVar[str] = "constant"
-
-    @property
-    def names(self) -> list[str]:
-        return ["1"]
+    label: ClassVar[str] = "1"
 
     def _evaluate(self, v: np.ndarray, vbar: np.ndarray) -> np.ndarray:
         return np.ones_like(v)

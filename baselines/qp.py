@@ -35,9 +35,12 @@ INPUT_TERMS = ("u", "delta_u", "u_minus_target")
 _OK_STATUSES = ("solved", "solved inaccurate")
 _SCALARS = (float, int, np.float64)
 _INF = 1e30  # OSQP's infinity; stored in the bound buffers so update() clips nothing
-_OSQP_SETTINGS = tuple(k for k in osqp.OSQP().ext.OSQPSettings.__dict__ if not k.startswith("_")) + (
-    "solver_type",
-)
+
+
+def _osqp_setting_names() -> list[str]:
+    """Names ``OSQP.setup`` accepts (read from the installed osqp, so they never go stale)."""
+    fields = osqp.OSQP().ext.OSQPSettings.__dict__
+    return [k for k in fields if not k.startswith("_")] + ["solver_type", "cg_preconditioner"]
 
 
 class QpResult(NamedTuple):
@@ -90,7 +93,8 @@ class CondensedMpcQp:
         degree: the inverter's degree in the communication graph (see :meth:`set_degree`).
         slack_weight, slack_linear_weight: quadratic (1/V^2) and linear (1/V) slack penalties.
         eps_abs, eps_rel: OSQP tolerances.
-        polishing: OSQP solution polishing (off: a few microseconds faster, same answer here).
+        polishing: OSQP solution polishing. Off by default: at 1e-7 tolerances the answer is
+            the same to test precision, and polishing cost 8-30 us per solve at H = 10-20.
         osqp_settings: further OSQP settings (e.g. ``{"max_iter": 4000}``); names are checked.
     """
 
@@ -195,10 +199,12 @@ class CondensedMpcQp:
         settings: dict[str, Any] = dict(
             verbose=False, warm_starting=True, polishing=bool(polishing), eps_abs=eps_abs, eps_rel=eps_rel
         )
-        for key, value in dict(osqp_settings or {}).items():
-            if key not in _OSQP_SETTINGS:
-                raise ValueError(f"unknown OSQP setting {key!r}{did_you_mean(key, _OSQP_SETTINGS)}")
-            settings[key] = value
+        if osqp_settings:
+            known = _osqp_setting_names()
+            for key, value in osqp_settings.items():
+                if key not in known:
+                    raise ValueError(f"unknown OSQP setting {key!r}{did_you_mean(key, known)}")
+                settings[key] = value
         self._prob = osqp.OSQP()
         self._prob.setup(P, self._q, Acon, self._l, self._u, **settings)
         self._nan_u = np.full(h, np.nan)
