@@ -1,59 +1,167 @@
 """numba kernels of :func:`mg_envs.physics.rk4_step_numpy` (the same arithmetic, in loops).
 
 Kept apart so that ``import mg_envs`` stays light: numba compiles these on first use and caches
-the machine code next to the module. The parallel kernel splits the rows into one chunk per
-thread; every row sees exactly the serial arithmetic, so both give bit-identical results.
+the machine code next to the module.
+
+Layout: the kernels take the state transposed, (n_inv, n_rows), and the admittances as
+(n_inv, n_inv, n_rows), so that the innermost loop runs over rows with unit stride and LLVM
+vectorises it (SIMD over environments). Rows are processed in blocks of ``BLOCK``; the parallel
+kernel hands blocks to threads. Every row sees exactly the same arithmetic in either kernel, so
+serial and parallel results are bit-identical.
 """
 
 import numba
 import numpy as np
 
+BLOCK = 64
 
-@numba.njit(cache=True, nogil=True, inline="always")
-def _powers(zr, zi, vv, g, b, n, er, ei, p, q):
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _block(r0, r1, zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, h, n_sub, phasor,
+           p_out, q_out):
+    n = v.shape[0]
+    w = r1 - r0
+    x = np.empty((4, n, w))
+    k = np.empty((4, 4, n, w))  # stage, component (zr, zi, omega, v), inverter, row
+    er = np.empty((n, w))
+    ei = np.empty((n, w))
+    ir = np.empty(w)
+    ii = np.empty(w)
+    p = np.empty((n, w))
+    q = np.empty((n, w))
+    sixth = h / 6.0
+    for _ in range(n_sub):
+        for s in range(4):
+            if s == 0:
+                for i in range(n):
+                    for r in range(w):
+                        x[0, i, r] = zr[i, r0 + r]
+                        x[1, i, r] = zi[i, r0 + r]
+                        x[2, i, r] = om[i, r0 + r]
+                        x[3, i, r] = v[i, r0 + r]
+            else:
+                c = h if s == 3 else 0.5 * h
+                for i in range(n):
+                    for r in range(w):
+                        x[0, i, r] = zr[i, r0 + r] + c * k[s - 1, 0, i, r]
+                        x[1, i, r] = zi[i, r0 + r] + c * k[s - 1, 1, i, r]
+                        x[2, i, r] = om[i, r0 + r] + c * k[s - 1, 2, i, r]
+                        x[3, i, r] = v[i, r0 + r] + c * k[s - 1, 3, i, r]
+            _powers(x, g, b, r0, w, er, ei, ir, ii, p, q)
+            for i in range(n):
+                for r in range(w):
+                    k[s, 3, i, r] = (-x[3, i, r] + v_ref[i] + u[i, r0 + r] - nq[i] * (q[i, r] - q_ref[i])) / tau[i]
+            if phasor:
+                for i in range(n):
+                    for r in range(w):
+                        k[s, 0, i, r] = -x[2, i, r] * x[1, i, r]
+                        k[s, 1, i, r] = x[2, i, r] * x[0, i, r]
+                        k[s, 2, i, r] = (-x[2, i, r] - m[i] * (p[i, r] - p_ref[i])) / tau[i]
+            else:
+                for i in range(n):
+                    for r in range(w):
+                        k[s, 0, i, r] = 0.0
+                        k[s, 1, i, r] = 0.0
+                        k[s, 2, i, r] = 0.0
+        for i in range(n):
+            for r in range(w):
+                zr[i, r0 + r] = zr[i, r0 + r] + sixth * (k[0, 0, i, r] + 2.0 * k[1, 0, i, r] + 2.0 * k[2, 0, i, r] + k[3, 0, i, r])
+                zi[i, r0 + r] = zi[i, r0 + r] + sixth * (k[0, 1, i, r] + 2.0 * k[1, 1, i, r] + 2.0 * k[2, 1, i, r] + k[3, 1, i, r])
+                om[i, r0 + r] = om[i, r0 + r] + sixth * (k[0, 2, i, r] + 2.0 * k[1, 2, i, r] + 2.0 * k[2, 2, i, r] + k[3, 2, i, r])
+                v[i, r0 + r] = v[i, r0 + r] + sixth * (k[0, 3, i, r] + 2.0 * k[1, 3, i, r] + 2.0 * k[2, 3, i, r] + k[3, 3, i, r])
     for i in range(n):
-        er[i] = vv[i] * zr[i]
-        ei[i] = vv[i] * zi[i]
+        for r in range(w):
+            norm = np.sqrt(zr[i, r0 + r] * zr[i, r0 + r] + zi[i, r0 + r] * zi[i, r0 + r])
+            zr[i, r0 + r] = zr[i, r0 + r] / norm
+            zi[i, r0 + r] = zi[i, r0 + r] / norm
+            x[0, i, r] = zr[i, r0 + r]
+            x[1, i, r] = zi[i, r0 + r]
+            x[3, i, r] = v[i, r0 + r]
+    _powers(x, g, b, r0, w, er, ei, ir, ii, p, q)
     for i in range(n):
-        ir = 0.0
-        ii = 0.0
+        for r in range(w):
+            p_out[i, r0 + r] = p[i, r]
+            q_out[i, r0 + r] = q[i, r]
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _powers(x, g, b, r0, w, er, ei, ir, ii, p, q):
+    n = x.shape[1]
+    for i in range(n):
+        for r in range(w):
+            er[i, r] = x[3, i, r] * x[0, i, r]
+            ei[i, r] = x[3, i, r] * x[1, i, r]
+    for i in range(n):
+        for r in range(w):
+            ir[r] = 0.0
+            ii[r] = 0.0
         for j in range(n):
-            ir += g[i, j] * er[j] - b[i, j] * ei[j]
-            ii += g[i, j] * ei[j] + b[i, j] * er[j]
-        p[i] = er[i] * ir + ei[i] * ii
-        q[i] = ei[i] * ir - er[i] * ii
+            for r in range(w):
+                gij = g[i, j, r0 + r]
+                bij = b[i, j, r0 + r]
+                ir[r] += gij * er[j, r] - bij * ei[j, r]
+                ii[r] += gij * ei[j, r] + bij * er[j, r]
+        for r in range(w):
+            p[i, r] = er[i, r] * ir[r] + ei[i, r] * ii[r]
+            q[i, r] = ei[i, r] * ir[r] - er[i, r] * ii[r]
 
 
-@numba.njit(cache=True, nogil=True)
-def _rows(r0, r1, zr, zi, omega, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, dt, n_sub, phasor,
-          p_out, q_out):
-    n = v.shape[1]
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def rk4_kernel_blocks(zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, dt, n_sub, phasor, p_out, q_out):
+    """In-place RK4 on transposed arrays: state (n_inv, n_rows), g and b (n_inv, n_inv, n_rows)."""
+    nb = v.shape[1]
     h = dt / n_sub
-    w = h / 6.0
+    for r0 in range(0, nb, BLOCK):
+        _block(r0, min(nb, r0 + BLOCK), zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, h,
+               n_sub, phasor, p_out, q_out)
+
+
+@numba.njit(cache=False, nogil=True, parallel=True, error_model="numpy")  # parallel kernels cannot be cached
+def rk4_kernel_blocks_parallel(zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, dt, n_sub, phasor,
+                        p_out, q_out):
+    """:func:`rk4_kernel_blocks` with the blocks of rows shared among threads."""
+    nb = v.shape[1]
+    h = dt / n_sub
+    n_blocks = (nb + BLOCK - 1) // BLOCK
+    for blk in numba.prange(n_blocks):
+        r0 = blk * BLOCK
+        _block(r0, min(nb, r0 + BLOCK), zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, h,
+               n_sub, phasor, p_out, q_out)
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def rk4_kernel_rows(zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, dt, n_sub, phasor, p_out, q_out):
+    """The same RK4 on the API layout, state (n_rows, n_inv), g and b (n_rows, n_inv, n_inv).
+
+    Used for small batches (no transposes); the arithmetic, operation by operation, is that of
+    :func:`_block`, so the result is bit-identical to :func:`rk4_kernel_blocks`.
+    """
+    nb, n = v.shape
+    h = dt / n_sub
+    sixth = h / 6.0
     x = np.empty((4, n))
-    k = np.empty((4, 4, n))  # stage, state component, inverter
+    k = np.empty((4, 4, n))
     er = np.empty(n)
     ei = np.empty(n)
     p = np.empty(n)
     q = np.empty(n)
-    for r in range(r0, r1):
-        gr = g[r]
-        br = b[r]
+    for r in range(nb):
         for _ in range(n_sub):
             for s in range(4):
-                c = 0.0 if s == 0 else (h if s == 3 else 0.5 * h)
-                for i in range(n):
-                    if s == 0:
+                if s == 0:
+                    for i in range(n):
                         x[0, i] = zr[r, i]
                         x[1, i] = zi[r, i]
-                        x[2, i] = omega[r, i]
+                        x[2, i] = om[r, i]
                         x[3, i] = v[r, i]
-                    else:
+                else:
+                    c = h if s == 3 else 0.5 * h
+                    for i in range(n):
                         x[0, i] = zr[r, i] + c * k[s - 1, 0, i]
                         x[1, i] = zi[r, i] + c * k[s - 1, 1, i]
-                        x[2, i] = omega[r, i] + c * k[s - 1, 2, i]
+                        x[2, i] = om[r, i] + c * k[s - 1, 2, i]
                         x[3, i] = v[r, i] + c * k[s - 1, 3, i]
-                _powers(x[0], x[1], x[3], gr, br, n, er, ei, p, q)
+                _row_powers(x, g[r], b[r], er, ei, p, q)
                 for i in range(n):
                     k[s, 3, i] = (-x[3, i] + v_ref[i] + u[r, i] - nq[i] * (q[i] - q_ref[i])) / tau[i]
                     if phasor:
@@ -65,10 +173,10 @@ def _rows(r0, r1, zr, zi, omega, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, dt
                         k[s, 1, i] = 0.0
                         k[s, 2, i] = 0.0
             for i in range(n):
-                zr[r, i] = zr[r, i] + w * (k[0, 0, i] + 2.0 * k[1, 0, i] + 2.0 * k[2, 0, i] + k[3, 0, i])
-                zi[r, i] = zi[r, i] + w * (k[0, 1, i] + 2.0 * k[1, 1, i] + 2.0 * k[2, 1, i] + k[3, 1, i])
-                omega[r, i] = omega[r, i] + w * (k[0, 2, i] + 2.0 * k[1, 2, i] + 2.0 * k[2, 2, i] + k[3, 2, i])
-                v[r, i] = v[r, i] + w * (k[0, 3, i] + 2.0 * k[1, 3, i] + 2.0 * k[2, 3, i] + k[3, 3, i])
+                zr[r, i] = zr[r, i] + sixth * (k[0, 0, i] + 2.0 * k[1, 0, i] + 2.0 * k[2, 0, i] + k[3, 0, i])
+                zi[r, i] = zi[r, i] + sixth * (k[0, 1, i] + 2.0 * k[1, 1, i] + 2.0 * k[2, 1, i] + k[3, 1, i])
+                om[r, i] = om[r, i] + sixth * (k[0, 2, i] + 2.0 * k[1, 2, i] + 2.0 * k[2, 2, i] + k[3, 2, i])
+                v[r, i] = v[r, i] + sixth * (k[0, 3, i] + 2.0 * k[1, 3, i] + 2.0 * k[2, 3, i] + k[3, 3, i])
         for i in range(n):
             norm = np.sqrt(zr[r, i] * zr[r, i] + zi[r, i] * zi[r, i])
             zr[r, i] = zr[r, i] / norm
@@ -76,28 +184,23 @@ def _rows(r0, r1, zr, zi, omega, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, dt
             x[0, i] = zr[r, i]
             x[1, i] = zi[r, i]
             x[3, i] = v[r, i]
-        _powers(x[0], x[1], x[3], gr, br, n, er, ei, p, q)
+        _row_powers(x, g[r], b[r], er, ei, p, q)
         for i in range(n):
             p_out[r, i] = p[i]
             q_out[r, i] = q[i]
 
 
-@numba.njit(cache=True, nogil=True)
-def rk4_kernel(zr, zi, omega, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, dt, n_sub, phasor,
-               p_out, q_out):
-    """In-place RK4 over every row of (zr, zi, omega, v); end-of-step powers into p_out, q_out."""
-    _rows(0, v.shape[0], zr, zi, omega, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, dt, n_sub,
-          phasor, p_out, q_out)
-
-
-@numba.njit(cache=False, nogil=True, parallel=True)  # parallel kernels cannot be cached
-def rk4_kernel_parallel(zr, zi, omega, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, dt, n_sub,
-                        phasor, p_out, q_out):
-    """:func:`rk4_kernel` with the rows split in one chunk per thread."""
-    nb = v.shape[0]
-    n_chunks = numba.get_num_threads()
-    for c in numba.prange(n_chunks):
-        r0 = nb * c // n_chunks
-        r1 = nb * (c + 1) // n_chunks
-        _rows(r0, r1, zr, zi, omega, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, dt, n_sub,
-              phasor, p_out, q_out)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def _row_powers(x, g, b, er, ei, p, q):
+    n = x.shape[1]
+    for i in range(n):
+        er[i] = x[3, i] * x[0, i]
+        ei[i] = x[3, i] * x[1, i]
+    for i in range(n):
+        ir = 0.0
+        ii = 0.0
+        for j in range(n):
+            ir += g[i, j] * er[j] - b[i, j] * ei[j]
+            ii += g[i, j] * ei[j] + b[i, j] * er[j]
+        p[i] = er[i] * ir + ei[i] * ii
+        q[i] = ei[i] * ir - er[i] * ii

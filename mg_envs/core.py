@@ -15,16 +15,46 @@ from mg_envs.errors import ActionError, did_you_mean
 from mg_envs.grid import Grid, load_grid
 from mg_envs.network import laplacian, reduce_network
 from mg_envs.observation import OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR, ObservationSpec
-from mg_envs.physics import PHYSICS, DroopParams, bus_powers, rk4_step
+from mg_envs.physics import PHYSICS, DroopParams, bus_powers, droop_rhs, rk4_step
 from mg_envs.presets import Preset, get_preset
 from mg_envs.reward import RewardWeights, reward
 from mg_envs.scenarios import Scenario, load_scenario
 from mg_envs.schedule import CompiledScenario, NetworkConfig, apply_event, compile_scenario, sample_scenario
 
-#: Default bound on the RK4 substep (s): 5 ms keeps the error against a 1 ms reference below
-#: 1e-6 V on every shipped scenario and preset (docs/model.md, tests/test_physics.py).
+#: Upper bound of the automatic RK4 substep (s).
 DEFAULT_MAX_SUBSTEP_S = 0.005
+#: The automatic substep is ``min(DEFAULT_MAX_SUBSTEP_S, STIFFNESS_STEP / |lambda_max|)`` with
+#: lambda_max the fastest eigenvalue of the linearised droop dynamics at the flat start. 0.07
+#: keeps the error against a 1 ms reference below 1e-6 V on every shipped scenario and preset,
+#: also under inputs that jump every step (docs/model.md, tests/test_physics.py): the paper
+#: preset gets 4.3 ms (|lambda_max| = 15.6 1/s: 23 substeps of 0.1 s), the stressed one about
+#: 2.9 ms (24.5 1/s: 35 substeps). Inputs redrawn at random every step are the worst case.
+STIFFNESS_STEP = 0.07
 _CACHE_SIZE = 512
+
+
+def fastest_eigenvalue(g: np.ndarray, b: np.ndarray, params: DroopParams, phasor: bool) -> float:
+    """|lambda|_max (1/s) of the droop dynamics linearised at the flat start (V = V_ref, theta = 0).
+
+    A central-difference Jacobian of :func:`mg_envs.physics.droop_rhs` in (theta, omega, V).
+    """
+    n = g.shape[0]
+    x0 = np.concatenate([np.zeros(n), np.zeros(n), np.asarray(params.v_ref_v, dtype=float)])
+
+    def rhs(x):
+        th, om, v = x[:n], x[n:2 * n], x[2 * n:]
+        d = droop_rhs(np.cos(th)[None], np.sin(th)[None], om[None], v[None], np.zeros((1, n)),
+                      g[None], b[None], params, phasor)
+        # d(theta)/dt = omega in angle coordinates (the z form is the same ODE)
+        return np.concatenate([om if phasor else np.zeros(n), d[2][0], d[3][0]])
+
+    jac = np.empty((3 * n, 3 * n))
+    for k in range(3 * n):
+        step = 1e-6 * max(1.0, abs(x0[k]))
+        e = np.zeros(3 * n)
+        e[k] = step
+        jac[:, k] = (rhs(x0 + e) - rhs(x0 - e)) / (2 * step)
+    return float(np.abs(np.linalg.eigvals(jac)).max())
 
 
 class MicrogridCore:
@@ -37,23 +67,27 @@ class MicrogridCore:
         physics: ``"phasor"`` (Schiffer's full droop model) or ``"paper"`` (voltage only).
         grid: a shipped grid name, a JSON path, a dict or a :class:`Grid` (default: the paper's).
         max_cycles: truncate after this many control steps (default: the scenario's duration).
+        max_episode_steps: the same as ``max_cycles`` (Gymnasium's name); give one of the two.
         reward_weights: a dict or :class:`RewardWeights`.
         u_max_frac: action scale as a fraction of V_ref (default: the preset's, 0.1).
-        max_substep_s: upper bound of the RK4 substep (s).
+        max_substep_s: upper bound of the RK4 substep (s), or ``"auto"`` (default): chosen from
+            the stiffness of the grid and preset (see :data:`STIFFNESS_STEP`).
         backend: ``"auto"``, ``"numba"`` or ``"numpy"``.
     """
 
     def __init__(self, n_envs: int = 1, *, scenario="load_step", preset="paper", physics="phasor",
-                 grid=None, max_cycles=None, reward_weights=None, u_max_frac=None,
-                 max_substep_s=DEFAULT_MAX_SUBSTEP_S, backend="auto"):
+                 grid=None, max_cycles=None, max_episode_steps=None, reward_weights=None,
+                 u_max_frac=None, max_substep_s="auto", backend="auto"):
         if not (isinstance(n_envs, (int, np.integer)) and n_envs >= 1):
             raise ValueError(f"n_envs={n_envs!r}: expected an integer >= 1")
         if physics not in PHYSICS:
             raise ValueError(f"physics={physics!r}{did_you_mean(str(physics), PHYSICS)}; expected one of {PHYSICS}")
         if backend not in ("auto", "numba", "numpy"):
             raise ValueError(f"backend={backend!r}; expected 'auto', 'numba' or 'numpy'")
-        if not (isinstance(max_substep_s, (int, float)) and math.isfinite(max_substep_s) and max_substep_s > 0):
-            raise ValueError(f"max_substep_s={max_substep_s!r}: expected a positive number of seconds")
+        if max_substep_s != "auto" and not (
+            isinstance(max_substep_s, (int, float)) and math.isfinite(max_substep_s) and max_substep_s > 0
+        ):
+            raise ValueError(f"max_substep_s={max_substep_s!r}: expected 'auto' or a positive number of seconds")
         self.n_envs = int(n_envs)
         self.grid: Grid = load_grid(grid)
         self.preset: Preset = get_preset(preset)
@@ -68,13 +102,27 @@ class MicrogridCore:
         ip = self.preset.per_inverter(n)
         self.params = DroopParams(ip.p_ref_w, ip.q_ref_var, ip.m_rad_s_per_w, ip.n_v_per_var, ip.v_ref_v, ip.tau_s)
         self.v_ref = ip.v_ref_v
+        #: the voltage at which every load draws its rated power (the mean V_ref; one value for
+        #: the whole network since loads sit at buses, not at inverters)
+        self.v_nominal = float(np.mean(ip.v_ref_v))
         self.u_max = self.preset.u_max_frac * ip.v_ref_v
         self.obs_spec = ObservationSpec(self.v_ref, self.u_max, n)
         self.dt = self.scenario.control_period_s
-        self.n_sub = max(1, int(math.ceil(self.dt / max_substep_s - 1e-9)))
         self._fixed = None if self.scenario.random is not None else compile_scenario(self.scenario, self.grid, self.preset)
-        if self._fixed is None:  # validate the base of a random scenario once
-            compile_scenario(self.scenario, self.grid, self.preset)
+        base = self._fixed or compile_scenario(self.scenario, self.grid, self.preset)  # validates a random base too
+        if max_substep_s == "auto":
+            g, b, _ = self._network_raw(base.initial)
+            lam = fastest_eigenvalue(g, b, self.params, self.phasor)
+            max_substep_s = min(DEFAULT_MAX_SUBSTEP_S, STIFFNESS_STEP / max(lam, 1e-9))
+        self.max_substep_s = float(max_substep_s)
+        self.n_sub = max(1, int(math.ceil(self.dt / self.max_substep_s - 1e-9)))
+        if max_episode_steps is not None:
+            if max_cycles is not None and max_cycles != max_episode_steps:
+                raise ValueError(
+                    f"max_cycles={max_cycles!r} and max_episode_steps={max_episode_steps!r} disagree; "
+                    "they are the same setting, give one"
+                )
+            max_cycles = max_episode_steps
         self.max_cycles = max_cycles
         self._network_cache: OrderedDict[bytes, tuple] = OrderedDict()
         shape = (self.n_envs, n)
@@ -99,6 +147,11 @@ class MicrogridCore:
         self.rngs: list[np.random.Generator] = [np.random.default_rng() for _ in range(self.n_envs)]
         self.needs_reset = np.ones(self.n_envs, dtype=bool)
         self.failure: list[str | None] = [None] * self.n_envs
+        # per-row failure band (fractions of V_ref; +-inf when the scenario disables the check)
+        self.band_lo = np.full(self.n_envs, -np.inf)
+        self.band_hi = np.full(self.n_envs, np.inf)
+        # the next step index at which a row has events (a large number when none is left)
+        self.next_event = np.full(self.n_envs, np.iinfo(np.int64).max, dtype=np.int64)
 
     # ------------------------------------------------------------------ configuration
     @property
@@ -117,12 +170,15 @@ class MicrogridCore:
     def agents(self) -> tuple[str, ...]:
         return self.grid.agents
 
+    def _network_raw(self, config: NetworkConfig):
+        red = reduce_network(self.grid, config.line_closed, config.load_p_w, config.load_q_var, self.v_nominal)
+        return np.ascontiguousarray(red.y_red.real), np.ascontiguousarray(red.y_red.imag), red.dropped_buses
+
     def _network(self, config: NetworkConfig):
         key = config.network_key()
         hit = self._network_cache.get(key)
         if hit is None:
-            red = reduce_network(self.grid, config.line_closed, config.load_p_w, config.load_q_var, float(self.v_ref[0]))
-            hit = (np.ascontiguousarray(red.y_red.real), np.ascontiguousarray(red.y_red.imag), red.dropped_buses)
+            hit = self._network_raw(config)
             self._network_cache[key] = hit
             if len(self._network_cache) > _CACHE_SIZE:
                 self._network_cache.popitem(last=False)
@@ -172,10 +228,17 @@ class MicrogridCore:
         self.clip_total[r] = 0
         self.needs_reset[r] = False
         self.failure[r] = None
+        band = sc.failure_band_frac
+        self.band_lo[r], self.band_hi[r] = (-np.inf, np.inf) if band is None else band
+        self._schedule_next(r)
         p, q = bus_powers(self.zr[r:r + 1], self.zi[r:r + 1], self.v[r:r + 1], self.g[r:r + 1], self.b[r:r + 1])
         self.p[r] = p[0]
         self.q[r] = q[0]
         return list(compiled.initial_labels)
+
+    def _schedule_next(self, r: int) -> None:
+        later = [k for k in self.compiled[r].events_by_step if k >= self.steps[r]]
+        self.next_event[r] = min(later) if later else np.iinfo(np.int64).max
 
     def check_actions(self, actions: np.ndarray) -> None:
         """Raise :class:`ActionError` for a wrong shape or a non-finite entry, naming the agent."""
@@ -205,14 +268,15 @@ class MicrogridCore:
         a = np.clip(actions, -1.0, 1.0)
         self.clip_total += clipped
         events: list[list[str]] = [[] for _ in range(self.n_envs)]
-        for r in range(self.n_envs):
-            fired = self.compiled[r].events_by_step.get(int(self.steps[r]))
-            if fired:
-                config = self.config[r]
-                for ev in fired:
-                    config = apply_event(config, ev, self.grid, self.preset)
-                    events[r].append(ev.label)
-                self._set_config(r, config)
+        for r in np.flatnonzero(self.steps == self.next_event):
+            config = self.config[r]
+            for ev in self.compiled[r].events_by_step[int(self.steps[r])]:
+                config = apply_event(config, ev, self.grid, self.preset)
+                events[r].append(ev.label)
+            self._set_config(r, config)
+            self.steps[r] += 1  # find the next event strictly after this step
+            self._schedule_next(r)
+            self.steps[r] -= 1
         self.u_prev[:] = self.u
         self.u[:] = a * self.u_max
         self.zr, self.zi, self.omega, self.v, self.p, self.q = rk4_step(
@@ -231,24 +295,21 @@ class MicrogridCore:
 
     def failures(self):
         """(terminated (n_envs,), reasons) for non-finite states or voltages outside the failure band."""
-        finite = np.isfinite(self.v).all(1) & np.isfinite(self.omega).all(1) & np.isfinite(self.p).all(1)
-        terminated = ~finite
+        finite = (np.isfinite(self.v).all(1) & np.isfinite(self.omega).all(1) & np.isfinite(self.p).all(1)
+                  & np.isfinite(self.q).all(1))
+        ratio = self.v / self.v_ref
+        out = (ratio < self.band_lo[:, None]) | (ratio > self.band_hi[:, None])
+        terminated = ~finite | out.any(axis=1)
         reasons: list[str | None] = [None] * self.n_envs
-        for r in np.flatnonzero(~finite):
-            reasons[r] = "non-finite state (the simulation diverged)"
-        for r in range(self.n_envs):
-            band = self.compiled[r].scenario.failure_band_frac
-            if band is None or terminated[r]:
+        for r in np.flatnonzero(terminated):
+            if not finite[r]:
+                reasons[r] = "non-finite state (the simulation diverged)"
                 continue
-            ratio = self.v[r] / self.v_ref
-            out = (ratio < band[0]) | (ratio > band[1])
-            if out.any():
-                i = int(np.flatnonzero(out)[0])
-                terminated[r] = True
-                reasons[r] = (
-                    f"voltage collapse: {self.agents[i]} at {self.v[r, i]:.2f} V is outside "
-                    f"{band[0]:g}-{band[1]:g} x V_ref"
-                )
+            i = int(np.flatnonzero(out[r])[0])
+            reasons[r] = (
+                f"voltage collapse: {self.agents[i]} at {self.v[r, i]:.2f} V is outside "
+                f"{self.band_lo[r]:g}-{self.band_hi[r]:g} x V_ref"
+            )
         return terminated, reasons
 
     # ------------------------------------------------------------------ observation / info

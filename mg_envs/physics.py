@@ -99,17 +99,20 @@ def rk4_step_numpy(zr, zi, omega, v, u, g, b, params: DroopParams, dt_s: float, 
 
 
 try:  # numba is a core dependency, but the numpy path keeps working without it
-    from mg_envs._kernel import rk4_kernel as _rk4_kernel
-    from mg_envs._kernel import rk4_kernel_parallel as _rk4_kernel_parallel
+    from mg_envs._kernel import rk4_kernel_blocks as _rk4_blocks
+    from mg_envs._kernel import rk4_kernel_blocks_parallel as _rk4_blocks_parallel
+    from mg_envs._kernel import rk4_kernel_rows as _rk4_rows
 
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised only where numba is missing
-    _rk4_kernel = _rk4_kernel_parallel = None
+    _rk4_blocks = _rk4_blocks_parallel = _rk4_rows = None
     HAVE_NUMBA = False
 
-#: Batches of at least this many rows run on all cores (the rows are independent, so the result
-#: is bit-identical to the serial kernel).
-PARALLEL_MIN_ROWS = 64
+#: Batches of at least this many rows use the SIMD kernel (rows innermost); smaller ones the
+#: row kernel (no transposes). Batches of at least PARALLEL_MIN_ROWS rows run on all cores.
+#: All three kernels do the same operations in the same order: the results are bit-identical.
+BLOCK_MIN_ROWS = 32
+PARALLEL_MIN_ROWS = 512
 
 
 def rk4_step(zr, zi, omega, v, u, g, b, params: DroopParams, dt_s: float, n_sub: int,
@@ -119,10 +122,20 @@ def rk4_step(zr, zi, omega, v, u, g, b, params: DroopParams, dt_s: float, n_sub:
         return rk4_step_numpy(zr, zi, omega, v, u, g, b, params, dt_s, n_sub, phasor)
     if not HAVE_NUMBA:
         raise ImportError("backend='numba' needs numba: pip install numba")
-    zr, zi, omega, v = (np.array(a, dtype=np.float64, order="C") for a in (zr, zi, omega, v))
+    if np.shape(v)[0] < BLOCK_MIN_ROWS:
+        zr, zi, omega, v = (np.array(a, dtype=np.float64, order="C") for a in (zr, zi, omega, v))
+        p = np.empty_like(v)
+        q = np.empty_like(v)
+        _rk4_rows(zr, zi, omega, v, np.ascontiguousarray(u, dtype=np.float64), np.ascontiguousarray(g),
+                  np.ascontiguousarray(b), *params, float(dt_s), int(n_sub), bool(phasor), p, q)
+        return zr, zi, omega, v, p, q
+    # the block kernels want rows innermost: (n_inv, n_rows) state, (n_inv, n_inv, n_rows) admittances
+    zr, zi, omega, v, u = (np.ascontiguousarray(np.asarray(a, dtype=np.float64).T) for a in (zr, zi, omega, v, u))
+    g = np.ascontiguousarray(np.moveaxis(np.asarray(g, dtype=np.float64), 0, -1))
+    b = np.ascontiguousarray(np.moveaxis(np.asarray(b, dtype=np.float64), 0, -1))
     p = np.empty_like(v)
     q = np.empty_like(v)
-    kernel = _rk4_kernel_parallel if v.shape[0] >= PARALLEL_MIN_ROWS else _rk4_kernel
-    kernel(zr, zi, omega, v, np.ascontiguousarray(u, dtype=np.float64), g, b, *params,
-           float(dt_s), int(n_sub), bool(phasor), p, q)
+    kernel = _rk4_blocks_parallel if v.shape[1] >= PARALLEL_MIN_ROWS else _rk4_blocks
+    kernel(zr, zi, omega, v, u, g, b, *params, float(dt_s), int(n_sub), bool(phasor), p, q)
+    zr, zi, omega, v, p, q = (np.ascontiguousarray(a.T) for a in (zr, zi, omega, v, p, q))
     return zr, zi, omega, v, p, q

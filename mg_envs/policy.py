@@ -127,7 +127,7 @@ def make_context(env, scenario: Scenario | None = None, with_model: bool = False
     model = None
     if with_model:
         cfg = core.config[0]
-        red = reduce_network(core.grid, cfg.line_closed, cfg.load_p_w, cfg.load_q_var, float(core.v_ref[0]))
+        red = reduce_network(core.grid, cfg.line_closed, cfg.load_p_w, cfg.load_q_var, core.v_nominal)
         model = NominalModel(red.y_red.real.copy(), red.y_red.imag.copy(), core.params, core.physics)
     return PolicyContext(
         agents=tuple(core.agents), control_period_s=core.dt, u_max_v=core.u_max.copy(),

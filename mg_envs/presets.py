@@ -120,9 +120,13 @@ def get_preset(preset: str | Preset | dict) -> Preset:
         return preset
     if isinstance(preset, dict):
         data = dict(preset)
-        base = PRESETS.get(str(data.pop("base", "paper")))
+        base_name = str(data.pop("base", "paper"))
+        base = PRESETS.get(base_name)
         if base is None:
-            raise PresetError(f"preset dict: unknown base preset; expected one of {sorted(PRESETS)}")
+            raise PresetError(
+                f"preset dict: base={base_name!r} is not a preset{did_you_mean(base_name, PRESETS)}; "
+                f"expected one of {sorted(PRESETS)}"
+            )
         name = str(data.pop("name", base.name + "_custom"))
         return replace(base.with_overrides(**data), name=name)
     if preset not in PRESETS:

@@ -106,6 +106,9 @@ class RandomSpec:
     step_scale: tuple[float, float] = (0.5, 1.5)
     max_open_lines: int = 2
     comm_extra_edges: tuple[int, int] = (0, 3)
+    random_graph_prob: float = 0.5
+    load_event_buses: tuple[int, int] = (1, 3)
+    load_event_off_prob: float = 0.2
 
 
 @dataclass(frozen=True)
@@ -239,7 +242,7 @@ def _event(data: dict, where: str) -> Event:
     if kind == "load":
         reject_unknown_keys(data, {"t_s", "kind", "buses", "level"}, where, ScenarioError)
         buses = data.get("buses")
-        if not isinstance(buses, list) or not buses:
+        if not isinstance(buses, list) or not buses or not all(isinstance(b, int) and not isinstance(b, bool) for b in buses):
             raise ScenarioError(f"{where}.buses={buses!r}; expected a non-empty list of bus numbers")
         return Event(t, kind, buses=tuple(int(b) for b in buses), level=_level(data.get("level"), f"{where}.level"))
     if kind == "line":
@@ -256,7 +259,14 @@ def _event(data: dict, where: str) -> Event:
         raise ScenarioError(f"{where}: a comm event needs 'graph' (a name of the grid's graphs) or 'edges'")
     edges = None
     if "edges" in data:
-        edges = tuple((int(a), int(b)) for a, b in data["edges"])
+        raw = data["edges"]
+        ok = isinstance(raw, list) and all(
+            isinstance(e, (list, tuple)) and len(e) == 2 and all(isinstance(x, int) and not isinstance(x, bool) for x in e)
+            for e in raw
+        )
+        if not ok:
+            raise ScenarioError(f"{where}.edges={raw!r}; expected a list of [inverter, inverter] pairs like [[1, 2], [2, 3]]")
+        edges = tuple((int(a), int(b)) for a, b in raw)
     return Event(t, kind, graph=data.get("graph"), edges=edges)
 
 
@@ -274,6 +284,11 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
     initial = data.get("initial", {})
     reject_unknown_keys(initial, _INITIAL_KEYS, f"{source}: initial", ScenarioError)
     loads = initial.get("loads", {})
+    if not isinstance(loads, dict):
+        raise ScenarioError(
+            f"{source}: initial.loads={loads!r}; expected an object like "
+            '{"default": "base", "buses": {"3": "off"}}'
+        )
     reject_unknown_keys(loads, {"default", "buses"}, f"{source}: initial.loads", ScenarioError)
     default = _level(loads.get("default", "base"), f"{source}: initial.loads.default")
     bus_loads = []
@@ -340,7 +355,8 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
 
 def _random_spec(data: dict, where: str) -> RandomSpec:
     allowed = {"split", "salt", "load_scale", "load_off_prob", "n_events", "event_kinds",
-               "event_time_s", "step_scale", "max_open_lines", "comm_extra_edges"}
+               "event_time_s", "step_scale", "max_open_lines", "comm_extra_edges", "random_graph_prob",
+               "load_event_buses", "load_event_off_prob"}
     reject_unknown_keys(data, allowed, where, ScenarioError)
     kinds = data.get("event_kinds", {"load": 0.5, "line": 0.3, "comm": 0.2})
     for k, w in kinds.items():
@@ -349,20 +365,28 @@ def _random_spec(data: dict, where: str) -> RandomSpec:
         _number(w, f"{where}.event_kinds.{k}", 0.0)
     if sum(kinds.values()) <= 0:
         raise ScenarioError(f"{where}.event_kinds={kinds}; expected at least one positive weight")
-    prob = _number(data.get("load_off_prob", 0.2), f"{where}.load_off_prob", 0.0)
-    if prob > 1:
-        raise ScenarioError(f"{where}.load_off_prob={prob}; expected a probability in [0, 1]")
+    probs = {}
+    for key, default in (("load_off_prob", 0.2), ("random_graph_prob", 0.5), ("load_event_off_prob", 0.2)):
+        probs[key] = _number(data.get(key, default), f"{where}.{key}", 0.0)
+        if probs[key] > 1:
+            raise ScenarioError(f"{where}.{key}={probs[key]}; expected a probability in [0, 1]")
+    event_buses = _pair(data.get("load_event_buses", [1, 3]), f"{where}.load_event_buses", int)
+    if event_buses[0] < 1:
+        raise ScenarioError(f"{where}.load_event_buses={list(event_buses)}; expected at least 1 bus per load event")
     return RandomSpec(
         split=str(data.get("split", "train")),
         salt=int(data.get("salt", 0)),
         load_scale=_pair(data.get("load_scale", [0.5, 1.5]), f"{where}.load_scale"),
-        load_off_prob=prob,
+        load_off_prob=probs["load_off_prob"],
         n_events=_pair(data.get("n_events", [1, 3]), f"{where}.n_events", int),
         event_kinds={str(k): float(w) for k, w in kinds.items()},
         event_time_s=_pair(data.get("event_time_s", [1.0, 8.0]), f"{where}.event_time_s"),
         step_scale=_pair(data.get("step_scale", [0.5, 1.5]), f"{where}.step_scale"),
         max_open_lines=int(_number(data.get("max_open_lines", 2), f"{where}.max_open_lines", 0)),
         comm_extra_edges=_pair(data.get("comm_extra_edges", [0, 3]), f"{where}.comm_extra_edges", int),
+        random_graph_prob=probs["random_graph_prob"],
+        load_event_buses=event_buses,
+        load_event_off_prob=probs["load_event_off_prob"],
     )
 
 

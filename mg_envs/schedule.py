@@ -173,7 +173,7 @@ def sample_scenario(base: Scenario, grid: Grid, rng: np.random.Generator) -> Sce
         else:
             bus_loads.append((bus, LoadLevel(scale=float(rng.uniform(*spec.load_scale)))))
     comm_edges = None
-    if rng.random() < 0.5:
+    if rng.random() < spec.random_graph_prob:
         comm_edges = random_connected_edges(grid.n_inverters, int(rng.integers(spec.comm_extra_edges[0], spec.comm_extra_edges[1] + 1)), rng)
     kinds = list(spec.event_kinds)
     weights = np.array([spec.event_kinds[k] for k in kinds], dtype=float)
@@ -188,9 +188,9 @@ def sample_scenario(base: Scenario, grid: Grid, rng: np.random.Generator) -> Sce
         kind = kinds[int(rng.choice(len(kinds), p=weights))]
         t = round(k * dt, 12)
         if kind == "load":
-            n_b = int(rng.integers(1, min(3, len(grid.load_buses)) + 1))
+            n_b = int(rng.integers(spec.load_event_buses[0], min(spec.load_event_buses[1], len(grid.load_buses)) + 1))
             buses = tuple(int(b) for b in rng.choice(grid.load_buses, size=n_b, replace=False))
-            level = LoadLevel(scale=float(rng.uniform(*spec.step_scale))) if rng.random() > 0.2 else LoadLevel("off")
+            level = LoadLevel(scale=float(rng.uniform(*spec.step_scale))) if rng.random() >= spec.load_event_off_prob else LoadLevel("off")
             events.append(Event(t, "load", buses=buses, level=level))
         elif kind == "line":
             line = int(rng.integers(0, grid.n_lines))

@@ -56,13 +56,36 @@ class MicrogridVectorEnv(VectorEnv):
 
     def _info(self, events, clipped) -> dict:
         c = self.core
-        failure = np.array(c.failure, dtype=object)
-        return {
+        info = {
             "v": c.v.copy(), "p": c.p.copy(), "q": c.q.copy(), "omega": c.omega.copy(), "u": c.u.copy(),
             "t": c.steps * c.dt, "clipped": clipped.copy(), "clip_count": c.clip_total.copy(),
-            "events": np.array([list(e) for e in events] + [None], dtype=object)[:-1],
-            "failure": failure, "_failure": failure != None,  # noqa: E711 - elementwise test
         }
+        # object-valued entries follow Gymnasium's convention: an array per key plus a "_key" mask
+        fired = [r for r, e in enumerate(events) if e]
+        if fired:
+            arr = np.empty(self.num_envs, dtype=object)
+            mask = np.zeros(self.num_envs, dtype=bool)
+            for r in fired:
+                arr[r] = list(events[r])
+                mask[r] = True
+            info["events"], info["_events"] = arr, mask
+        islanded = [r for r, d in enumerate(c.dropped) if d]
+        if islanded:
+            arr = np.empty(self.num_envs, dtype=object)
+            mask = np.zeros(self.num_envs, dtype=bool)
+            for r in islanded:
+                arr[r] = list(c.dropped[r])
+                mask[r] = True
+            info["dropped_buses"], info["_dropped_buses"] = arr, mask
+        failed = [r for r, f in enumerate(c.failure) if f]
+        if failed:
+            arr = np.empty(self.num_envs, dtype=object)
+            mask = np.zeros(self.num_envs, dtype=bool)
+            for r in failed:
+                arr[r] = c.failure[r]
+                mask[r] = True
+            info["failure"], info["_failure"] = arr, mask
+        return info
 
     def reset(self, *, seed=None, options=None):
         if seed is None:
