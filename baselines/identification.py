@@ -77,8 +77,9 @@ def collect_identification_data(preset: str = "paper", physics: str = "phasor", 
 
     Args:
         preset, physics, grid: the microgrid that produces the data.
-        seed: window w is reset with seed ``seed + w`` (initial voltages) and its inputs are drawn
-            from ``np.random.default_rng([seed, w])``.
+        seed: window w is reset with seed ``[seed, w]`` (its initial voltages) and its inputs are
+            drawn from ``np.random.default_rng([seed, w, 1])``: data sets of different seeds share
+            no draws.
         n_windows: number of 10 s windows (default: the scenario's ``excitation.n_windows``).
         amplitude_v: if given, inputs are drawn in [-amplitude_v, amplitude_v] instead of the
             scenario's range (the stressed grid needs inputs up to about 10 V).
@@ -94,11 +95,11 @@ def collect_identification_data(preset: str = "paper", physics: str = "phasor", 
         raise ValueError(f"n_windows={n_windows}: expected at least 2 (one to fit, one to validate)")
     core = MicrogridCore(n_windows, scenario=sc, preset=preset, physics=physics, grid=grid)
     for w in range(n_windows):
-        core.reset_row(w, seed + w)
+        core.reset_row(w, [seed, w])
     n_steps = sc.n_steps
     hold = max(1, int(round(ex.hold_s / sc.control_period_s)))
     n = core.n_inv
-    rngs = [np.random.default_rng([seed, w]) for w in range(n_windows)]
+    rngs = [np.random.default_rng([seed, w, 1]) for w in range(n_windows)]
     adj = core.adjacency[0].copy()
     deg = np.maximum(adj.sum(axis=1), 1.0)
     v = np.empty((n_windows, n_steps + 1, n))

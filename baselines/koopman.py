@@ -172,7 +172,10 @@ def identify(preset: str = "paper", observables: str = "paper+const", *, physics
     if data is None:
         data = collect_identification_data(preset, physics, seed=seed, n_windows=n_windows,
                                            amplitude_v=amp, progress=progress)
-    fit_set, val_set = data.resample(control_period_s).split(0.25)
+    from mg_envs.scenarios import load_scenario
+
+    excitation = load_scenario("identification").excitation
+    fit_set, val_set = data.resample(control_period_s).split(excitation.validation_fraction)
     models = fit_models(fit_set, observables)
     report = validation_report(models, val_set)
     return KoopmanBundle(models, preset, physics, observables, control_period_s, amp, seed,

@@ -1,10 +1,10 @@
 """Koopman-DMPC, the reference policy: one condensed QP per inverter on its Koopman model.
 
 Each inverter's controller reads only its own observation (V_i, the neighbours' mean voltage,
-its degree in the communication graph, its last input), lifts x = [V_i, Vbar_i] with its
-model's observables and solves :class:`baselines.qp.CondensedMpcQp` (OSQP, set up once, then
-``update`` + ``solve`` with warm start each step). The first input of the optimal sequence is
-applied. A solver failure holds the last input and is counted (``n_failures``).
+its degree in the communication graph), lifts x = [V_i, Vbar_i] with its model's observables
+and solves :class:`baselines.qp.CondensedMpcQp` (OSQP, set up once, then ``update`` + ``solve``
+with warm start each step). The first input of the optimal sequence is applied. A solver
+failure holds the last input and is counted (``n_failures``).
 
 Two formulations ship:
 
@@ -13,21 +13,75 @@ Two formulations ship:
 * ``formulation="offset_free"`` (default): R (u_k - u_{k-1})^2 plus an output-disturbance
   estimate d = V_measured - V_predicted one step earlier, added to every prediction, so that
   the model's steady error does not become a voltage offset.
+
+The per-step path is kept lean (it is what the timing benchmark measures): the observation
+scales of this inverter are read from the :class:`~mg_envs.observation.ObservationSpec` once at
+``reset``, the lift is a list of scalar functions built once from the model's observables, and
+the one-step prediction used by the disturbance estimate is folded into ``C A`` and ``C B``.
+``benchmarks/bench_dmpc.py`` reports the resulting times.
 """
 
 from __future__ import annotations
 
+import math
+import operator
 import time
+from collections.abc import Callable
 
 import numpy as np
 
 from baselines.edmd import EDMDc
 from baselines.koopman import KoopmanBundle, load_bundle
+from baselines.observables import (
+    Constant,
+    Difference,
+    DifferencePower,
+    NeighbourMean,
+    Observables,
+    OwnVoltage,
+    OwnVoltagePower,
+)
 from baselines.qp import CondensedMpcQp
 from mg_envs.errors import did_you_mean
+from mg_envs.observation import OBS_DIM, OBS_FIELDS
 from mg_envs.policy import DistributedPolicy, PolicyContext
 
 FORMULATIONS = ("offset_free", "paper")
+
+_I_V, _I_VNBR, _I_DEG = OBS_FIELDS.index("v_dev"), OBS_FIELDS.index("v_nbr_dev"), OBS_FIELDS.index("degree")
+
+
+def _power(p: int) -> Callable[[float], float]:
+    # numpy evaluates x**2 as x*x; the other powers go through the C library's pow, like Python's.
+    return (lambda d: d * d) if p == 2 else (lambda d: d**p)
+
+
+def scalar_lift(observables: Observables) -> Callable[[float, float], list[float]]:
+    """A fast ``(V_i, Vbar) -> [psi_0, ..., psi_{n-1}]`` on Python floats, equal to ``observables``.
+
+    The lifting classes validate and broadcast batches, which costs more than the whole QP at
+    one state per step; this evaluates each known term as one scalar expression. A set with a
+    term it does not know falls back to ``observables`` itself (same values, slower).
+    """
+    funcs: list[Callable[[float, float], float]] = []
+    for term in observables.terms:
+        if type(term) is OwnVoltage:
+            funcs.append(lambda v, vb: v)
+        elif type(term) is NeighbourMean:
+            funcs.append(lambda v, vb: vb)
+        elif type(term) is Difference:
+            funcs.append(lambda v, vb: v - vb)
+        elif type(term) is Constant:
+            funcs.append(lambda v, vb: 1.0)
+        elif type(term) is DifferencePower:
+            pw = _power(int(term.power))
+            funcs.append(lambda v, vb, pw=pw: pw(v - vb))
+        elif type(term) is OwnVoltagePower:
+            pw = _power(int(term.power))
+            funcs.append(lambda v, vb, pw=pw: pw(v))
+        else:
+            return lambda v, vb: observables(np.array([v, vb])).tolist()
+    return lambda v, vb: [f(v, vb) for f in funcs]
 
 
 class KoopmanMpcController:
@@ -40,6 +94,10 @@ class KoopmanMpcController:
         formulation: ``"offset_free"`` or ``"paper"``.
         v_min_v, v_max_v: the soft voltage box (V); default 0.95 and 1.05 V_ref.
         disturbance_gain: filter gain of the disturbance estimate (1: take the last error).
+
+    Attributes:
+        n_failures: solver failures since ``reset`` (each one held the last input).
+        last_solver_time_s: OSQP's own solve time of the last step (s).
     """
 
     def __init__(self, model: EDMDc, horizon: int = 3, *, q_weight: float = 1.0, r_weight: float = 5.0,
@@ -55,16 +113,21 @@ class KoopmanMpcController:
         self.weights = (q_weight, r_weight, s_weight)
         self.formulation = formulation
         self.box = (v_min_v, v_max_v)
-        self.gain = disturbance_gain
+        self.gain = float(disturbance_gain)
+        self._lift = scalar_lift(model.observables)
         self.n_failures = 0
         self.last_solver_time_s = np.nan
 
     def reset(self, context: PolicyContext, index: int) -> None:
         self.index = index
-        self.spec = context.obs_spec
         self.v_ref = float(context.v_ref_v[index])
         self.u_max = float(context.u_max_v[index])
         self.degree = float(context.adjacency[index].sum())
+        # physical = normalised * scale (+ V_ref for the voltages), as ObservationSpec.decode.
+        scales = context.obs_spec.scales()[index]
+        self._obs_v_ref = float(context.obs_spec.v_ref_v[index])
+        self._scale_v, self._scale_vnbr = float(scales[_I_V]), float(scales[_I_VNBR])
+        self._scale_degree = float(scales[_I_DEG])
         v_min = 0.95 * self.v_ref if self.box[0] is None else float(self.box[0])
         v_max = 1.05 * self.v_ref if self.box[1] is None else float(self.box[1])
         q, r, s = self.weights
@@ -73,32 +136,58 @@ class KoopmanMpcController:
             s_weight=s, input_term="u" if self.formulation == "paper" else "delta_u",
             u_min=-self.u_max, u_max=self.u_max, v_min=v_min, v_max=v_max, degree=self.degree,
         )
-        self._ab = (self.model.A_, self.model.B_[:, 0], self.model.C_[:2])
+        # One-step prediction of [V_i, Vbar] from (psi, u): C (A psi + B u) = (C A) psi + (C B) u.
+        # Kept as Python floats: at n_lift ~ 5 a numpy mat-vec costs more than the sums.
+        c2 = self.model.C_[:2]
+        ca, cb = c2 @ self.model.A_, c2 @ self.model.B_[:, 0]
+        self._ca_v, self._ca_n = tuple(ca[0].tolist()), tuple(ca[1].tolist())
+        self._cb_v, self._cb_n = float(cb[0]), float(cb[1])
+        self._offset_free = self.formulation == "offset_free"
         self.u_v = 0.0
-        self.offset = np.zeros(2)
-        self._predicted = None
+        self.offset = np.zeros(2)  # [V_i, Vbar] disturbance estimate (V), for inspection
+        self._off_v = self._off_n = 0.0
+        self._predicted: tuple[float, float] | None = None
         self.n_failures = 0
         self.last_solver_time_s = np.nan
 
     def act(self, observation) -> float:
-        phys = self.spec.decode(observation, self.index)
-        v, vbar, degree = float(phys["v"]), float(phys["v_nbr"]), float(phys["degree"])
-        if degree != self.degree:
-            self.degree = degree
-            self.qp.set_degree(degree)
-        x = np.array([[v, vbar]])
-        psi = self.model.lift(x)[0]
-        if self.formulation == "offset_free" and self._predicted is not None:
-            err = x[0] - self._predicted
-            self.offset = self.offset + self.gain * (err - self.offset) if self.gain < 1 else err
-        res = self.qp.solve(psi, self.v_ref, self.u_v, offset=self.offset[0], offset_n=self.offset[1])
+        obs = observation.tolist() if isinstance(observation, np.ndarray) else list(observation)
+        if len(obs) != OBS_DIM:
+            raise ValueError(f"inverter_{self.index + 1}: expected an observation of {OBS_DIM} values "
+                             f"but found shape {np.shape(observation)}")
+        v = obs[_I_V] * self._scale_v + self._obs_v_ref
+        vbar = obs[_I_VNBR] * self._scale_vnbr + self._obs_v_ref
+        if not (math.isfinite(v) and math.isfinite(vbar)):
+            # Nothing to solve on: hold the input, and keep the disturbance estimate clean.
+            self.n_failures += 1
+            self.last_solver_time_s = 0.0
+            self._predicted = None
+            return self.u_v / self.u_max
+        degree = obs[_I_DEG] * self._scale_degree
+        if degree != self.degree and math.isfinite(degree):
+            degree = float(round(degree))
+            if degree != self.degree:
+                self.degree = degree
+                self.qp.set_degree(degree)
+        lifted = self._lift(v, vbar)
+        psi = np.array(lifted)
+        if self._offset_free and self._predicted is not None:
+            ev, en = v - self._predicted[0], vbar - self._predicted[1]
+            if self.gain < 1:
+                self._off_v += self.gain * (ev - self._off_v)
+                self._off_n += self.gain * (en - self._off_n)
+            else:
+                self._off_v, self._off_n = ev, en
+            self.offset[0], self.offset[1] = self._off_v, self._off_n
+        res = self.qp.solve(psi, self.v_ref, self.u_v, offset=self._off_v, offset_n=self._off_n)
         self.last_solver_time_s = res.solve_time_s
         if res.ok:
-            self.u_v = float(np.clip(res.u[0], -self.u_max, self.u_max))
+            self.u_v = min(max(float(res.u[0]), -self.u_max), self.u_max)
         else:
             self.n_failures += 1
-        A, b, C = self._ab
-        self._predicted = C @ (A @ psi + b * self.u_v)
+        u = self.u_v
+        self._predicted = (sum(map(operator.mul, self._ca_v, lifted)) + self._cb_v * u,
+                           sum(map(operator.mul, self._ca_n, lifted)) + self._cb_n * u)
         return self.u_v / self.u_max
 
 
@@ -108,29 +197,34 @@ def koopman_dmpc_policy(bundle: KoopmanBundle | str | None = None, *, preset: st
     """The Koopman-DMPC policy: one :class:`KoopmanMpcController` per inverter.
 
     ``bundle`` is a :class:`KoopmanBundle`, a path to a bundle file, or None for the shipped
-    models of ``preset`` and ``observables``.
+    models of ``preset`` and ``observables``. ``controller_kwargs`` go to every controller
+    (``q_weight``, ``r_weight``, ``s_weight``, ``v_min_v``, ``v_max_v``, ``disturbance_gain``).
     """
     if not isinstance(bundle, KoopmanBundle):
         bundle = load_bundle(preset if bundle is None else bundle, observables)
-    models = bundle.models
-    counter = iter(range(10**9))
+    KoopmanMpcController(bundle.models[0], horizon, formulation=formulation, **controller_kwargs)  # check up front
 
-    def make_local():
-        i = next(counter) % len(models)
-        return KoopmanMpcController(models[i], horizon, formulation=formulation, **controller_kwargs)
+    def make_controller(model: EDMDc) -> KoopmanMpcController:
+        return KoopmanMpcController(model, horizon, formulation=formulation, **controller_kwargs)
 
     name = "koopman-dmpc" if formulation == "offset_free" else "koopman-dmpc-paper"
-    policy = _BundlePolicy(name, make_local, bundle)
-    policy._counter_reset = lambda: None
-    return policy
+    return _BundlePolicy(name, make_controller, bundle)
 
 
 class _BundlePolicy(DistributedPolicy):
-    """A DistributedPolicy that checks the bundle fits the env and counts solver failures."""
+    """A DistributedPolicy that gives controller i the bundle's model i, checks the bundle fits
+    the env, and counts solver failures."""
 
-    def __init__(self, name, make_local, bundle: KoopmanBundle):
-        super().__init__(name, make_local)
+    def __init__(self, name, make_controller: Callable[[EDMDc], KoopmanMpcController], bundle: KoopmanBundle):
+        super().__init__(name, self._next_controller)
+        self._make_controller = make_controller
+        self._n_made = 0
         self.bundle = bundle
+
+    def _next_controller(self) -> KoopmanMpcController:
+        model = self.bundle.models[self._n_made]
+        self._n_made += 1
+        return self._make_controller(model)
 
     def reset(self, context: PolicyContext) -> None:
         n = len(self.bundle.models)
@@ -144,6 +238,7 @@ class _BundlePolicy(DistributedPolicy):
                 f"(baselines.koopman.identify(control_period_s={context.control_period_s}))"
             )
         t0 = time.perf_counter()
+        self._n_made = 0
         super().reset(context)
         self.setup_time_s = time.perf_counter() - t0
 

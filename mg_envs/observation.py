@@ -19,6 +19,7 @@ sees its own voltage as the neighbour mean. Values are clipped to [-OBS_CLIP, OB
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -45,6 +46,10 @@ class ObservationSpec:
 
     def scales(self) -> np.ndarray:
         """(n_inv, OBS_DIM) physical units per normalised unit."""
+        return self._scales
+
+    @cached_property
+    def _scales(self) -> np.ndarray:
         v = 0.05 * self.v_ref_v
         return np.stack(
             [v, np.full_like(v, P_SCALE_W), np.full_like(v, Q_SCALE_VAR), np.full_like(v, OMEGA_SCALE_RAD_S),

@@ -224,7 +224,9 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         for key in ("v", "p", "q", "omega", "u"):
             rows[key].append([infos[a][key] for a in agents])
         rows["lv"].append([spec.decode(obs[a], i)["consensus_err"] for i, a in enumerate(agents)])
-        events.extend((first["t"] - core.dt if t_s[-1] > 0 else 0.0, e) for e in first["events"])
+        # events fire at the start of the step that just ended: at (steps - 1) T_s, or 0 at reset
+        t_event = max(int(core.steps[0]) - 1, 0) * core.dt
+        events.extend((t_event, e) for e in first["events"])
 
     record(obs, infos)
     failure = None

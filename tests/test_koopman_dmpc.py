@@ -1,0 +1,273 @@
+"""Koopman-DMPC held to its closed-loop behaviour, its locality, its failure path and its model files.
+
+Closed-loop figures measured when these tests were written (H_p = 3, offset_free, worst
+|V - V_ref| at t = 10 s): paper preset 0.020 / 0.041 / 0.034 % (load_step / line_switch /
+comm_change), stressed 0.254 / 0.254 / 0.257 %; the paper formulation leaves 0.23-0.25 % and
+4.0-4.2 %; droop alone 0.29 % above V_ref (paper) and 1.2-4.8 % below it (stressed).
+"""
+
+from __future__ import annotations
+
+import json
+from importlib import resources
+
+import numpy as np
+import pytest
+
+from baselines.droop import droop_policy
+from baselines.edmd import ModelFormatError
+from baselines.koopman import bundle_filename, load_bundle
+from baselines.koopman_dmpc import KoopmanMpcController, koopman_dmpc_policy, scalar_lift
+from baselines.observables import get_observables
+from baselines.qp import CondensedMpcQp, QpResult
+from mg_envs.microgrid_v0 import parallel_env
+from mg_envs.policy import make_context, rollout
+
+SCENARIOS = ("load_step", "line_switch", "comm_change")
+#: Worst |V - V_ref| / V_ref allowed 5 s after the event (t = 10 s).
+SETTLED_FRAC = {"paper": 0.001, "stressed": 0.005}
+
+_runs: dict[tuple, object] = {}
+
+
+def run(policy_name: str, scenario: str, preset: str, formulation: str = "offset_free"):
+    """One rollout per (policy, scenario, preset, formulation), shared by the tests below."""
+    key = (policy_name, scenario, preset, formulation)
+    if key not in _runs:
+        if policy_name == "droop":
+            policy = droop_policy()
+        else:
+            policy = koopman_dmpc_policy(preset=preset, horizon=3, formulation=formulation)
+        _runs[key] = rollout(policy, scenario=scenario, preset=preset)
+    return _runs[key]
+
+
+def deviation_frac(tr) -> np.ndarray:
+    return (tr.v - tr.v_ref_v) / tr.v_ref_v
+
+
+# --- closed loop ------------------------------------------------------------------------------
+
+@pytest.mark.parametrize("preset", ["paper", "stressed"])
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_restores_every_voltage_within_5_s_of_the_event_and_stays_in_the_band(scenario, preset):
+    tr = run("kdmpc", scenario, preset)
+    assert tr.failure is None
+    assert tr.event_times_s == [pytest.approx(5.0)]
+    dev = np.abs(deviation_frac(tr))
+    assert tr.t_s[-1] == pytest.approx(10.0)
+    assert dev[-1].max() < SETTLED_FRAC[preset], f"worst deviation at t = 10 s: {100 * dev[-1].max():.3f} %"
+    assert dev.max() < 0.05, f"left the 0.95-1.05 V_ref band: {100 * dev.max():.2f} %"
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_droop_alone_stays_about_0_3_percent_off_on_the_paper_preset(scenario):
+    dev = np.abs(deviation_frac(run("droop", scenario, "paper")))
+    assert 0.001 < dev.max() < 0.005
+
+
+@pytest.mark.parametrize("scenario", SCENARIOS)
+def test_droop_alone_sits_1_to_5_percent_below_v_ref_on_the_stressed_preset(scenario):
+    # At t = 10 s every scenario has all loads on and all lines closed.
+    # (With B4 and B17 open, line_switch's first 5 s take inverter 4 to 5.3 % below V_ref.)
+    dev = deviation_frac(run("droop", scenario, "stressed"))[-1]
+    assert np.all((-0.05 < dev) & (dev < -0.01)), dev
+
+
+def test_the_controller_beats_droop_alone_on_the_stressed_preset():
+    for scenario in SCENARIOS:
+        kd = np.abs(deviation_frac(run("kdmpc", scenario, "stressed"))[-1]).max()
+        droop = np.abs(deviation_frac(run("droop", scenario, "stressed"))[-1]).max()
+        assert kd < droop / 10
+
+
+@pytest.mark.parametrize("scenario", ["load_step", "comm_change"])
+def test_the_paper_formulation_leaves_a_larger_steady_offset_on_the_stressed_preset(scenario):
+    paper = np.abs(deviation_frac(run("kdmpc", scenario, "stressed", "paper"))[-1]).max()
+    offset_free = np.abs(deviation_frac(run("kdmpc", scenario, "stressed", "offset_free"))[-1]).max()
+    assert paper > 5 * offset_free  # measured 4.0 % against 0.25 %
+    assert paper > 0.01
+
+
+# --- locality ---------------------------------------------------------------------------------
+
+def test_an_action_does_not_depend_on_a_non_neighbours_observation():
+    env = parallel_env(scenario="load_step", preset="paper")
+    obs, _ = env.reset(seed=0)
+    context = make_context(env)
+    honest, fooled = koopman_dmpc_policy(horizon=3), koopman_dmpc_policy(horizon=3)
+    honest.reset(context)
+    fooled.reset(context)
+    agents = context.agents
+    i = 0
+    strangers = [j for j in range(len(agents)) if j != i and context.adjacency[i, j] == 0]
+    assert strangers, "inverter_1 needs a non-neighbour in graph L1"
+    rng = np.random.default_rng(0)
+    n_steps = 0
+    while env.agents:
+        forged = dict(obs)
+        for j in strangers:
+            fake = obs[agents[j]].copy()  # a plausible state: every field but the degree moved
+            fake[:8] += rng.uniform(-0.05, 0.05, 8).astype(np.float32)
+            forged[agents[j]] = fake
+        a_honest, a_fooled = honest.act(obs), fooled.act(forged)
+        for j, agent in enumerate(agents):
+            if j not in strangers:
+                assert a_honest[agent][0] == a_fooled[agent][0], (agent, n_steps)
+        obs, *_ = env.step(a_honest)
+        n_steps += 1
+    assert n_steps == 100
+    assert any(fooled.locals[j].u_v != honest.locals[j].u_v for j in strangers)  # the forgery mattered
+
+
+def test_each_local_controller_receives_only_its_own_observation():
+    env = parallel_env(scenario="comm_change", preset="paper")
+    obs, _ = env.reset(seed=0)
+    policy = koopman_dmpc_policy(horizon=3)
+    policy.reset(make_context(env))
+    received: list[list[np.ndarray]] = [[] for _ in policy.agents]
+    for i, ctrl in enumerate(policy.locals):
+        inner = ctrl.act
+        ctrl.act = lambda o, i=i, inner=inner: (received[i].append(np.array(o)), inner(o))[1]
+    sent = []
+    for _ in range(10):
+        sent.append({a: np.array(o) for a, o in obs.items()})
+        obs, *_ = env.step(policy.act(obs))
+    for i, agent in enumerate(policy.agents):
+        assert len(received[i]) == 10
+        for step, o in enumerate(received[i]):
+            assert np.array_equal(o, sent[step][agent])
+            assert o.shape == (9,)
+
+
+# --- solver failures --------------------------------------------------------------------------
+
+def _failing_solve(self, psi0, v_ref, u_prev, offset=0.0, u_target=0.0, offset_n=0.0):
+    return QpResult(np.full(self.horizon, np.nan), "maximum iterations reached", False, 0.0, 4000)
+
+
+def test_a_solver_that_always_fails_holds_zero_input_and_equals_droop(monkeypatch):
+    monkeypatch.setattr(CondensedMpcQp, "solve", _failing_solve)
+    policy = koopman_dmpc_policy(horizon=3)
+    tr = rollout(policy, scenario="load_step", preset="stressed")
+    assert policy.n_failures == 5 * 100
+    assert np.all(tr.u == 0.0)
+    np.testing.assert_array_equal(tr.v, run("droop", "load_step", "stressed").v)
+
+
+def test_a_failed_solve_holds_the_last_input_and_is_counted(monkeypatch):
+    env = parallel_env(scenario="load_step", preset="stressed")
+    obs, _ = env.reset(seed=0)
+    policy = koopman_dmpc_policy(preset="stressed", horizon=3)
+    policy.reset(make_context(env))
+    for _ in range(30):
+        last = policy.act(obs)
+        obs, *_ = env.step(last)
+    assert policy.n_failures == 0
+    assert any(abs(a[0]) > 0.01 for a in last.values())
+    monkeypatch.setattr(CondensedMpcQp, "solve", _failing_solve)
+    n = 0
+    while env.agents:
+        act = policy.act(obs)
+        assert act == last
+        obs, *_ = env.step(act)
+        n += 1
+    assert policy.n_failures == 5 * n == 5 * 70
+    assert [c.n_failures for c in policy.locals] == [70] * 5
+
+
+def test_non_finite_observation_is_a_counted_failure_not_a_crash():
+    env = parallel_env(scenario="load_step", preset="paper")
+    obs, _ = env.reset(seed=0)
+    policy = koopman_dmpc_policy(horizon=3)
+    policy.reset(make_context(env))
+    first = policy.act(obs)
+    bad = dict(obs, inverter_2=np.full(9, np.nan, dtype=np.float32))
+    second = policy.act(bad)
+    assert second["inverter_2"] == first["inverter_2"]
+    assert policy.locals[1].n_failures == 1 and policy.n_failures == 1
+
+
+# --- the fast lift and the arguments ------------------------------------------------------------
+
+@pytest.mark.parametrize("name", ["paper", "paper+const", "rich"])
+def test_the_scalar_lift_equals_the_observables(name):
+    obs = get_observables(name)
+    lift = scalar_lift(obs)
+    for v, vbar in [(169.71, 168.2), (0.5, 120.0), (171.3, 171.3)]:
+        np.testing.assert_array_equal(lift(v, vbar), obs(np.array([v, vbar])))
+
+
+def test_bad_arguments_name_what_is_wrong():
+    model = load_bundle("paper").models[0]
+    with pytest.raises(ValueError, match=r"formulation='ofset_free'.*did you mean 'offset_free'"):
+        KoopmanMpcController(model, formulation="ofset_free")
+    with pytest.raises(ValueError, match=r"disturbance_gain=0: expected a value in \(0, 1\]"):
+        koopman_dmpc_policy(disturbance_gain=0)
+    with pytest.raises(TypeError, match="r_wieght"):
+        koopman_dmpc_policy(r_wieght=1.0)
+
+
+# --- bundle files -------------------------------------------------------------------------------
+
+def shipped_bundle_dict(preset: str = "paper", observables: str = "paper+const") -> dict:
+    path = resources.files("baselines") / "data" / bundle_filename(preset, observables)
+    return json.loads(path.read_text())
+
+
+def write(tmp_path, data: dict) -> str:
+    path = tmp_path / "bundle.json"
+    path.write_text(json.dumps(data))
+    return str(path)
+
+
+def test_the_shipped_bundle_round_trips_through_a_file(tmp_path):
+    bundle = load_bundle(write(tmp_path, shipped_bundle_dict()))
+    shipped = load_bundle("paper")
+    for a, b in zip(bundle.models, shipped.models):
+        np.testing.assert_array_equal(a.A_, b.A_)
+
+
+def test_a_matrix_of_the_wrong_shape_is_rejected_on_load(tmp_path):
+    data = shipped_bundle_dict()
+    data["models"][2]["A"] = [row[:4] for row in data["models"][2]["A"][:4]]
+    with pytest.raises(ModelFormatError,
+                       match=r"models\[2\] \(inverter_3\).*expected A of shape \(5, 5\).*found \(4, 4\)"):
+        load_bundle(write(tmp_path, data))
+
+
+def test_a_nan_in_a_matrix_is_rejected_on_load(tmp_path):
+    data = shipped_bundle_dict()
+    data["models"][0]["B"][1][0] = float("nan")
+    with pytest.raises(ModelFormatError, match=r"models\[0\] \(inverter_1\).*B contains non-finite values"):
+        load_bundle(write(tmp_path, data))
+
+
+def test_a_wrong_format_version_is_rejected_on_load(tmp_path):
+    data = dict(shipped_bundle_dict(), format_version=99)
+    with pytest.raises(ModelFormatError, match=r"format_version 99; this mg-envs reads 1.*python -m baselines.koopman"):
+        load_bundle(write(tmp_path, data))
+
+
+def test_a_file_that_is_not_json_is_rejected_on_load(tmp_path):
+    path = tmp_path / "bundle.json"
+    path.write_text("{not json")
+    with pytest.raises(ModelFormatError, match="not valid JSON"):
+        load_bundle(str(path))
+    with pytest.raises(FileNotFoundError, match="does not exist"):
+        load_bundle(str(tmp_path / "missing.json"))
+
+
+def test_a_bundle_with_too_few_models_for_the_env_is_rejected_at_reset(tmp_path):
+    data = shipped_bundle_dict()
+    data["models"] = data["models"][:4]
+    policy = koopman_dmpc_policy(write(tmp_path, data))
+    with pytest.raises(ValueError, match="the Koopman bundle has 4 models but the env has 5 inverters"):
+        rollout(policy, scenario="load_step", preset="paper")
+
+
+def test_a_bundle_identified_at_another_period_is_rejected_at_reset(tmp_path):
+    data = dict(shipped_bundle_dict(), control_period_s=0.05)
+    policy = koopman_dmpc_policy(write(tmp_path, data))
+    with pytest.raises(ValueError, match=r"identified at T_s = 0.05 s but the scenario runs at 0.1 s"):
+        rollout(policy, scenario="load_step", preset="paper")
