@@ -1,0 +1,717 @@
+"""``mg-eval``: run any policy on any scenario, compare policies, regenerate the paper's results.
+
+Usage::
+
+    mg-eval run koopman-dmpc --scenario load_step line_switch --preset paper --seed 0 1 --out results
+    mg-eval compare droop consensus koopman-dmpc --scenario load_step --out results
+    mg-eval reproduce --out results [--preset stressed] [--quick]
+
+POLICY is a name (``droop``, ``consensus``, ``koopman-dmpc``, ``koopman-dmpc-paper``, ``nmpc``), a
+checkpoint file written by ``agents`` (needs the rl extra), or ``module:object`` (a policy, or a
+class or function called with no arguments that returns one). Every policy runs only through the
+Policy protocol and :func:`mg_envs.policy.rollout`.
+
+Koopman-DMPC takes the scenario's ``controller`` block (horizon, weights, voltage box) and the
+shipped models of the preset; when they do not match the plant (another control period, as
+``nmpc_compare``'s 10 ms, or ``--physics paper``), models are fitted afresh (a few seconds).
+
+Files of ``run`` (and of ``compare``), in ``DIR/<policy>/<scenario>_<preset>_seed<N>.*``:
+
+* ``.csv`` / ``.parquet``: one row per control step k = 1..T: ``t_s`` (end of step k), then
+  ``v_``, ``p_``, ``q_``, ``omega_``, ``u_`` per inverter (state at the end of step k; u is the
+  input held during it), ``action_``, ``reward_`` (of step k) and ``lv_`` ((L V)_i at the end).
+* ``.json``: what ran, the events and every metric (keys and units: ``metrics.METRIC_UNITS``).
+* ``.png``: voltages, inputs and reactive powers per inverter; events as dotted lines.
+* ``summary.json``: every run of the policy and the mean over runs.
+
+``compare`` adds ``comparison.json``, ``comparison.csv`` (one row per policy and run) and
+``comparison_<scenario>_<preset>.png``. JSON files are strict JSON: NaN is written as null and an
+infinite value (a settling time that never came) as the string ``"inf"``.
+
+Exit status: 0 success; 1 a runtime error in the inputs (unreadable checkpoint, output folder not
+writable, missing optional dependency, a policy failing during its run); 2 bad arguments
+(argparse's convention; unknown names come with "did you mean"). ``MG_EVAL_DEBUG=1`` re-raises
+runtime errors with their traceback.
+
+Layering (DESIGN §8): this module sits above mg_envs, baselines and agents; baselines and agents
+are imported inside the functions that need them, and torch only through ``agents``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import importlib
+import importlib.util
+import inspect
+import json
+import math
+import os
+import re
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from mg_envs.errors import PresetError, ScenarioError, did_you_mean
+from mg_envs.metrics import METRIC_UNITS, format_table
+from mg_envs.presets import get_preset
+from mg_envs.scenarios import ALIASES, Scenario, load_scenario, shipped_scenarios
+
+PROG = "mg-eval"
+BUILTIN_POLICIES = ("droop", "consensus", "koopman-dmpc", "koopman-dmpc-paper", "nmpc")
+MPC_POLICIES = ("koopman-dmpc", "koopman-dmpc-paper", "nmpc")
+PRESET_NAMES = ("paper", "stressed")
+RL_EXTRA_HINT = "pip install 'mg-envs[rl]'"
+#: Settings of a scenario's ``controller`` block that Koopman-DMPC takes (besides ``horizon``).
+KOOPMAN_SETTINGS = ("q_weight", "r_weight", "s_weight", "v_min_v", "v_max_v")
+#: Koopman-DMPC's horizon when neither --horizon nor the scenario sets one (paper: H_p = 3).
+KOOPMAN_DEFAULT_HORIZON = 3
+CHECKPOINT_SUFFIXES = (".zip", ".pt", ".pth", ".pkl", ".ckpt")
+
+
+class CliError(Exception):
+    """A runtime error in the user's input: one line on stderr, exit status 1."""
+
+    exit_code = 1
+
+
+class UsageError(CliError):
+    """A bad argument: usage and one line on stderr, exit status 2 (argparse's convention)."""
+
+    exit_code = 2
+
+
+def lazy_import(module: str, *names: str):
+    """``module`` or its attributes ``names``, imported at call time.
+
+    For the packages above mg_envs (baselines, agents): mg_envs never imports them at module
+    level (DESIGN §8), and going through importlib keeps even the deferred imports out of
+    mg_envs' import statements.
+    """
+    mod = importlib.import_module(module)
+    if not names:
+        return mod
+    values = tuple(getattr(mod, n) for n in names)
+    return values[0] if len(values) == 1 else values
+
+
+def _one_line(text: object) -> str:
+    return " ".join(str(text).split())
+
+
+# ------------------------------------------------------------------------ policies
+@dataclass(frozen=True)
+class RunSpec:
+    """One episode to run: scenario x preset x seed, with the shared options."""
+
+    scenario: Scenario
+    preset: str
+    seed: int
+    physics: str = "phasor"
+    max_cycles: int | None = None
+    horizon: int | None = None
+
+    @property
+    def key(self) -> str:
+        return f"{self.scenario.name}/{self.preset}/seed{self.seed}"
+
+    @property
+    def stem(self) -> str:
+        return f"{_safe_name(self.scenario.name)}_{self.preset}_seed{self.seed}"
+
+
+@dataclass
+class PolicySource:
+    """A resolved POLICY argument: ``make(run)`` returns the policy object for one run."""
+
+    spec: str
+    label: str
+    make: Callable[[RunSpec], Any]
+    uses_horizon: bool = False
+
+
+def _safe_name(text: str) -> str:
+    return re.sub(r"[^A-Za-z0-9._+-]+", "_", str(text)).strip("_") or "policy"
+
+
+def _is_policy(obj) -> bool:
+    return callable(getattr(obj, "reset", None)) and callable(getattr(obj, "act", None))
+
+
+def _label(policy, fallback: str) -> str:
+    name = getattr(policy, "name", None)
+    return name if isinstance(name, str) and name else fallback
+
+
+class KoopmanModels:
+    """Koopman bundles per (preset, physics, control period): the shipped one when it matches, else fitted."""
+
+    def __init__(self, log: Callable[[str], None] = lambda msg: None):
+        self._cache: dict[tuple, Any] = {}
+        self._log = log
+
+    def get(self, preset: str, physics: str, control_period_s: float):
+        key = (preset, physics, round(float(control_period_s), 12))
+        if key not in self._cache:
+            identify, load_bundle = lazy_import("baselines.koopman", "identify", "load_bundle")
+
+            try:
+                bundle = load_bundle(preset)
+            except (FileNotFoundError, ValueError):
+                bundle = None
+            if (bundle is None or bundle.physics != physics
+                    or abs(bundle.control_period_s - control_period_s) > 1e-12):
+                shipped = "none" if bundle is None else f"{bundle.physics}, T_s = {bundle.control_period_s:g} s"
+                self._log(f"fitting Koopman models for preset {preset}, physics {physics}, "
+                          f"T_s = {control_period_s:g} s (shipped models: {shipped})")
+                bundle = identify(preset, physics=physics, control_period_s=float(control_period_s))
+            self._cache[key] = bundle
+        return self._cache[key]
+
+
+def _koopman_source(spec: str, models: KoopmanModels) -> PolicySource:
+    formulation = "paper" if spec == "koopman-dmpc-paper" else "offset_free"
+
+    def make(run: RunSpec):
+        koopman_dmpc_policy = lazy_import("baselines.koopman_dmpc", "koopman_dmpc_policy")
+        block = run.scenario.controller
+        horizon = run.horizon or int(block.get("horizon", KOOPMAN_DEFAULT_HORIZON))
+        settings = {k: float(block[k]) for k in KOOPMAN_SETTINGS if k in block}
+        bundle = models.get(run.preset, run.physics, run.scenario.control_period_s)
+        return koopman_dmpc_policy(bundle, horizon=horizon, formulation=formulation, **settings)
+
+    return PolicySource(spec, spec, make, uses_horizon=True)
+
+
+def _builtin_source(spec: str, models: KoopmanModels) -> PolicySource:
+    if spec == "droop":
+        droop_policy = lazy_import("baselines.droop", "droop_policy")
+        return PolicySource(spec, spec, lambda run: droop_policy())
+    if spec == "consensus":
+        consensus_policy = lazy_import("baselines.consensus", "consensus_policy")
+        return PolicySource(spec, spec, lambda run: consensus_policy())
+    if spec == "nmpc":
+        try:
+            nmpc_policy = lazy_import("baselines.nmpc", "nmpc_policy")
+        except (ImportError, AttributeError) as exc:
+            raise CliError(f"policy 'nmpc' is not available: baselines.nmpc cannot be imported "
+                           f"({_one_line(exc)}); use another policy or update mg-envs") from None
+        # None lets the NMPC take the scenario's controller block (H, Q, R, box)
+        return PolicySource(spec, spec, lambda run: nmpc_policy(horizon=run.horizon), uses_horizon=True)
+    return _koopman_source(spec, models)
+
+
+def _checkpoint_source(spec: str, path: Path) -> PolicySource:
+    try:
+        load_policy = lazy_import("agents", "load_policy")
+    except (ImportError, AttributeError) as exc:
+        raise CliError(f"policy {spec}: loading a checkpoint needs the agents package with torch "
+                       f"and stable-baselines3: {RL_EXTRA_HINT} ({_one_line(exc)})") from None
+    try:
+        policy = load_policy(path)
+    except ImportError as exc:
+        raise CliError(f"cannot load checkpoint {spec}: {_one_line(exc)}; install the rl extra: {RL_EXTRA_HINT}") from None
+    except Exception as exc:  # noqa: BLE001 - any failure of a third-party loader is a bad file
+        raise CliError(f"cannot load checkpoint {spec}: {_one_line(exc) or type(exc).__name__}") from None
+    if not _is_policy(policy):
+        raise CliError(f"checkpoint {spec}: agents.load_policy returned {type(policy).__name__}, which has no "
+                       "reset(context) / act(observations)")
+    return PolicySource(spec, _label(policy, path.stem), lambda run: policy)
+
+
+def _module_object_source(spec: str) -> PolicySource:
+    module_name, _, attr = spec.partition(":")
+    if not module_name or not attr:
+        raise UsageError(f"policy {spec!r}: expected module:object, e.g. mypackage.policies:MyPolicy")
+    try:
+        module = importlib.import_module(module_name)
+    except ModuleNotFoundError as exc:
+        if exc.name and (module_name == exc.name or module_name.startswith(exc.name + ".")):
+            raise UsageError(f"policy {spec!r}: no module named {module_name!r}; is its folder on "
+                             "PYTHONPATH (or is it installed)?") from None
+        raise CliError(f"policy {spec!r}: importing {module_name} failed: {_one_line(exc)}") from None
+    except Exception as exc:  # noqa: BLE001 - the user's module may fail in any way
+        raise CliError(f"policy {spec!r}: importing {module_name} failed: {type(exc).__name__}: {_one_line(exc)}") from None
+    obj = module
+    for part in attr.split("."):
+        if not hasattr(obj, part):
+            names = [n for n in dir(obj) if not n.startswith("_")]
+            raise UsageError(f"policy {spec!r}: {module_name} has no attribute {part!r}{did_you_mean(part, names)}")
+        obj = getattr(obj, part)
+    if not inspect.isclass(obj) and _is_policy(obj):
+        policy = obj
+    elif callable(obj):
+        try:
+            policy = obj()
+        except Exception as exc:  # noqa: BLE001
+            raise CliError(f"policy {spec!r}: calling {attr}() with no arguments failed: "
+                           f"{type(exc).__name__}: {_one_line(exc)}") from None
+    else:
+        raise UsageError(f"policy {spec!r}: {attr} is a {type(obj).__name__}, not a policy, class or function")
+    if not _is_policy(policy):
+        raise UsageError(f"policy {spec!r}: {type(policy).__name__} is not a policy; it needs methods "
+                         "reset(context) and act(observations) (see mg_envs.policy.Policy)")
+    return PolicySource(spec, _label(policy, attr.split(".")[-1]), lambda run: policy)
+
+
+def resolve_policy(spec: str, models: KoopmanModels | None = None) -> PolicySource:
+    """Turn a POLICY argument into a :class:`PolicySource`; raises UsageError / CliError."""
+    models = models or KoopmanModels()
+    if spec in BUILTIN_POLICIES:
+        return _builtin_source(spec, models)
+    path = Path(spec)
+    if path.is_file():
+        return _checkpoint_source(spec, path)
+    if path.is_dir():
+        raise UsageError(f"policy {spec!r} is a folder; pass a checkpoint file")
+    if ":" in spec:
+        return _module_object_source(spec)
+    if os.sep in spec or "/" in spec or path.suffix in CHECKPOINT_SUFFIXES:
+        raise UsageError(f"checkpoint file {spec} does not exist")
+    raise UsageError(f"unknown policy {spec!r}{did_you_mean(spec, BUILTIN_POLICIES)}; expected one of "
+                     f"{', '.join(BUILTIN_POLICIES)}, a checkpoint file or module:object")
+
+
+def _unique_labels(sources: list[PolicySource]) -> None:
+    seen: dict[str, int] = {}
+    for src in sources:
+        n = seen.get(src.label, 0)
+        seen[src.label] = n + 1
+        if n:
+            src.label = f"{src.label}-{n + 1}"
+
+
+# ------------------------------------------------------------------------ arguments
+def _validate_scenarios(names: Sequence[str]) -> list[Scenario]:
+    out = []
+    for name in names:
+        try:
+            out.append(load_scenario(name))
+        except ScenarioError as exc:
+            raise UsageError(_one_line(exc)) from None
+    return out
+
+
+def _validate_presets(names: Sequence[str]) -> list[str]:
+    for name in names:
+        if name not in PRESET_NAMES:
+            raise UsageError(f"unknown preset {name!r}{did_you_mean(name, PRESET_NAMES)}; expected one of "
+                             f"{', '.join(PRESET_NAMES)}")
+        try:
+            get_preset(name)
+        except PresetError as exc:
+            raise UsageError(_one_line(exc)) from None
+    return list(names)
+
+
+def ensure_writable_dir(path: str | Path) -> Path:
+    """Create ``path`` (with parents) and prove it writable with a temporary file; CliError if not."""
+    path = Path(path)
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except FileExistsError:
+        raise CliError(f"output folder {path} exists and is not a folder; choose another with --out") from None
+    except OSError as exc:
+        raise CliError(f"cannot create output folder {path}: {exc.strerror or exc}; choose another with --out") from None
+    if not path.is_dir():
+        raise CliError(f"output folder {path} is not a folder; choose another with --out")
+    try:
+        with tempfile.NamedTemporaryFile(dir=path, prefix=".mg-eval-write-test-"):
+            pass
+    except OSError as exc:
+        raise CliError(f"output folder {path} is not writable ({exc.strerror or exc}); choose another with --out") from None
+    return path
+
+
+def _positive_int(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1 but got {text!r}") from None
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1 but got {value}")
+    return value
+
+
+def _seed(text: str) -> int:
+    try:
+        value = int(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"expected an integer seed >= 0 but got {text!r}") from None
+    if value < 0:
+        raise argparse.ArgumentTypeError(f"expected an integer seed >= 0 but got {value}")
+    return value
+
+
+def _parquet_writer() -> Callable[[Path, list[str], np.ndarray], None]:
+    if importlib.util.find_spec("pyarrow") is not None:
+        def write(path, names, data):
+            import pyarrow as pa
+            import pyarrow.parquet as pq
+
+            pq.write_table(pa.table({n: data[:, j] for j, n in enumerate(names)}), str(path))
+        return write
+    if importlib.util.find_spec("pandas") is not None and importlib.util.find_spec("fastparquet") is not None:
+        def write(path, names, data):
+            import pandas as pd
+
+            pd.DataFrame(data, columns=names).to_parquet(path, engine="fastparquet")
+        return write
+    raise CliError("--format parquet needs pyarrow (pip install pyarrow) or pandas with fastparquet; "
+                   "or use --format csv")
+
+
+# ------------------------------------------------------------------------ output files
+def json_safe(obj):
+    """``obj`` as strict JSON values: NaN -> None, +-inf -> "inf" / "-inf", numpy -> Python."""
+    if isinstance(obj, dict):
+        return {str(k): json_safe(v) for k, v in obj.items()}
+    if isinstance(obj, (list, tuple)):
+        return [json_safe(v) for v in obj]
+    if isinstance(obj, np.ndarray):
+        return json_safe(obj.tolist())
+    if isinstance(obj, (bool, np.bool_)):
+        return bool(obj)
+    if isinstance(obj, (int, np.integer)):
+        return int(obj)
+    if isinstance(obj, (float, np.floating)):
+        x = float(obj)
+        if math.isnan(x):
+            return None
+        if math.isinf(x):
+            return "inf" if x > 0 else "-inf"
+        return x
+    if isinstance(obj, Path):
+        return str(obj)
+    return obj
+
+
+def write_json(path: Path, data) -> Path:
+    path.write_text(json.dumps(json_safe(data), indent=1, allow_nan=False) + "\n")
+    return path
+
+
+def trajectory_columns(traj) -> tuple[list[str], np.ndarray]:
+    """Column names and the (T, n_columns) table of a Trajectory, one row per control step 1..T."""
+    n = traj.actions.shape[0]
+    blocks = [("v", traj.v[1:n + 1]), ("p", traj.p[1:n + 1]), ("q", traj.q[1:n + 1]),
+              ("omega", traj.omega[1:n + 1]), ("u", traj.u[1:n + 1]), ("action", traj.actions),
+              ("reward", traj.rewards), ("lv", traj.lv[1:n + 1])]
+    names = ["t_s"] + [f"{key}_{agent}" for key, _ in blocks for agent in traj.agents]
+    data = np.column_stack([traj.t_s[1:n + 1]] + [arr for _, arr in blocks]) if n else np.zeros((0, len(names)))
+    return names, data
+
+
+def write_signals(traj, path: Path, fmt: str = "csv") -> Path:
+    """Write the per-step signals of ``traj`` as CSV (or parquet); see :func:`trajectory_columns`."""
+    names, data = trajectory_columns(traj)
+    if fmt == "parquet":
+        _parquet_writer()(path, names, data)
+    else:
+        np.savetxt(path, data, delimiter=",", header=",".join(names), comments="", fmt="%.10g")
+    return path
+
+
+def run_record(traj, metrics: dict, *, label: str, spec: str, run: RunSpec, files: dict) -> dict:
+    """The JSON description of one run."""
+    from mg_envs import __version__
+
+    return {
+        "policy": label, "policy_spec": spec, "scenario": traj.scenario, "preset": traj.preset,
+        "physics": traj.physics, "seed": traj.seed, "max_cycles": run.max_cycles,
+        "horizon": run.horizon, "n_steps": int(traj.actions.shape[0]),
+        "control_period_s": float(traj.t_s[1] - traj.t_s[0]) if len(traj.t_s) > 1 else None,
+        "failure": traj.failure, "events": [{"t_s": t, "label": e} for t, e in traj.events],
+        "metrics": metrics, "files": files, "mg_envs_version": __version__,
+    }
+
+
+def mean_metrics(metrics: Sequence[dict]) -> dict:
+    """Mean over runs of metrics dicts: floats averaged, ``failed`` any, lists element-wise."""
+    out: dict[str, Any] = {}
+    if not metrics:
+        return out
+    for key in metrics[0]:
+        values = [m.get(key) for m in metrics]
+        if all(isinstance(v, (bool, np.bool_)) for v in values):
+            out[key] = bool(any(values))
+        elif all(isinstance(v, (list, tuple)) for v in values):
+            lengths = {len(v) for v in values}
+            out[key] = np.mean(np.array(values, dtype=float), axis=0).tolist() if len(lengths) == 1 else None
+        elif all(isinstance(v, (int, float, np.integer, np.floating)) for v in values):
+            x = float(np.mean(np.array(values, dtype=float)))
+            out[key] = int(x) if all(isinstance(v, (int, np.integer)) for v in values) and x.is_integer() else x
+        else:
+            out[key] = None
+    return out
+
+
+# ------------------------------------------------------------------------ running
+@dataclass
+class RunResult:
+    source: PolicySource
+    run: RunSpec
+    traj: Any
+    metrics: dict
+    record: dict
+
+
+def _run_all(sources: list[PolicySource], runs: list[RunSpec], out: Path, *, fmt: str, plots: bool,
+             progress: bool, per_run_plots: bool = True) -> list[RunResult]:
+    from mg_envs.policy import rollout
+
+    results = []
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(sources) * len(runs), desc="runs", unit="run")
+    try:
+        for src in sources:
+            folder = out / _safe_name(src.label)
+            folder.mkdir(parents=True, exist_ok=True)
+            for run in runs:
+                where = f"{src.label} on {run.key}"
+                try:
+                    policy = src.make(run)
+                    traj = rollout(policy, seed=run.seed, progress=progress, scenario=run.scenario,
+                                   preset=run.preset, physics=run.physics, max_cycles=run.max_cycles)
+                    metrics = traj.metrics()
+                except CliError:
+                    raise
+                except Exception as exc:  # noqa: BLE001 - a policy may fail in any way; say where
+                    if os.environ.get("MG_EVAL_DEBUG"):
+                        raise
+                    raise CliError(f"{where}: {type(exc).__name__}: {_one_line(exc)}") from None
+                ext = "parquet" if fmt == "parquet" else "csv"
+                files = {"signals": f"{run.stem}.{ext}", "metrics": f"{run.stem}.json"}
+                write_signals(traj, folder / files["signals"], fmt)
+                if plots and per_run_plots:
+                    from mg_envs.plots import plot_trajectory
+
+                    files["plot"] = f"{run.stem}.png"
+                    plot_trajectory(traj, folder / files["plot"], title=f"{src.label} on {run.key} ({run.physics})")
+                record = run_record(traj, metrics, label=src.label, spec=src.spec, run=run, files=files)
+                write_json(folder / files["metrics"], {**record, "metric_units": METRIC_UNITS})
+                results.append(RunResult(src, run, traj, metrics, record))
+                if bar is not None:
+                    bar.update(1)
+    finally:
+        if bar is not None:
+            bar.close()
+    for src in sources:
+        mine = [r for r in results if r.source is src]
+        write_json(out / _safe_name(src.label) / "summary.json", {
+            "policy": src.label, "policy_spec": src.spec, "runs": [r.record for r in mine],
+            "mean": mean_metrics([r.metrics for r in mine]), "metric_units": METRIC_UNITS,
+        })
+    return results
+
+
+def _prepare(args, policies: Sequence[str], log) -> tuple[list[PolicySource], list[RunSpec], Path]:
+    scenarios = _validate_scenarios(args.scenario)
+    presets = _validate_presets(args.preset)
+    models = KoopmanModels(log)
+    sources = [resolve_policy(p, models) for p in policies]
+    _unique_labels(sources)
+    if args.horizon is not None:
+        ignored = [s.label for s in sources if not s.uses_horizon]
+        if ignored:
+            log(f"note: --horizon applies to MPC policies only; ignored for {', '.join(ignored)}")
+    runs = [RunSpec(sc, preset, seed, args.physics, args.max_cycles, args.horizon)
+            for sc in scenarios for preset in presets for seed in args.seed]
+    out = ensure_writable_dir(args.out)
+    if args.format == "parquet":
+        _parquet_writer()
+    if not args.no_plots:
+        from mg_envs.plots import require_matplotlib
+
+        try:
+            require_matplotlib()
+        except ImportError as exc:
+            raise CliError(_one_line(exc)) from None
+    return sources, runs, out
+
+
+def _logger(quiet: bool) -> Callable[[str], None]:
+    if quiet:
+        return lambda msg: None
+    return lambda msg: print(msg, file=sys.stderr)
+
+
+def cmd_run(args) -> int:
+    log = _logger(args.quiet)
+    sources, runs, out = _prepare(args, [args.policy], log)
+    results = _run_all(sources, runs, out, fmt=args.format, plots=not args.no_plots, progress=not args.quiet)
+    src = sources[0]
+    print(f"policy: {src.label} ({args.physics} physics)")
+    print(format_table({r.run.key: r.metrics for r in results}))
+    log(f"wrote {len(results)} run(s) to {out / _safe_name(src.label)}")
+    return 0
+
+
+def _comparison_rows(results: list[RunResult]) -> tuple[list[str], list[list]]:
+    keys = list(METRIC_UNITS)
+    header = ["policy", "scenario", "preset", "physics", "seed", *keys]
+    rows = []
+    for r in results:
+        cells = []
+        for k in keys:
+            v = json_safe(r.metrics.get(k))
+            cells.append(" ".join(str(x) for x in v) if isinstance(v, list) else ("" if v is None else v))
+        rows.append([r.source.label, r.traj.scenario, r.run.preset, r.run.physics, r.run.seed, *cells])
+    return header, rows
+
+
+def cmd_compare(args) -> int:
+    log = _logger(args.quiet)
+    sources, runs, out = _prepare(args, args.policies, log)
+    results = _run_all(sources, runs, out, fmt=args.format, plots=not args.no_plots,
+                       progress=not args.quiet, per_run_plots=False)
+    groups: dict[tuple[str, str], list[RunResult]] = {}
+    for r in results:
+        groups.setdefault((r.run.scenario.name, r.run.preset), []).append(r)
+    tables, figures = {}, {}
+    for (scenario, preset), group in groups.items():
+        table = {src.label: mean_metrics([r.metrics for r in group if r.source is src]) for src in sources}
+        key = f"{scenario}/{preset}"
+        tables[key] = table
+        seeds = sorted({r.run.seed for r in group})
+        print(f"== {key} ({args.physics} physics; mean over seed{'s' if len(seeds) > 1 else ''} "
+              f"{', '.join(map(str, seeds))}) ==")
+        print(format_table(table))
+        print()
+        if not args.no_plots:
+            from mg_envs.plots import plot_comparison
+
+            first = {r.source.label: r.traj for r in group if r.run.seed == seeds[0]}
+            name = f"comparison_{_safe_name(scenario)}_{preset}.png"
+            plot_comparison(first, out / name, title=f"{key} ({args.physics}, seed {seeds[0]})")
+            figures[key] = name
+    header, rows = _comparison_rows(results)
+    with open(out / "comparison.csv", "w", newline="") as fh:
+        writer = csv.writer(fh)
+        writer.writerow(header)
+        writer.writerows(rows)
+    write_json(out / "comparison.json", {
+        "policies": [{"label": s.label, "spec": s.spec} for s in sources],
+        "scenarios": sorted({r.run.scenario.name for r in results}), "presets": list(args.preset),
+        "seeds": list(args.seed), "physics": args.physics, "tables": tables, "figures": figures,
+        "runs": [r.record for r in results], "metric_units": METRIC_UNITS,
+    })
+    log(f"wrote comparison.json, comparison.csv and {len(figures)} figure(s) to {out}")
+    return 0
+
+
+def cmd_reproduce(args) -> int:
+    _validate_presets([args.preset])
+    out = ensure_writable_dir(args.out)
+    from mg_envs.plots import require_matplotlib
+
+    try:
+        require_matplotlib()
+    except ImportError as exc:
+        raise CliError(f"reproduce writes figures: {_one_line(exc)}") from None
+    from mg_envs.reproduce import ReproduceSettings, reproduce
+
+    settings = ReproduceSettings.make(preset=args.preset, quick=args.quick, physics=args.physics, seed=args.seed)
+    t0 = time.perf_counter()
+    report = reproduce(out, settings, progress=not args.quiet, log=_logger(args.quiet))
+    print(f"report: {report} (reproduce took {time.perf_counter() - t0:.1f} s)")
+    return 0
+
+
+# ------------------------------------------------------------------------ parser
+def _add_common(p: argparse.ArgumentParser) -> None:
+    scen = ", ".join(shipped_scenarios() + list(ALIASES))
+    p.add_argument("--scenario", nargs="+", default=["load_step"], metavar="S",
+                   help=f"scenario names or JSON files (default: load_step); shipped: {scen}")
+    p.add_argument("--preset", nargs="+", default=["paper"], metavar="P",
+                   help=f"parameter presets: {', '.join(PRESET_NAMES)} (default: paper)")
+    p.add_argument("--seed", nargs="+", type=_seed, default=[0], metavar="N", help="reset seeds (default: 0)")
+    p.add_argument("--physics", choices=("phasor", "paper"), default="phasor",
+                   help="phasor: full droop model (default); paper: the paper's voltage-only model")
+    p.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
+                   help="output folder, created if missing (default: results)")
+    p.add_argument("--format", choices=("csv", "parquet"), default="csv",
+                   help="per-step signals file format (parquet needs pyarrow; default: csv)")
+    p.add_argument("--horizon", type=_positive_int, default=None, metavar="H",
+                   help="prediction horizon H_p of MPC policies (default: the scenario's, else 3 for "
+                        "Koopman-DMPC and 10 for NMPC)")
+    p.add_argument("--max-cycles", type=_positive_int, default=None, metavar="K",
+                   help="stop each episode after K control steps (default: the scenario's duration)")
+    p.add_argument("--no-plots", action="store_true", help="do not write PNG figures")
+    p.add_argument("--quiet", action="store_true", help="no progress bars or notes (the table still prints)")
+
+
+def build_parser() -> argparse.ArgumentParser:
+    policies = ", ".join(BUILTIN_POLICIES)
+    parser = argparse.ArgumentParser(
+        prog=PROG, description="Evaluate voltage-control policies on the mg-envs microgrid and "
+                               "regenerate the paper's results.",
+        epilog="Run 'mg-eval COMMAND --help' for the options of a command.")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True)
+    policy_help = (f"one of {policies}; a checkpoint file (needs {RL_EXTRA_HINT}); or module:object "
+                   "(a policy, or a class/function returning one)")
+
+    p_run = sub.add_parser("run", help="run one policy on every scenario x preset x seed",
+                           description="Run one policy on every scenario x preset x seed; print the metrics "
+                                       "table and write signals, metrics and plots to DIR/<policy>/.")
+    p_run.add_argument("policy", metavar="POLICY", help=policy_help)
+    _add_common(p_run)
+    p_run.set_defaults(handler=cmd_run, subparser=p_run)
+
+    p_cmp = sub.add_parser("compare", help="run several policies on the same scenarios and seeds",
+                           description="Run several policies on the same scenarios, presets and seeds; print "
+                                       "one table per scenario with the policies side by side; write "
+                                       "comparison.json/.csv, overlaid plots and every run's files.")
+    p_cmp.add_argument("policies", nargs="+", metavar="POLICY", help=policy_help)
+    _add_common(p_cmp)
+    p_cmp.set_defaults(handler=cmd_compare, subparser=p_cmp)
+
+    p_rep = sub.add_parser("reproduce", help="regenerate the paper's results and report.md",
+                           description="Identify the Koopman models afresh, rerun every experiment of the "
+                                       "paper this project can, and write figures, results.json and "
+                                       "report.md (each result next to the paper's) into DIR.")
+    p_rep.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
+                       help="output folder (default: results)")
+    p_rep.add_argument("--preset", default="paper", metavar="P", help="paper (default) or stressed")
+    p_rep.add_argument("--physics", choices=("phasor", "paper"), default="phasor", help="plant model (default: phasor)")
+    p_rep.add_argument("--seed", type=_seed, default=0, metavar="N", help="seed of data and episodes (default: 0)")
+    p_rep.add_argument("--quick", action="store_true",
+                       help="same code path on fewer identification windows, shorter episodes and fewer "
+                            "horizons (for tests; numbers are not the paper's)")
+    p_rep.add_argument("--quiet", action="store_true", help="no progress bars or notes")
+    p_rep.set_defaults(handler=cmd_reproduce, subparser=p_rep)
+    return parser
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """Entry point of ``mg-eval``; returns the exit status (see the module docstring)."""
+    parser = build_parser()
+    try:
+        args = parser.parse_args(argv)
+    except SystemExit as exc:  # --help (0) or a bad argument (2): argparse has printed the message
+        return exc.code if isinstance(exc.code, int) else (0 if exc.code is None else 2)
+    try:
+        return int(args.handler(args))
+    except UsageError as exc:
+        args.subparser.print_usage(sys.stderr)
+        print(f"{args.subparser.prog}: error: {_one_line(exc)}", file=sys.stderr)
+        return exc.exit_code
+    except CliError as exc:
+        print(f"{PROG}: error: {_one_line(exc)}", file=sys.stderr)
+        return exc.exit_code
+    except KeyboardInterrupt:
+        print(f"{PROG}: interrupted", file=sys.stderr)
+        return 130
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
