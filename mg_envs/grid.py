@@ -188,6 +188,14 @@ def grid_from_dict(data: dict[str, Any], source: str = "<dict>") -> Grid:
         str(g): tuple((int(a), int(b)) for a, b in edges)
         for g, edges in data["comm_graphs"].items()
     }
+    try:
+        return _grid(data, lines, graphs)
+    except GridError as exc:
+        msg = str(exc)
+        raise GridError(msg if msg.startswith(source) else f"{source}: {msg}") from None
+
+
+def _grid(data: dict[str, Any], lines: list[Line], graphs: dict) -> Grid:
     return Grid(
         name=str(data["name"]),
         n_buses=int(data["n_buses"]),

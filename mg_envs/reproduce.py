@@ -30,6 +30,7 @@ from __future__ import annotations
 
 import datetime as _dt
 import json
+import os
 import math
 import time
 from collections.abc import Callable
@@ -38,7 +39,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mg_envs.cli import json_safe, lazy_import, write_signals
+from mg_envs.cli import json_safe, write_signals
+from mg_envs.cli_policies import lazy_import
 from mg_envs.metrics import format_table
 
 #: Numbers printed in the paper, for the report.
@@ -113,9 +115,12 @@ class _Ctx:
     results: dict = field(default_factory=dict)
     figures: Path = None  # type: ignore[assignment]
     runs: Path = None  # type: ignore[assignment]
+    report: Path = None  # type: ignore[assignment]
 
     def fig(self, name: str) -> tuple[Path, str]:
-        return self.figures / name, f"figures/{name}"
+        """The figure's path and its link relative to the report."""
+        path = self.figures / name
+        return path, Path(os.path.relpath(path, self.report.parent)).as_posix()
 
 
 def _md_table(header: list[str], rows: list[list]) -> list[str]:
@@ -588,7 +593,6 @@ def _summary_rows(r: dict) -> list[list]:
                      f"inverter 1: {f1[0]['n_zero']} zero, {f1[0]['n_near_one']} close to one, {f1[0]['n_at_one']} at one"])
     for key in ("e_load_step", "f_line_switch", "g_comm_change"):
         if key in r:
-            m = r[key]["metrics"]
             ex = r[key]["extra"]
             rows.append([f"({key[0]}) {key[2:]}", PAPER_CLAIMS[key[2:]],
                          f"Koopman-DMPC: settling to ±{TIGHT_BAND_FRAC * 100:g} % "
@@ -625,20 +629,27 @@ def _write_report(ctx: _Ctx, sections: list[Section], elapsed_s: float) -> Path:
     lines += ["## Summary", "", *_md_table(["item", "paper", "ours"], _summary_rows(ctx.results)), ""]
     for sec in sections:
         lines += [f"## {sec.title}", "", f"**Paper:** {sec.paper}", "", *sec.body, ""]
-    path = ctx.out / "report.md"
-    path.write_text("\n".join(lines))
+    path = ctx.report
+    path.write_text("\n".join(lines) + "\n")
     return path
 
 
 def reproduce(out, settings: ReproduceSettings | None = None, *, progress: bool = True,
-              log: Callable[[str], None] = print) -> Path:
-    """Run every item of the module docstring into ``out``; returns the path of ``report.md``."""
+              log: Callable[[str], None] = print, report: str | Path | None = None) -> Path:
+    """Run every item of the module docstring into ``out``; returns the path of the report.
+
+    ``report`` is where the Markdown report goes (default ``out/report.md``); its figure links
+    are relative to it (``mg-eval reproduce --out docs/results --report docs/results.md``
+    regenerates the checked-in docs/results.md).
+    """
     t0 = time.perf_counter()
     settings = settings or ReproduceSettings()
     out = Path(out)
     ctx = _Ctx(settings, out, progress, log)
     ctx.figures = out / "figures"
     ctx.runs = out / "runs"
+    ctx.report = Path(report) if report is not None else out / "report.md"
+    ctx.report.parent.mkdir(parents=True, exist_ok=True)
     ctx.figures.mkdir(parents=True, exist_ok=True)
     ctx.runs.mkdir(parents=True, exist_ok=True)
     stages = ["identification", "a", "b", "c", "d", "e", "f", "g", "h", "i"]
@@ -693,5 +704,5 @@ def reproduce(out, settings: ReproduceSettings | None = None, *, progress: bool 
     (out / "results.json").write_text(json.dumps(json_safe(ctx.results), indent=1, allow_nan=False) + "\n")
     report = _write_report(ctx, sections, elapsed)
     n_fig = sum(len(sec.figures) for sec in sections)
-    log(f"reproduce: {n_fig} figures, results.json and report.md in {out} ({elapsed:.1f} s)")
+    log(f"reproduce: {n_fig} figures and results.json in {out}, report {ctx.report} ({elapsed:.1f} s)")
     return report

@@ -20,7 +20,6 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-import numpy as np
 
 from mg_envs.errors import ScenarioError, did_you_mean, reject_unknown_keys
 
@@ -333,8 +332,8 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
     try:
         return Scenario(
             name=name,
-            duration_s=_number(data.get("duration_s", 10.0), f"{source}: duration_s", 0.0),
-            control_period_s=_number(data.get("control_period_s", 0.1), f"{source}: control_period_s", 0.0),
+            duration_s=_number(data.get("duration_s", 10.0), f"{source}: duration_s"),
+            control_period_s=_number(data.get("control_period_s", 0.1), f"{source}: control_period_s"),
             description=str(data.get("description", "")),
             paper_section=str(data.get("paper_section", "")),
             default_load=default,
@@ -350,7 +349,8 @@ def scenario_from_dict(data: dict[str, Any], source: str = "<dict>") -> Scenario
             controller=dict(controller),
         )
     except ScenarioError as exc:
-        raise ScenarioError(f"{source}: {exc}") from None
+        msg = str(exc)
+        raise ScenarioError(msg if msg.startswith(source) else f"{source}: {msg}") from None
 
 
 def _random_spec(data: dict, where: str) -> RandomSpec:

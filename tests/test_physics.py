@@ -11,9 +11,10 @@ import math
 import numpy as np
 import pytest
 
-from mg_envs import microgrid_v0
-from mg_envs.core import DEFAULT_MAX_SUBSTEP_S, MicrogridCore
+from mg_envs import microgrid_v0, physics
+from mg_envs.core import MicrogridCore
 from mg_envs.grid import grid_from_dict, load_grid
+from mg_envs.gym_env import MicrogridEnv
 from mg_envs.network import reduce_network
 from mg_envs.physics import HAVE_NUMBA, PARALLEL_MIN_ROWS, bus_powers, rk4_step
 from mg_envs.presets import get_preset
@@ -208,59 +209,67 @@ def test_paper_physics_holds_angles_and_uses_the_voltage_only_q():
 RK4_SCENARIOS = ["load_step", "line_switch", "comm_change", "nmpc_compare", "random_train"]
 #: a fixed, non-zero action per inverter, of both signs and up to full scale
 FIXED_ACTION = np.array([[0.5, -0.3, 0.8, 1.0, -1.0]])
+#: actions redrawn at random every control step (the worst case for the integrator)
+JUMPING_ACTIONS = np.random.default_rng(0).uniform(-1, 1, (300, 1, N_INV))
+ACTIONS = {
+    "zero": lambda k: np.zeros((1, N_INV)),
+    "fixed": lambda k: FIXED_ACTION,
+    "jumping": lambda k: JUMPING_ACTIONS[k],
+}
 
 
-def _voltage_trajectory(scenario, preset, substep_s, action, seconds=6.0):
-    core = MicrogridCore(1, scenario=scenario, preset=preset, max_substep_s=substep_s)
+def _voltage_trajectory(scenario, preset, substep_s=None, action=ACTIONS["zero"], seconds=6.0):
+    """V (steps, n_inv) over the first ``seconds``; ``substep_s=None`` uses the env's default."""
+    kw = {} if substep_s is None else {"max_substep_s": substep_s}
+    core = MicrogridCore(1, scenario=scenario, preset=preset, **kw)
     core.reset_row(0, seed=1234)
     steps = min(core.max_cycles, int(round(seconds / core.dt)))
     out = np.empty((steps, N_INV))
     for k in range(steps):
         core.step(action(k))
         out[k] = core.v[0]
-    return out
+    return out, core.dt / core.n_sub
 
 
+@pytest.mark.parametrize("action", sorted(ACTIONS))
 @pytest.mark.parametrize("preset", ["paper", "stressed"])
 @pytest.mark.parametrize("scenario", RK4_SCENARIOS)
-def test_default_substep_is_within_1e6_volt_of_a_1ms_reference(scenario, preset):
-    assert DEFAULT_MAX_SUBSTEP_S <= 0.01
-    for action in (lambda k: np.zeros((1, N_INV)), lambda k: FIXED_ACTION):
-        ref = _voltage_trajectory(scenario, preset, 0.001, action)
-        got = _voltage_trajectory(scenario, preset, DEFAULT_MAX_SUBSTEP_S, action)
-        assert ref.shape[0] >= 60 or scenario == "nmpc_compare"  # includes t = 5 s (or the whole 3 s)
-        err = np.abs(got - ref).max()
-        assert err < 1e-6, f"{scenario}/{preset}: {err:.2e} V"
-        assert err > 0  # the two runs really used different substeps
+def test_default_substep_is_within_1e6_volt_of_a_1ms_reference(scenario, preset, action):
+    """DESIGN §2 Time: < 1e-6 V against a 1 ms RK4 reference, flat-start transient included,
+    over the first 6 s (the event at 5 s included; nmpc_compare runs 3 s)."""
+    ref, h_ref = _voltage_trajectory(scenario, preset, 0.001, ACTIONS[action])
+    got, h = _voltage_trajectory(scenario, preset, None, ACTIONS[action])
+    assert h_ref == pytest.approx(0.001) and 0.001 < h <= 0.01
+    assert ref.shape[0] >= 60 or scenario == "nmpc_compare"
+    err = np.abs(got - ref).max()
+    assert err < 1e-6, f"{scenario}/{preset}/{action}: {err:.2e} V with a {h * 1e3:.2f} ms substep"
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "DESIGN §2 Time: <1e-6 V against a 1 ms reference on every scenario and preset; with "
-    "actions redrawn every control step the default 5 ms substep gives ~5e-6 V on the stressed "
-    "preset (2.5 ms gives ~3e-7 V)"))
-def test_default_substep_accuracy_holds_for_actions_that_change_every_step():
-    actions = np.random.default_rng(0).uniform(-1, 1, (60, 1, N_INV))
-    ref = _voltage_trajectory("load_step", "stressed", 0.001, lambda k: actions[k])
-    got = _voltage_trajectory("load_step", "stressed", DEFAULT_MAX_SUBSTEP_S, lambda k: actions[k])
-    assert np.abs(got - ref).max() < 1e-6
+def test_a_5ms_substep_is_not_enough_on_the_stressed_preset():
+    """Guards the test above: it can fail (5 ms with jumping actions is ~5e-6 V off)."""
+    ref, _ = _voltage_trajectory("load_step", "stressed", 0.001, ACTIONS["jumping"], seconds=1.0)
+    got, _ = _voltage_trajectory("load_step", "stressed", 0.005, ACTIONS["jumping"], seconds=1.0)
+    assert np.abs(got - ref).max() > 1e-6
 
 
 # --------------------------------------------------------------------------- numba kernel
-def _random_batch(rows, seed):
+def _random_batch(rows, seed, n_networks=8):
+    """Random states, inputs and (n_networks distinct, tiled) reduced networks for ``rows`` rows."""
     rng = np.random.default_rng(seed)
     core = MicrogridCore(1)
     theta = rng.uniform(-math.pi, math.pi, (rows, N_INV))
     grid = core.grid
-    g = np.empty((rows, N_INV, N_INV))
-    b = np.empty((rows, N_INV, N_INV))
-    for r in range(rows):
+    g = np.empty((n_networks, N_INV, N_INV))
+    b = np.empty((n_networks, N_INV, N_INV))
+    for r in range(n_networks):
         load = rng.uniform(0, 3000, grid.n_buses)
         red = reduce_network(grid, rng.random(grid.n_lines) > 0.1, load, 0.5 * load, float(core.v_ref[0]))
         g[r], b[r] = red.y_red.real, red.y_red.imag
+    pick = np.arange(rows) % n_networks
     state = (np.cos(theta), np.sin(theta), rng.normal(0, 0.5, (rows, N_INV)),
              rng.uniform(0.9, 1.1, (rows, N_INV)) * core.v_ref)
     u = rng.uniform(-17, 17, (rows, N_INV))
-    return state, u, g, b, core.params
+    return state, u, g[pick], b[pick], core.params
 
 
 needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed")
@@ -285,14 +294,22 @@ def test_numba_kernel_matches_the_numpy_reference(phasor):
 
 @needs_numba
 def test_parallel_kernel_is_bit_identical_to_the_serial_one():
-    rows = PARALLEL_MIN_ROWS
-    (zr, zi, om, v), u, g, b, params = _random_batch(rows, seed=9)
-    par = rk4_step(zr, zi, om, v, u, g, b, params, 0.1, 20, True, backend="numba")
-    for r in range(0, rows, 7):
-        one = rk4_step(zr[r:r + 1], zi[r:r + 1], om[r:r + 1], v[r:r + 1], u[r:r + 1], g[r:r + 1],
-                       b[r:r + 1], params, 0.1, 20, True, backend="numba")
-        for x_par, x_one in zip(par, one):
-            assert np.array_equal(x_par[r], x_one[0])
+    """Every batch size (serial, SIMD-block and parallel paths) gives each row bit for bit what
+    that row gives alone: the faces and the vector env rely on it."""
+    assert PARALLEL_MIN_ROWS >= 2
+    sizes = sorted({1, 3, getattr(physics, "BLOCK_MIN_ROWS", 32), PARALLEL_MIN_ROWS, PARALLEL_MIN_ROWS + 3})
+    (zr, zi, om, v), u, g, b, params = _random_batch(max(sizes), seed=9)
+    check = [0, 1, 2, 30, PARALLEL_MIN_ROWS - 1, PARALLEL_MIN_ROWS + 2]
+    alone = {}
+    for r in check:
+        s = slice(r, r + 1)
+        alone[r] = rk4_step(zr[s], zi[s], om[s], v[s], u[s], g[s], b[s], params, 0.1, 20, True, backend="numba")
+    for n in sizes:
+        s = slice(0, n)
+        out = rk4_step(zr[s], zi[s], om[s], v[s], u[s], g[s], b[s], params, 0.1, 20, True, backend="numba")
+        for r in (r for r in check if r < n):
+            for x_batch, x_one in zip(out, alone[r]):
+                assert np.array_equal(x_batch[r], x_one[0]), (n, r)
 
 
 # --------------------------------------------------------------------------- isolated buses
@@ -327,6 +344,8 @@ def test_env_survives_an_isolated_bus_and_reports_it():
     assert not any(term.values())
     assert all(np.all(np.isfinite(o)) for o in obs.values())
     assert infos["inverter_1"]["dropped_buses"] == [14]
+    gym_env = MicrogridEnv(scenario=sc)
+    assert gym_env.reset(seed=0)[1]["dropped_buses"] == [14]
     # a grid with nothing open reports nothing
     env2 = microgrid_v0.parallel_env(scenario=dict(sc, initial={"loads": {"default": "base"}}))
     _, infos2 = env2.reset(seed=0)

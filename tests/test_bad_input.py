@@ -1,0 +1,317 @@
+"""Every misuse is a clear error: what, where, expected, got (messages pinned with match=)."""
+
+from __future__ import annotations
+
+import copy
+import json
+import re
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.error import ResetNeeded
+
+import mg_envs  # noqa: F401 - registers the env ids
+from mg_envs import microgrid_v0
+from mg_envs.core import MicrogridCore
+from mg_envs.errors import ActionError, GridError, PresetError, ScenarioError
+from mg_envs.grid import load_grid
+from mg_envs.gym_env import MicrogridEnv
+from mg_envs.scenarios import load_scenario, scenario_path
+from mg_envs.vector_env import MicrogridVectorEnv
+
+ENV_ID = "mg_envs/Microgrid-v0"
+AGENTS = [f"inverter_{k}" for k in range(1, 6)]
+SMALL6 = Path(mg_envs.__file__).parent / "data" / "grids" / "small6.json"
+
+
+def zeros():
+    return {a: np.zeros(1, np.float32) for a in AGENTS}
+
+
+@pytest.fixture
+def par():
+    env = microgrid_v0.parallel_env()
+    env.reset(seed=0)
+    return env
+
+
+# --------------------------------------------------------------------------- actions
+@pytest.mark.parametrize("bad", [np.nan, np.inf, -np.inf])
+def test_non_finite_action_names_the_agent(par, bad):
+    acts = zeros()
+    acts["inverter_3"] = np.array([bad], np.float32)
+    with pytest.raises(ActionError, match=r"action for agent 'inverter_3' is .*(nan|inf).*expected a finite number in \[-1, 1\]"):
+        par.step(acts)
+
+
+def test_a_rejected_action_leaves_the_state_untouched(par):
+    acts = zeros()
+    acts["inverter_2"] = np.array([np.nan], np.float32)
+    with pytest.raises(ActionError):
+        par.step(acts)
+    obs, *_ = par.step(zeros())
+    fresh = microgrid_v0.parallel_env()
+    fresh.reset(seed=0)
+    ref, *_ = fresh.step(zeros())
+    assert all(np.array_equal(obs[a], ref[a]) for a in AGENTS)
+
+
+def test_gym_and_vector_non_finite_actions_name_the_agent():
+    env = MicrogridEnv()
+    env.reset(seed=0)
+    with pytest.raises(ActionError, match=r"agent 'inverter_4' is .*nan"):
+        env.step(np.array([0, 0, 0, np.nan, 0], np.float32))
+    vec = MicrogridVectorEnv(3)
+    vec.reset(seed=0)
+    a = np.zeros((3, 5))
+    a[2, 0] = np.inf
+    with pytest.raises(ActionError, match=r"action for row 2, agent 'inverter_1' is .*inf"):
+        vec.step(a)
+
+
+def test_wrong_action_shapes():
+    env = microgrid_v0.parallel_env()
+    env.reset(seed=0)
+    acts = zeros()
+    acts["inverter_2"] = np.zeros(2, np.float32)
+    with pytest.raises(ActionError, match=re.escape("action for agent 'inverter_2' has shape (2,); expected shape (1,)")):
+        env.step(acts)
+    with pytest.raises(ActionError, match=r"expected a dict \{agent: action\}.*got ndarray"):
+        env.step(np.zeros(5))
+    genv = MicrogridEnv()
+    genv.reset(seed=0)
+    with pytest.raises(ActionError, match=re.escape("expected an action of shape (5,) (one per inverter) but found (4,)")):
+        genv.step(np.zeros(4, np.float32))
+    vec = MicrogridVectorEnv(3)
+    vec.reset(seed=0)
+    with pytest.raises(ActionError, match=re.escape("expected actions of shape (3, 5) (num_envs, n_inverters) but found (3, 4)")):
+        vec.step(np.zeros((3, 4)))
+
+
+def test_missing_and_unknown_agents(par):
+    acts = zeros()
+    del acts["inverter_4"]
+    with pytest.raises(ActionError, match=r"missing action for agent 'inverter_4'; expected one action for each of"):
+        par.step(acts)
+    acts = zeros()
+    acts["invertr_2"] = np.zeros(1, np.float32)
+    with pytest.raises(ActionError, match=r"unknown agent 'invertr_2' \(did you mean 'inverter_2'\?\); agents are \['inverter_1'"):
+        par.step(acts)
+
+
+def test_out_of_range_actions_are_clipped_and_counted():
+    env = microgrid_v0.parallel_env()
+    env.reset(seed=0)
+    ref = microgrid_v0.parallel_env()
+    ref.reset(seed=0)
+    u_max = 0.1 * env.core.v_ref[0]
+    acts = zeros()
+    acts["inverter_1"] = np.array([3.0], np.float32)
+    obs, _, _, _, infos = env.step(acts)
+    acts1 = zeros()
+    acts1["inverter_1"] = np.array([1.0], np.float32)
+    ref_obs, *_ = ref.step(acts1)
+    assert all(np.array_equal(obs[a], ref_obs[a]) for a in AGENTS)  # clipped to exactly +1
+    assert infos["inverter_1"]["clipped"] is True and infos["inverter_1"]["clip_count"] == 1
+    assert infos["inverter_1"]["u"] == pytest.approx(u_max)
+    assert infos["inverter_2"]["clipped"] is False and infos["inverter_2"]["clip_count"] == 0
+    acts["inverter_1"] = np.array([-1.5], np.float32)
+    _, _, _, _, infos = env.step(acts)
+    assert infos["inverter_1"]["clip_count"] == 2 and infos["inverter_1"]["u"] == pytest.approx(-u_max)
+    _, _, _, _, infos = env.step(zeros())
+    assert infos["inverter_1"]["clipped"] is False and infos["inverter_1"]["clip_count"] == 2
+    genv = MicrogridEnv()
+    genv.reset(seed=0)
+    _, _, _, _, info = genv.step(np.array([0, 2, 0, 0, -2], np.float32))
+    assert info["clip_count"].tolist() == [0, 1, 0, 0, 1]
+    vec = MicrogridVectorEnv(2)
+    vec.reset(seed=0)
+    _, _, _, _, info = vec.step(np.array([[1.01, 0, 0, 0, 0], [0] * 5]))
+    assert info["clip_count"].tolist() == [[1, 0, 0, 0, 0], [0] * 5]
+
+
+# --------------------------------------------------------------------------- API order
+def test_step_before_reset():
+    with pytest.raises(ResetNeeded, match=r"call reset\(\) before step\(\)"):
+        microgrid_v0.parallel_env().step(zeros())
+    with pytest.raises(ResetNeeded, match=r"call reset\(\) before step\(\)"):
+        MicrogridEnv().step(np.zeros(5, np.float32))
+    with pytest.raises(ResetNeeded, match=r"\(vector\): call reset\(\) before step\(\)"):
+        MicrogridVectorEnv(2).step(np.zeros((2, 5)))
+
+
+def test_step_after_the_episode_ended():
+    env = microgrid_v0.parallel_env(max_cycles=2)
+    env.reset(seed=0)
+    env.step(zeros())
+    _, _, _, trunc, _ = env.step(zeros())
+    assert all(trunc.values()) and env.agents == []
+    with pytest.raises(ResetNeeded, match="the episode has ended or not started"):
+        env.step(zeros())
+    genv = MicrogridEnv(max_cycles=1)
+    genv.reset(seed=0)
+    assert genv.step(np.zeros(5, np.float32))[3] is True
+    with pytest.raises(ResetNeeded, match="the episode has ended or not started"):
+        genv.step(np.zeros(5, np.float32))
+    genv.reset(seed=0)  # and a reset makes it usable again
+    genv.step(np.zeros(5, np.float32))
+
+
+# --------------------------------------------------------------------------- constructor
+SCENARO = r"unknown keyword 'scenaro' \(did you mean 'scenario'\?\); accepted keywords are \["
+
+
+@pytest.mark.parametrize("factory", [
+    microgrid_v0.parallel_env, microgrid_v0.env, MicrogridEnv,
+    lambda **kw: MicrogridVectorEnv(2, **kw),
+    lambda **kw: gym.make(ENV_ID, **kw),
+    lambda **kw: gym.make_vec(ENV_ID, num_envs=2, **kw),
+], ids=["parallel", "aec", "gym", "vector", "gym.make", "gym.make_vec"])
+def test_misspelled_keyword_is_an_error_with_did_you_mean(factory):
+    with pytest.raises(TypeError, match=SCENARO):
+        factory(scenaro="load_step")
+
+
+def test_unknown_preset_physics_scenario_names():
+    with pytest.raises(PresetError, match=r"unknown preset 'papr' \(did you mean 'paper'\?\); expected one of \['paper', 'stressed'\]"):
+        microgrid_v0.parallel_env(preset="papr")
+    with pytest.raises(ValueError, match=r"physics='phasr' \(did you mean 'phasor'\?\); expected one of \('phasor', 'paper'\)"):
+        microgrid_v0.parallel_env(physics="phasr")
+    with pytest.raises(ScenarioError, match=r"unknown scenario 'load_stp' \(did you mean 'load_step'\?\); shipped scenarios are"):
+        microgrid_v0.parallel_env(scenario="load_stp")
+    with pytest.raises(GridError, match=r"unknown grid 'small7' \(did you mean 'small6'\?\)"):
+        microgrid_v0.parallel_env(grid="small7")
+
+
+def test_other_bad_keyword_values():
+    with pytest.raises(ValueError, match=r"max_cycles=0: expected an integer >= 1"):
+        microgrid_v0.parallel_env(max_cycles=0)
+    with pytest.raises(ValueError, match=r"reward_weights: unknown key 'input_trm' \(did you mean 'input_term'\?\)"):
+        MicrogridCore(1, reward_weights={"input_trm": "u"})
+    with pytest.raises(PresetError, match=r"preset 'paper' override: unknown key 'n_v_per_vr' \(did you mean 'n_v_per_var'\?\)"):
+        MicrogridCore(1, preset={"base": "paper", "n_v_per_vr": 1e-3})
+    with pytest.raises(ValueError, match=r"max_substep_s=-0.001: expected .*a positive number of seconds"):
+        MicrogridCore(1, max_substep_s=-0.001)
+    vec = MicrogridVectorEnv(3)
+    with pytest.raises(ValueError, match="expected 3 seeds .one per row. but found 2"):
+        vec.reset(seed=[1, 2])
+
+
+# --------------------------------------------------------------------------- scenario files
+def _load_step():
+    return json.loads(scenario_path("load_step").read_text())
+
+
+def _write(tmp_path, data, name="bad.json", raw=None):
+    path = tmp_path / name
+    path.write_text(raw if raw is not None else json.dumps(data))
+    return path
+
+
+def _edit(fn):
+    data = _load_step()
+    fn(data)
+    return data
+
+
+SCENARIO_FILE_ERRORS = [
+    ("unknown_top_key", lambda d: d.update(duraton_s=3.0),
+     r"unknown key 'duraton_s' \(did you mean 'duration_s'\?\)"),
+    ("off_grid_event", lambda d: d["events"][0].update(t_s=5.05),
+     r"events\[0\]\.t_s=5\.05 is not on the control grid .*control_period_s=0\.1.*move it to 5"),
+    ("kind_typo", lambda d: d["events"][0].update(kind="lod"),
+     r"events\[0\]\.kind='lod' \(did you mean 'load'\?\); expected one of \('load', 'line', 'comm'\)"),
+    ("level_typo", lambda d: d["events"][0].update(level="stp"),
+     r"events\[0\]\.level='stp' \(did you mean 'step'\?\)"),
+    ("negative_duration", lambda d: d.update(duration_s=-1),
+     r"duration_s=-1\.0; expected a positive number of seconds"),
+    ("zero_duration", lambda d: d.update(duration_s=0),
+     r"duration_s=0\.0; expected a positive number of seconds"),
+    ("missing_name", lambda d: d.pop("name"), r"missing required field 'name'"),
+    ("format_version", lambda d: d.update(format_version=2), r"format_version=2; expected 1"),
+    ("event_after_end", lambda d: d["events"][0].update(t_s=12.0),
+     r"events\[0\]\.t_s=12\.0; expected 0 <= t_s < duration_s=10\.0"),
+    ("unknown_initial_key", lambda d: d["initial"].update(open_line=["B4"]),
+     r"initial: unknown key 'open_line' \(did you mean 'open_lines'\?\)"),
+]
+
+
+@pytest.mark.parametrize("fn, pattern", [pytest.param(f, p, id=i) for i, f, p in SCENARIO_FILE_ERRORS])
+def test_invalid_scenario_file(tmp_path, fn, pattern):
+    path = _write(tmp_path, _edit(fn))
+    with pytest.raises(ScenarioError, match=pattern) as info:
+        load_scenario(path)
+    assert str(path) in str(info.value)  # the message says which file
+    with pytest.raises(ScenarioError, match=pattern):
+        microgrid_v0.parallel_env(scenario=str(path))
+
+
+def test_scenario_file_that_is_not_json(tmp_path):
+    path = _write(tmp_path, None, raw='{"name": "x", ')
+    with pytest.raises(ScenarioError, match=rf"scenario file {re.escape(str(path))} is not valid JSON: .*line 1 column"):
+        load_scenario(path)
+    with pytest.raises(ScenarioError, match=r"scenario file .*missing\.json does not exist"):
+        load_scenario(tmp_path / "missing.json")
+
+
+GRID_REF_ERRORS = [
+    ("unknown_line", lambda d: d["events"].__setitem__(0, {"t_s": 5.0, "kind": "line", "lines": ["B44"], "status": "open"}),
+     r"events\[0\]\.lines: grid 'ieee14_paper' has no line 'B44' \(did you mean 'B4'\?\)"),
+    ("unknown_open_line", lambda d: d["initial"].update(open_lines=["B4x"]),
+     r"initial\.open_lines: grid 'ieee14_paper' has no line 'B4x' \(did you mean 'B4'\?\)"),
+    ("not_a_load_bus", lambda d: d["events"][0].update(buses=[3, 7]),
+     r"events\[0\]\.buses names bus 7, which is not a load bus; load buses are \[2, 3, 4, 5, 6, 9, 10, 11, 12, 13, 14\]"),
+    ("initial_not_a_load_bus", lambda d: d["initial"]["loads"]["buses"].update({"1": "off"}),
+     r"initial\.loads\.buses names bus 1, which is not a load bus"),
+    ("unknown_graph", lambda d: d["initial"].update(comm_graph="L3"),
+     r"initial\.comm_graph: grid 'ieee14_paper' has no communication graph 'L3' \(did you mean 'L[12]'\?\)"),
+]
+
+
+@pytest.mark.parametrize("fn, pattern", [pytest.param(f, p, id=i) for i, f, p in GRID_REF_ERRORS])
+def test_scenario_referring_to_what_the_grid_lacks(tmp_path, fn, pattern):
+    path = _write(tmp_path, _edit(fn))
+    with pytest.raises(ScenarioError, match=pattern):
+        microgrid_v0.parallel_env(scenario=str(path))
+    with pytest.raises(ScenarioError, match=pattern):
+        MicrogridEnv(scenario=str(path))
+
+
+# --------------------------------------------------------------------------- grid files
+GRID_ERRORS = [
+    ("line_to_itself", lambda g: g["lines"][0].update(to_bus=1), r"line L12 joins bus 1 to itself"),
+    ("unknown_default_graph", lambda g: g.update(default_comm_graph="rng"),
+     r"default_comm_graph 'rng' is not one of \['line', 'ring'\] \(did you mean 'ring'\?\)"),
+    ("inverter_bus_outside", lambda g: g.update(inverter_buses=[1, 3, 7]), r"bus 7 is outside 1\.\.6"),
+    ("line_bus_outside", lambda g: g["lines"][2].update(to_bus=9), r"line L34 joins buses 3-9, expected buses in 1\.\.6"),
+    ("negative_inductance", lambda g: g["lines"][0].update(l_mh=-1.0), r"line L12 has l_mh=-1\.0; expected a positive inductance"),
+    ("unknown_key", lambda g: g.update(n_bus=6), r"unknown key 'n_bus' \(did you mean 'n_buses'\?\)"),
+    ("bad_comm_edge", lambda g: g["comm_graphs"].update(ring=[[1, 4]]),
+     r"communication graph 'ring' has edge \(1, 4\); expected two different inverters in 1\.\.3"),
+]
+
+
+@pytest.mark.parametrize("fn, pattern", [pytest.param(f, p, id=i) for i, f, p in GRID_ERRORS])
+def test_invalid_grid_file(tmp_path, fn, pattern):
+    data = json.loads(SMALL6.read_text())
+    fn(data)
+    path = _write(tmp_path, data, name="grid.json")
+    with pytest.raises(GridError, match=pattern):
+        load_grid(path)
+    with pytest.raises(GridError, match=pattern):
+        microgrid_v0.parallel_env(grid=str(path))
+
+
+def test_grid_file_that_is_not_json(tmp_path):
+    path = _write(tmp_path, None, name="grid.json", raw="{")
+    with pytest.raises(GridError, match=rf"grid file {re.escape(str(path))} is not valid JSON"):
+        load_grid(path)
+
+
+def test_a_valid_edited_grid_copy_loads(tmp_path):
+    data = json.loads(SMALL6.read_text())
+    data["lines"][0]["l_mh"] = 0.9
+    grid = load_grid(_write(tmp_path, copy.deepcopy(data), name="grid.json"))
+    assert grid.lines[0].l_mh == 0.9 and grid.n_inverters == 3

@@ -1,0 +1,226 @@
+"""The shipped scenarios say what the paper says; the random splits behave as advertised."""
+
+from __future__ import annotations
+
+import json
+
+import numpy as np
+import pytest
+
+from mg_envs import microgrid_v0
+from mg_envs.core import MicrogridCore
+from mg_envs.grid import adjacency_from_edges, load_grid
+from mg_envs.network import laplacian
+from mg_envs.presets import get_preset
+from mg_envs.scenarios import Scenario, load_scenario, scenario_from_dict, scenario_path, shipped_scenarios
+from mg_envs.schedule import apply_event, compile_scenario
+
+GRID = load_grid()
+PAPER_SCENARIOS = {"load_step", "line_switch", "comm_change", "identification", "nmpc_compare"}
+SPLITS = ("train", "test", "ood")
+L1 = np.array([[2, -1, 0, -1, 0], [-1, 2, -1, 0, 0], [0, -1, 3, -1, -1], [-1, 0, -1, 2, 0], [0, 0, -1, 0, 1]])
+L2 = np.array([[4, -1, -1, -1, -1], [-1, 1, 0, 0, 0], [-1, 0, 1, 0, 0], [-1, 0, 0, 1, 0], [-1, 0, 0, 0, 1]])
+
+
+def after_events(compiled, preset):
+    """The network configuration after every timed event of a compiled scenario."""
+    config = compiled.initial
+    for k in sorted(compiled.events_by_step):
+        for ev in compiled.events_by_step[k]:
+            config = apply_event(config, ev, GRID, preset)
+    return config
+
+
+def connected(adjacency: np.ndarray) -> bool:
+    seen, stack = {0}, [0]
+    while stack:
+        i = stack.pop()
+        for j in np.flatnonzero(adjacency[i]):
+            if int(j) not in seen:
+                seen.add(int(j))
+                stack.append(int(j))
+    return len(seen) == adjacency.shape[0]
+
+
+# --------------------------------------------------------------------------- every shipped file
+def test_the_shipped_set():
+    names = set(shipped_scenarios())
+    assert PAPER_SCENARIOS | {"random_train", "random_test", "random_ood"} == names
+    assert scenario_path("random") == scenario_path("random_train")
+
+
+@pytest.mark.parametrize("preset", ["paper", "stressed"])
+@pytest.mark.parametrize("name", sorted(shipped_scenarios()))
+def test_every_shipped_scenario_loads_compiles_and_runs(name, preset):
+    sc = load_scenario(name)
+    assert isinstance(sc, Scenario) and sc.name == name
+    assert load_scenario(sc) is sc
+    # the file and the same structure as a Python dict give the same object
+    assert scenario_from_dict(json.loads(scenario_path(name).read_text())) == sc
+    p = get_preset(preset)
+    if sc.random is None:
+        compiled = compile_scenario(sc, GRID, p)
+        assert compiled.n_steps == round(sc.duration_s / sc.control_period_s)
+    core = MicrogridCore(1, scenario=name, preset=preset)
+    core.reset_row(0, seed=0)
+    for _ in range(3):
+        core.step(np.zeros((1, 5)))
+    assert np.all(np.isfinite(core.v)) and core.failure[0] is None
+
+
+# --------------------------------------------------------------------------- the paper's three
+@pytest.mark.parametrize("preset, step_p, step_q, base_p, base_q", [
+    ("paper", 1000.0, 1000.0, 1000.0, 0.0),
+    ("stressed", 3000.0, 1500.0, 3000.0, 1500.0),
+])
+def test_load_step_is_the_papers_section_4_3(preset, step_p, step_q, base_p, base_q):
+    p = get_preset(preset)
+    compiled = compile_scenario(load_scenario("load_step"), GRID, p)
+    off = [3, 5, 6, 9, 14]
+    base = [2, 4, 10, 11, 12, 13]
+    init = compiled.initial
+    for bus in off:
+        assert (init.load_p_w[bus - 1], init.load_q_var[bus - 1]) == (0.0, 0.0)
+    for bus in base:
+        assert (init.load_p_w[bus - 1], init.load_q_var[bus - 1]) == (base_p, base_q)
+    assert sorted(np.flatnonzero(init.load_p_w) + 1) == base  # nothing at buses 1, 7, 8
+    assert list(compiled.events_by_step) == [50]  # t = 5 s at T_s = 0.1 s
+    final = after_events(compiled, p)
+    for bus in off:
+        assert (final.load_p_w[bus - 1], final.load_q_var[bus - 1]) == (step_p, step_q)
+    for bus in base:
+        assert (final.load_p_w[bus - 1], final.load_q_var[bus - 1]) == (base_p, base_q)
+    assert init.line_closed.all() and final.line_closed.all()
+    assert np.array_equal(laplacian(init.adjacency), L1)
+
+
+def test_line_switch_is_the_papers_section_4_4():
+    p = get_preset("paper")
+    compiled = compile_scenario(load_scenario("line_switch"), GRID, p)
+    init = compiled.initial
+    names = [ln.name for ln in GRID.lines]
+    assert [names[k] for k in np.flatnonzero(~init.line_closed)] == ["B4", "B17"]
+    assert (GRID.lines[names.index("B4")].from_bus, GRID.lines[names.index("B4")].to_bus) == (2, 4)
+    assert (GRID.lines[names.index("B17")].from_bus, GRID.lines[names.index("B17")].to_bus) == (9, 14)
+    assert compiled.initial_labels == ("lines ['B4', 'B17'] opened",)
+    assert list(compiled.events_by_step) == [50]
+    assert after_events(compiled, p).line_closed.all()
+    for bus in GRID.load_buses:  # base load everywhere
+        assert init.load_p_w[bus - 1] == p.base_load_p_w
+
+
+def test_comm_change_is_the_papers_section_4_5():
+    p = get_preset("paper")
+    compiled = compile_scenario(load_scenario("comm_change"), GRID, p)
+    assert np.array_equal(laplacian(compiled.initial.adjacency), L1)
+    assert list(compiled.events_by_step) == [50]
+    final = after_events(compiled, p)
+    assert np.array_equal(laplacian(final.adjacency), L2)
+    assert final.comm_graph == "L2"
+    assert compiled.initial.line_closed.all()
+    assert np.array_equal(compiled.initial.load_p_w, final.load_p_w)  # only the graph changes
+
+
+def test_identification_and_nmpc_compare_settings():
+    ident = load_scenario("identification")
+    assert ident.control_period_s == 0.001 and ident.duration_s == 10.0
+    assert ident.initial_voltage == "uniform" and ident.initial_voltage_frac == (0.0, 1.0)
+    assert ident.excitation.hold_s == 1.7
+    assert (ident.excitation.low_v, ident.excitation.high_v) == (-1.0, 1.0)
+    assert ident.failure_band_frac is None
+    nmpc = load_scenario("nmpc_compare")
+    assert nmpc.control_period_s == 0.01
+    c = nmpc.controller
+    assert c["horizon"] == 10 and c["q_weight"] == c["r_weight"] == 1.0
+    assert (c["v_min_v"], c["v_max_v"]) == (170.0, 171.0)
+    assert get_preset("paper").v_ref_v < c["v_min_v"]  # the box lies above V_ref (DESIGN §3)
+
+
+# --------------------------------------------------------------------------- random splits
+@pytest.fixture(scope="module")
+def draws():
+    """{split: [compiled scenario for seeds 0..39]} drawn through the env's reset path."""
+    out = {}
+    for split in SPLITS:
+        core = MicrogridCore(1, scenario=f"random_{split}")
+        out[split] = []
+        for seed in range(40):
+            core.reset_row(0, seed=seed)
+            out[split].append(core.compiled[0])
+    return out
+
+
+def test_the_same_seed_gives_the_same_scenario_within_a_split(draws):
+    for split in SPLITS:
+        core = MicrogridCore(1, scenario=f"random_{split}", preset="stressed")
+        for seed in (0, 7, 39):
+            core.reset_row(0, seed=seed)
+            assert core.compiled[0].scenario == draws[split][seed].scenario
+    scs = [c.scenario for c in draws["train"]]
+    assert len({(s.bus_loads, s.events) for s in scs}) == len(scs)  # and different seeds differ
+
+
+def test_splits_differ_for_the_same_seed(draws):
+    for seed in range(40):
+        contents = {split: (draws[split][seed].scenario.bus_loads, draws[split][seed].scenario.events)
+                    for split in SPLITS}
+        assert contents["train"] != contents["test"]
+        assert contents["train"] != contents["ood"]
+        assert contents["test"] != contents["ood"]
+
+
+def test_every_drawn_communication_graph_is_connected(draws):
+    n_custom = 0
+    for split in SPLITS:
+        for compiled in draws[split]:
+            assert connected(compiled.initial.adjacency)
+            for evs in compiled.events_by_step.values():
+                for ev in evs:
+                    if ev.kind == "comm":
+                        n_custom += 1
+                        assert connected(adjacency_from_edges(5, ev.edges))
+    assert n_custom > 10  # the draws really contain random graphs
+
+
+def test_random_events_lie_on_the_control_grid_inside_the_window(draws):
+    for split in SPLITS:
+        spec = load_scenario(f"random_{split}").random
+        for compiled in draws[split]:
+            steps = list(compiled.events_by_step)
+            assert all(isinstance(k, int) and k > 0 for k in steps)
+            times = [k * 0.1 for k in steps]
+            assert all(spec.event_time_s[0] - 1e-9 <= t <= spec.event_time_s[1] + 1e-9 for t in times)
+            assert sum(len(v) for v in compiled.events_by_step.values()) <= spec.n_events[1]
+
+
+def test_ood_loads_are_heavier_than_train(draws):
+    mean = {s: np.mean([c.initial.load_p_w.sum() for c in draws[s]]) for s in SPLITS}
+    assert mean["ood"] > 1.3 * mean["train"]
+    assert mean["ood"] > 1.3 * mean["test"]
+    assert 0.7 < mean["test"] / mean["train"] < 1.4  # train and test share the distribution
+    n_load_buses = len(GRID.load_buses)
+    assert mean["train"] < 1.1 * n_load_buses * 1000.0  # about 0.8 x base on average
+
+
+# --------------------------------------------------------------------------- a user's copy
+def test_an_edited_copy_of_a_shipped_file_works(tmp_path):
+    data = json.loads(scenario_path("load_step").read_text())
+    data["name"] = "my_load_step"
+    data["duration_s"] = 4.0
+    data["events"][0]["t_s"] = 2.0
+    data["events"][0]["level"] = {"p_w": 2000.0, "q_var": 500.0}
+    path = tmp_path / "my_load_step.json"
+    path.write_text(json.dumps(data))
+    env = microgrid_v0.parallel_env(scenario=str(path))
+    env.reset(seed=0)
+    assert env.max_cycles == 40
+    fired = []
+    for k in range(40):
+        _, _, _, trunc, infos = env.step({a: np.zeros(1, np.float32) for a in env.agents})
+        if infos["inverter_1"]["events"]:
+            fired.append((k + 1, infos["inverter_1"]["events"]))
+    assert fired == [(21, ["load {'p_w': 2000.0, 'q_var': 500.0} at buses [3, 5, 6, 9, 14]"])]
+    assert all(trunc.values())
+    cfg = env.core.config[0]
+    assert (cfg.load_p_w[13], cfg.load_q_var[13]) == (2000.0, 500.0)
+    assert load_scenario(path).name == "my_load_step"
