@@ -8,6 +8,7 @@ Koopman-DMPC and is evaluated through the same rollout and metrics.
 from __future__ import annotations
 
 import json
+import time
 import zipfile
 from pathlib import Path
 
@@ -38,11 +39,14 @@ class SB3Policy:
         self._eye = np.eye(n, dtype=np.float32)
 
     def act(self, observations):
+        t0 = time.perf_counter()
         obs = np.stack([observations[a] for a in self.agents]).astype(np.float32)
         if self.agent_id:
             obs = np.concatenate([obs, self._eye], axis=1)
         actions, _ = self.model.predict(obs, deterministic=True)
         actions = np.asarray(actions, dtype=np.float32).reshape(len(self.agents), 1)
+        # one batched forward pass serves every inverter: each is charged the whole pass
+        self.last_cycle_time_s = np.full(len(self.agents), time.perf_counter() - t0)
         return {a: actions[i] for i, a in enumerate(self.agents)}
 
 

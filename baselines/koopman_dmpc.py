@@ -147,6 +147,8 @@ class KoopmanMpcController:
         self.offset = np.zeros(2)  # [V_i, Vbar] disturbance estimate (V), for inspection
         self._off_v = self._off_n = 0.0
         self._predicted: tuple[float, float] | None = None
+        self._psi = None
+        self._u_before = 0.0
         self.n_failures = 0
         self.last_solver_time_s = np.nan
 
@@ -171,6 +173,7 @@ class KoopmanMpcController:
                 self.qp.set_degree(degree)
         lifted = self._lift(v, vbar)
         psi = np.array(lifted)
+        self._u_before = self.u_v
         if self._offset_free and self._predicted is not None:
             ev, en = v - self._predicted[0], vbar - self._predicted[1]
             if self.gain < 1:
@@ -181,19 +184,50 @@ class KoopmanMpcController:
             self.offset[0], self.offset[1] = self._off_v, self._off_n
         res = self.qp.solve(psi, self.v_ref, self.u_v, offset=self._off_v, offset_n=self._off_n)
         self.last_solver_time_s = res.solve_time_s
+        self._apply(res, lifted, psi)
+        return self.u_v / self.u_max
+
+    def _apply(self, res, lifted, psi) -> None:
         if res.ok:
             self.u_v = min(max(float(res.u[0]), -self.u_max), self.u_max)
+            self._plan_u = res.u
         else:
             self.n_failures += 1
+            self._plan_u = np.full(self.horizon, self.u_v)
+        self._psi = psi
+        self._lifted = lifted
         u = self.u_v
         self._predicted = (sum(map(operator.mul, self._ca_v, lifted)) + self._cb_v * u,
                            sum(map(operator.mul, self._ca_n, lifted)) + self._cb_n * u)
+
+    # ------------------------------------------------------------ exchange with neighbours
+    def plan(self) -> np.ndarray | None:
+        """This step's predicted own voltages V_1..V_H (V) under the current plan, for neighbours."""
+        if getattr(self, "_psi", None) is None:
+            return None
+        return self.qp.predict_voltage(self._psi, self._plan_u, offset=self._off_v)
+
+    def refine(self, neighbour_plans: list[np.ndarray]) -> float:
+        """Re-solve with the neighbours' planned voltages as the neighbour-mean prediction.
+
+        The neighbour mean over the horizon is set to the mean of the received plans through the
+        ``offset_n`` shift at the current plan (a Jacobi step: the QP's structure is unchanged).
+        """
+        plans = [p for p in neighbour_plans if p is not None]
+        if not plans or getattr(self, "_psi", None) is None:
+            return self.u_v / self.u_max
+        target = np.mean(plans, axis=0)
+        model_nbr = self.qp.phi_n @ self._psi + self.qp.gamma_n @ self._plan_u
+        res = self.qp.solve(self._psi, self.v_ref, self._u_before, offset=self._off_v,
+                            offset_n=target - model_nbr)
+        self.last_solver_time_s += res.solve_time_s
+        self._apply(res, self._lifted, self._psi)
         return self.u_v / self.u_max
 
 
 def koopman_dmpc_policy(bundle: KoopmanBundle | str | None = None, *, preset: str = "paper",
                         observables: str = "paper+const", horizon: int = 3, formulation: str = "offset_free",
-                        **controller_kwargs) -> DistributedPolicy:
+                        exchange_rounds: int = 0, **controller_kwargs) -> DistributedPolicy:
     """The Koopman-DMPC policy: one :class:`KoopmanMpcController` per inverter.
 
     ``bundle`` is a :class:`KoopmanBundle`, a path to a bundle file, or None for the shipped
@@ -208,15 +242,16 @@ def koopman_dmpc_policy(bundle: KoopmanBundle | str | None = None, *, preset: st
         return KoopmanMpcController(model, horizon, formulation=formulation, **controller_kwargs)
 
     name = "koopman-dmpc" if formulation == "offset_free" else "koopman-dmpc-paper"
-    return _BundlePolicy(name, make_controller, bundle)
+    return _BundlePolicy(name, make_controller, bundle, exchange_rounds)
 
 
 class _BundlePolicy(DistributedPolicy):
     """A DistributedPolicy that gives controller i the bundle's model i, checks the bundle fits
     the env, and counts solver failures."""
 
-    def __init__(self, name, make_controller: Callable[[EDMDc], KoopmanMpcController], bundle: KoopmanBundle):
-        super().__init__(name, self._next_controller)
+    def __init__(self, name, make_controller: Callable[[EDMDc], KoopmanMpcController], bundle: KoopmanBundle,
+                 exchange_rounds: int = 0):
+        super().__init__(name, self._next_controller, exchange_rounds=exchange_rounds)
         self._make_controller = make_controller
         self._n_made = 0
         self.bundle = bundle

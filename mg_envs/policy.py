@@ -88,16 +88,26 @@ class LocalController(Protocol):
 class DistributedPolicy:
     """A policy made of one :class:`LocalController` per inverter.
 
-    Records, per step and inverter, the whole-cycle time of each local controller
-    (``last_cycle_time_s``) and, when the controller reports one, its solver-only time
-    (``last_solver_time_s``, from the controller's ``last_solver_time_s`` attribute).
+    Each local controller gets only its own observation. With ``exchange_rounds > 0`` and local
+    controllers that offer ``plan()`` and ``refine(neighbour_plans)``, every step is followed by
+    that many rounds in which each controller receives the plans of its communication
+    neighbours and re-solves (the neighbours come from :meth:`set_communication_graph`, which
+    :func:`rollout` calls whenever the graph changes: the message layer knows its own links).
+
+    Records, per step and inverter, the whole-cycle time of each local controller, exchange
+    rounds included (``last_cycle_time_s``) and, when the controller reports one, its
+    solver-only time (``last_solver_time_s``, from the controller's attribute of that name).
     """
 
-    def __init__(self, name: str, make_local: Callable[[], Any]):
+    def __init__(self, name: str, make_local: Callable[[], Any], exchange_rounds: int = 0):
+        if isinstance(exchange_rounds, bool) or not isinstance(exchange_rounds, int) or exchange_rounds < 0:
+            raise ValueError(f"exchange_rounds={exchange_rounds!r}: expected an integer >= 0")
         self.name = name
         self._make_local = make_local
+        self.exchange_rounds = exchange_rounds
         self.locals: list[Any] = []
         self.agents: tuple[str, ...] = ()
+        self.neighbours: list[np.ndarray] = []
         self.last_cycle_time_s = np.zeros(0)
         self.last_solver_time_s = np.zeros(0)
 
@@ -106,18 +116,32 @@ class DistributedPolicy:
         self.locals = [self._make_local() for _ in context.agents]
         for i, ctrl in enumerate(self.locals):
             ctrl.reset(context, i)
+        if self.exchange_rounds and not all(hasattr(c, "plan") and hasattr(c, "refine") for c in self.locals):
+            raise TypeError(f"{self.name}: exchange_rounds={self.exchange_rounds} needs local controllers "
+                            "with plan() and refine(neighbour_plans)")
+        self.set_communication_graph(context.adjacency)
         self.last_cycle_time_s = np.zeros(len(self.agents))
         self.last_solver_time_s = np.full(len(self.agents), np.nan)
 
+    def set_communication_graph(self, adjacency: np.ndarray) -> None:
+        """The links the controllers exchange plans over ((n_inv, n_inv) 0/1)."""
+        self.neighbours = [np.flatnonzero(row) for row in np.asarray(adjacency)]
+
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        actions = {}
+        out = np.empty(len(self.agents))
         for i, agent in enumerate(self.agents):
             t0 = time.perf_counter()
-            a = self.locals[i].act(observations[agent])
+            out[i] = self.locals[i].act(observations[agent])
             self.last_cycle_time_s[i] = time.perf_counter() - t0
-            self.last_solver_time_s[i] = getattr(self.locals[i], "last_solver_time_s", np.nan)
-            actions[agent] = np.array([a], dtype=np.float32)
-        return actions
+        for _ in range(self.exchange_rounds):
+            plans = [ctrl.plan() for ctrl in self.locals]
+            for i, ctrl in enumerate(self.locals):
+                t0 = time.perf_counter()
+                out[i] = ctrl.refine([plans[j] for j in self.neighbours[i]])
+                self.last_cycle_time_s[i] += time.perf_counter() - t0
+        for i, ctrl in enumerate(self.locals):
+            self.last_solver_time_s[i] = getattr(ctrl, "last_solver_time_s", np.nan)
+        return {agent: np.array([out[i]], dtype=np.float32) for i, agent in enumerate(self.agents)}
 
 
 def make_context(env, scenario: Scenario | None = None, with_model: bool = False) -> PolicyContext:
@@ -235,9 +259,13 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         from tqdm.auto import tqdm
 
         bar = tqdm(total=n_steps, desc=f"{policy.name} on {core.scenario.name}", leave=False)
+    graph = core.adjacency[0].copy()
     while env.agents:
         act = policy.act(obs)
         obs, rew, term, trunc, infos = env.step(act)
+        if hasattr(policy, "set_communication_graph") and not np.array_equal(core.adjacency[0], graph):
+            graph = core.adjacency[0].copy()
+            policy.set_communication_graph(graph)
         actions_log.append([float(np.asarray(act[a]).reshape(-1)[0]) for a in agents])
         rewards_log.append([rew[a] for a in agents])
         solver_t.append(np.array(getattr(policy, "last_solver_time_s", np.full(len(agents), np.nan)), dtype=float))
