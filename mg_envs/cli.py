@@ -111,24 +111,22 @@ def ensure_writable_dir(path: str | Path) -> Path:
     return path
 
 
-def _positive_int(text: str) -> int:
+def _int_at_least(text: str, low: int, what: str) -> int:
     try:
         value = int(text)
     except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1 but got {text!r}") from None
-    if value < 1:
-        raise argparse.ArgumentTypeError(f"expected an integer >= 1 but got {value}")
+        raise argparse.ArgumentTypeError(f"expected {what} >= {low} but got {text!r}") from None
+    if value < low:
+        raise argparse.ArgumentTypeError(f"expected {what} >= {low} but got {value}")
     return value
+
+
+def _positive_int(text: str) -> int:
+    return _int_at_least(text, 1, "an integer")
 
 
 def _seed(text: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected an integer seed >= 0 but got {text!r}") from None
-    if value < 0:
-        raise argparse.ArgumentTypeError(f"expected an integer seed >= 0 but got {value}")
-    return value
+    return _int_at_least(text, 0, "an integer seed")
 
 
 def _parquet_writer() -> Callable[[Path, list[str], np.ndarray], None]:

@@ -60,31 +60,17 @@ class MicrogridVectorEnv(VectorEnv):
             "v": c.v.copy(), "p": c.p.copy(), "q": c.q.copy(), "omega": c.omega.copy(), "u": c.u.copy(),
             "t": c.steps * c.dt, "clipped": clipped.copy(), "clip_count": c.clip_total.copy(),
         }
-        # object-valued entries follow Gymnasium's convention: an array per key plus a "_key" mask
-        fired = [r for r, e in enumerate(events) if e]
-        if fired:
-            arr = np.empty(self.num_envs, dtype=object)
-            mask = np.zeros(self.num_envs, dtype=bool)
-            for r in fired:
-                arr[r] = list(events[r])
-                mask[r] = True
-            info["events"], info["_events"] = arr, mask
-        islanded = [r for r, d in enumerate(c.dropped) if d]
-        if islanded:
-            arr = np.empty(self.num_envs, dtype=object)
-            mask = np.zeros(self.num_envs, dtype=bool)
-            for r in islanded:
-                arr[r] = list(c.dropped[r])
-                mask[r] = True
-            info["dropped_buses"], info["_dropped_buses"] = arr, mask
-        failed = [r for r, f in enumerate(c.failure) if f]
-        if failed:
-            arr = np.empty(self.num_envs, dtype=object)
-            mask = np.zeros(self.num_envs, dtype=bool)
-            for r in failed:
-                arr[r] = c.failure[r]
-                mask[r] = True
-            info["failure"], info["_failure"] = arr, mask
+        # object-valued entries follow Gymnasium's convention: an array per key plus a "_key" mask,
+        # present only when some row has a value
+        for key, values in (("events", events), ("dropped_buses", c.dropped), ("failure", c.failure)):
+            rows = [r for r, value in enumerate(values) if value]
+            if rows:
+                arr = np.empty(self.num_envs, dtype=object)
+                mask = np.zeros(self.num_envs, dtype=bool)
+                for r in rows:
+                    arr[r] = list(values[r]) if isinstance(values[r], (list, tuple)) else values[r]
+                    mask[r] = True
+                info[key], info["_" + key] = arr, mask
         return info
 
     def reset(self, *, seed=None, options=None):
