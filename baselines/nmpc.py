@@ -13,7 +13,9 @@ control period by ``integrator="rk4"`` (default: one classical RK4 step) or ``"e
 explicit Euler step, the paper's discrete form; four times cheaper). Both keep the equilibria of
 the ODE, so the predicted steady state does not depend on T_s; RK4 also gets the transient right
 up to T_s ~ tau (the paper's T_s = tau = 0.1 s), where Euler predicts a one-step jump past the
-equilibrium (its factor 1 - T_s/tau (1 + n dQ/dV) is about -0.1 there).
+equilibrium (its factor 1 - T_s/tau (1 + n dQ/dV) is about -0.1 there). Measured one-step error
+against the plant (physics="paper", flat start, random inputs up to +-3.4 V, all voltages
+known): RK4 4e-7 V at T_s = 0.01 s and 0.06 V at 0.1 s; Euler 0.02 V and 2.1 V (of a 3.3 V step).
 
 **What a local controller knows.** Its own observation only: V_i, the neighbours' mean voltage
 Vbar_i and its degree. The nominal model needs all voltages, so every other voltage is
@@ -21,8 +23,8 @@ estimated as Vbar_i. With ``others="hold"`` (default) they are held constant ove
 the other inverters run the same controller and, near the operating point all of them are
 steering to, stay where they are; the estimate is exact at a consensus (all voltages equal).
 ``others="droop"`` predicts them with the same model under zero input instead: every
-controller then expects its neighbours to sag towards the droop equilibrium and compensates for
-a drop that the neighbours' own controllers prevent.
+controller then expects its neighbours to drift towards the droop equilibrium, which their own
+controllers prevent. (On the shipped scenarios the two differ by less than 0.01 % of V_ref.)
 
 **Solver.** :func:`scipy.optimize.minimize`. ``method="SLSQP"`` (default) takes (u, s) as
 variables, the box as nonlinear inequality constraints with exact Jacobians and rho s^2 in the
@@ -34,7 +36,10 @@ rollouts are one batched call of the physics with a complex step on each input (
 is polynomial in V and u, hence analytic). ``last_solver_time_s`` times the optimisation only
 (scaling and ``minimize``, with their model rollouts); ``last_nfev`` counts the rollouts.
 A failed solve (no convergence within ``maxiter``, non-finite result, numerical error) holds the
-last input and is counted in ``n_failures``; it never raises.
+last input and is counted in ``n_failures``; it never raises. On ``nmpc_compare`` (H = 10) the
+median solve takes about 6.5 ms per inverter with RK4 and 1.7 ms with Euler (2 cores). Time it
+with ``OPENBLAS_NUM_THREADS=1``: scipy's C SLSQP and L-BFGS-B slow down several-fold when
+OpenBLAS threads compete for busy cores (scipy issues 22438, 23161), which is not the solver's cost.
 
 **Settings.** ``horizon``, ``q_weight``, ``r_weight``, ``s_weight``, ``v_min_v``, ``v_max_v``:
 an explicit argument wins; one left at None takes the scenario's ``controller`` block (e.g.
@@ -271,7 +276,7 @@ class NmpcController:
         if self.method != "SLSQP":  # the penalty's curvature where the box is violated at u0
             violated = (v0 < lo) | (v0 > hi)
             curvature = curvature + 2.0 * rho * (violated[:, None] * jac0**2).sum(axis=0)
-        scale = np.sqrt(curvature)
+        scale = np.sqrt(np.maximum(curvature, 1e-6))  # Q = R = S = 0 leaves only the box
         u_bounds = list(zip(-self.u_max * scale, self.u_max * scale))
         options = {"maxiter": self.maxiter}
         if self.method == "SLSQP":
