@@ -21,6 +21,7 @@ A set is data: ``to_dict()`` gives a JSON-serialisable spec such as
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, ClassVar
@@ -47,7 +48,7 @@ __all__ = [
 N_STATE = 2
 
 
-class Term:
+class Term(ABC):
     """One group of lifted coordinates. Subclasses set ``kind`` and implement ``_evaluate``."""
 
     kind: ClassVar[str] = ""
@@ -58,8 +59,9 @@ class Term:
         """Names of the coordinates this term produces, in order."""
         return [self.label]
 
+    @abstractmethod
     def _evaluate(self, v: np.ndarray, vbar: np.ndarray) -> np.ndarray:
-        raise NotImplementedError
+        """The coordinates for own voltages ``v`` and neighbour means ``vbar`` (both (T,), V)."""
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         """Evaluate on ``x`` of shape ``(T, 2)`` (volts); returns ``(T, len(names))``."""
