@@ -30,8 +30,9 @@ Termination and truncation:
     scenario's duration / T_s, 100 steps of 0.1 s).
 
 Arguments:
-    scenario, preset, physics, grid, max_cycles, reward_weights, u_max_frac, max_substep_s,
-    backend, render_mode (see :class:`mg_envs.core.MicrogridCore`). Unknown keywords are an error.
+    scenario, preset, physics, grid, max_cycles (or its synonym max_episode_steps),
+    reward_weights, u_max_frac, max_substep_s ("auto": from the grid's stiffness), backend,
+    render_mode (see :class:`mg_envs.core.MicrogridCore`). Unknown keywords are an error.
 
 Version history:
     v0: first release.

@@ -221,7 +221,10 @@ def _number(value, where: str, minimum: float | None = None) -> float:
 def _pair(value, where: str, cast=float) -> tuple:
     if not (isinstance(value, (list, tuple)) and len(value) == 2):
         raise ScenarioError(f"{where}={value!r}; expected a [low, high] pair")
-    lo, hi = (cast(_number(x, where)) for x in value)
+    numbers = [_number(x, where) for x in value]
+    if cast is int and any(x != int(x) for x in numbers):
+        raise ScenarioError(f"{where}={value!r}; expected a [low, high] pair of integers")
+    lo, hi = (cast(x) for x in numbers)
     if lo > hi:
         raise ScenarioError(f"{where}={value!r}; expected low <= high")
     return lo, hi
