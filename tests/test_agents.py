@@ -84,15 +84,18 @@ def test_a_short_training_run_writes_a_checkpoint_that_acts_as_a_policy(tmp_path
     assert np.all(np.abs(traj.actions) <= 1.0)
 
 
-def test_shipped_paper_checkpoint_beats_droop_on_the_load_step():
-    """The shipped agent was trained on the random split; on the paper's load step it must do
-    better than droop alone (which stays about 0.27-0.29 % above V_ref)."""
+@pytest.mark.parametrize("preset, bound_pct", [("paper", 0.2), ("stressed", 0.5)])
+def test_shipped_checkpoints_restore_the_voltage_better_than_droop(preset, bound_pct):
+    """The shipped agents were trained on the random split of their preset; on the paper's load
+    step they must end closer to V_ref than droop alone (about 0.27-0.29 % above V_ref on paper,
+    1-5 % below on stressed), within the bounds Koopman-DMPC is held to (0.1 % / 0.5 %, doubled
+    on paper), and keep every voltage in the 0.95-1.05 band."""
     import agents
 
-    policy = load_policy(Path(agents.__file__).parent / "checkpoints" / "ppo_shared_paper.zip")
-    traj = rollout(policy, scenario="load_step", preset="paper", seed=0)
+    policy = load_policy(Path(agents.__file__).parent / "checkpoints" / f"ppo_shared_{preset}.zip")
+    traj = rollout(policy, scenario="load_step", preset=preset, seed=0)
     final = np.abs(traj.v[-1] / traj.v_ref_v - 1) * 100
-    assert final.max() < 0.2
+    assert final.max() < bound_pct
     assert np.all(np.abs(traj.v / traj.v_ref_v - 1) < 0.05)
 
 
