@@ -46,21 +46,22 @@ def agent_action_space() -> spaces.Box:
     return spaces.Box(-1.0, 1.0, (1,), np.float32)
 
 
-def agent_info(core: MicrogridCore, r: int, i: int, events, clipped: bool, dropped) -> dict:
-    """The physical signals of inverter ``i`` of row ``r`` (fresh dict every call)."""
-    return {
-        "v": float(core.v[r, i]),
-        "p": float(core.p[r, i]),
-        "q": float(core.q[r, i]),
-        "omega": float(core.omega[r, i]),
-        "u": float(core.u[r, i]),
-        "t": core.time_s(r),
-        "events": list(events),
-        "clipped": bool(clipped),
-        "clip_count": int(core.clip_total[r, i]),
-        "failure": core.failure[r],
-        "dropped_buses": list(dropped),
-    }
+def agent_infos(core: MicrogridCore, r: int, events, clipped) -> list[dict]:
+    """The physical signals of every inverter of row ``r``: one fresh dict per inverter.
+
+    ``clipped`` is (n_inv,) bool or None (nothing clipped, as after a reset).
+    """
+    v, p, q, om, u = (a[r].tolist() for a in (core.v, core.p, core.q, core.omega, core.u))
+    counts = core.clip_total[r].tolist()
+    flags = [False] * core.n_inv if clipped is None else np.asarray(clipped, dtype=bool).tolist()
+    t = core.time_s(r)
+    failure = core.failure[r]
+    dropped = core.dropped[r]
+    return [
+        {"v": v[i], "p": p[i], "q": q[i], "omega": om[i], "u": u[i], "t": t, "events": list(events),
+         "clipped": flags[i], "clip_count": counts[i], "failure": failure, "dropped_buses": list(dropped)}
+        for i in range(core.n_inv)
+    ]
 
 
 def row_info(core: MicrogridCore, r: int, events, clipped) -> dict:

@@ -13,6 +13,11 @@ serial and parallel results are bit-identical.
 import numba
 import numpy as np
 
+from mg_envs.reward import quadratic_cost, scaled_reward
+
+_cost = numba.njit(inline="always")(quadratic_cost)
+_reward = numba.njit(inline="always")(scaled_reward)
+
 BLOCK = 64
 
 
@@ -107,8 +112,13 @@ def _powers(x, g, b, r0, w, er, ei, ir, ii, p, q):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def rk4_kernel_blocks(zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, dt, n_sub, phasor, p_out, q_out):
-    """In-place RK4 on transposed arrays: state (n_inv, n_rows), g and b (n_inv, n_inv, n_rows)."""
+def rk4_kernel_blocks(zr, zi, om, v, u, g, b, par, dt, n_sub, phasor, p_out, q_out):
+    """In-place RK4 on transposed arrays: state (n_inv, n_rows), g and b (n_inv, n_inv, n_rows).
+
+    ``par`` (6, n_inv) packs p_ref, q_ref, m, n, v_ref, tau (one argument instead of six: numba's
+    dispatch costs per argument).
+    """
+    p_ref, q_ref, m, nq, v_ref, tau = par[0], par[1], par[2], par[3], par[4], par[5]
     nb = v.shape[1]
     h = dt / n_sub
     for r0 in range(0, nb, BLOCK):
@@ -116,10 +126,10 @@ def rk4_kernel_blocks(zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, d
                n_sub, phasor, p_out, q_out)
 
 
-@numba.njit(cache=False, nogil=True, parallel=True, error_model="numpy")  # parallel kernels cannot be cached
-def rk4_kernel_blocks_parallel(zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, dt, n_sub, phasor,
-                        p_out, q_out):
+@numba.njit(cache=True, nogil=True, parallel=True, error_model="numpy")
+def rk4_kernel_blocks_parallel(zr, zi, om, v, u, g, b, par, dt, n_sub, phasor, p_out, q_out):
     """:func:`rk4_kernel_blocks` with the blocks of rows shared among threads."""
+    p_ref, q_ref, m, nq, v_ref, tau = par[0], par[1], par[2], par[3], par[4], par[5]
     nb = v.shape[1]
     h = dt / n_sub
     n_blocks = (nb + BLOCK - 1) // BLOCK
@@ -130,12 +140,13 @@ def rk4_kernel_blocks_parallel(zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_re
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def rk4_kernel_rows(zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, dt, n_sub, phasor, p_out, q_out):
+def rk4_kernel_rows(zr, zi, om, v, u, g, b, par, dt, n_sub, phasor, p_out, q_out):
     """The same RK4 on the API layout, state (n_rows, n_inv), g and b (n_rows, n_inv, n_inv).
 
     Used for small batches (no transposes); the arithmetic, operation by operation, is that of
     :func:`_block`, so the result is bit-identical to :func:`rk4_kernel_blocks`.
     """
+    p_ref, q_ref, m, nq, v_ref, tau = par[0], par[1], par[2], par[3], par[4], par[5]
     nb, n = v.shape
     h = dt / n_sub
     sixth = h / 6.0
@@ -204,3 +215,66 @@ def _row_powers(x, g, b, er, ei, p, q):
             ii += g[i, j] * ei[j] + b[i, j] * er[j]
         p[i] = er[i] * ir + ei[i] * ii
         q[i] = ei[i] * ir - er[i] * ii
+
+
+@numba.njit(cache=True, nogil=True, error_model="numpy")
+def post_step(v, p, q, om, u, u_prev, adj, deg, nq, v_ref, u_max, consts, band_lo, band_hi,
+              obs, rew, lv_out, bad):
+    """Everything after the integration, for every row, in one pass (the numba twin of
+    ``MicrogridCore._post_step_numpy``, which the tests compare it with).
+
+    Writes ``obs`` (n_rows, n_inv, 9) float32 (fields of :mod:`mg_envs.observation`, non-finite
+    values set to 0 / +-clip, then clipped), ``rew`` (n_rows, n_inv) (non-finite -> -1e6),
+    ``lv_out`` = (L V)_i and ``bad`` per row: 0 fine, 1 non-finite state, 2 voltage outside
+    [band_lo, band_hi] x V_ref. ``consts`` packs p_scale, q_scale, omega_scale, degree_scale,
+    clip, Q, R, S, delta_u (1.0 or 0.0), band_frac, band_penalty, cost_scale.
+    """
+    p_scale, q_scale, w_scale, deg_scale, clip = consts[0], consts[1], consts[2], consts[3], consts[4]
+    wq, wr, ws, delta_u = consts[5], consts[6], consts[7], consts[8] != 0.0
+    band_frac, band_penalty, cost_scale = consts[9], consts[10], consts[11]
+    nb, n = v.shape
+    for r in range(nb):
+        code = 0
+        for i in range(n):
+            if not (np.isfinite(v[r, i]) and np.isfinite(om[r, i]) and np.isfinite(p[r, i]) and np.isfinite(q[r, i])):
+                code = 1
+        for i in range(n):
+            if code == 0:
+                ratio = v[r, i] / v_ref[i]
+                if ratio < band_lo[r] or ratio > band_hi[r]:
+                    code = 2
+            nbr_v = 0.0
+            nbr_nq = 0.0
+            for j in range(n):
+                nbr_v += adj[r, i, j] * v[r, j]
+                nbr_nq += adj[r, i, j] * (nq[j] * q[r, j])
+            d = deg[r, i]
+            vs = 0.05 * v_ref[i]
+            v_nbr = nbr_v / d if d > 0 else v[r, i]
+            lv = d * v[r, i] - nbr_v
+            lv_out[r, i] = lv
+            f0 = (v[r, i] - v_ref[i]) / vs
+            f1 = p[r, i] / p_scale
+            f2 = q[r, i] / q_scale
+            f3 = om[r, i] / w_scale
+            f4 = u[r, i] / u_max[i]
+            f5 = (v_nbr - v_ref[i]) / vs
+            f6 = lv / vs
+            f7 = (d * (nq[i] * q[r, i]) - nbr_nq) / vs
+            f8 = d / deg_scale
+            k = 0
+            for x in (f0, f1, f2, f3, f4, f5, f6, f7, f8):
+                if np.isnan(x):
+                    x = 0.0
+                elif x > clip:
+                    x = clip
+                elif x < -clip:
+                    x = -clip
+                obs[r, i, k] = x
+                k += 1
+            dv = v[r, i] - v_ref[i]
+            inp = u[r, i] - u_prev[r, i] if delta_u else u[r, i]
+            outside = 1.0 if abs(dv) > band_frac * v_ref[i] else 0.0
+            value = _reward(_cost(dv, inp, lv, wq, wr, ws), outside, cost_scale, band_penalty)
+            rew[r, i] = value if np.isfinite(value) else -1e6
+        bad[r] = code

@@ -15,9 +15,9 @@ from mg_envs.errors import ActionError, did_you_mean
 from mg_envs.grid import Grid, load_grid
 from mg_envs.network import laplacian, reduce_network
 from mg_envs.observation import OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR, ObservationSpec
-from mg_envs.physics import PHYSICS, DroopParams, bus_powers, droop_rhs, rk4_step
-from mg_envs.presets import Preset, get_preset
 from mg_envs.reward import RewardWeights, reward
+from mg_envs.physics import HAVE_NUMBA, PHYSICS, DroopParams, bus_powers, droop_rhs, pack_params, rk4_step, rk4_step_into
+from mg_envs.presets import Preset, get_preset
 from mg_envs.scenarios import Scenario, load_scenario
 from mg_envs.schedule import CompiledScenario, NetworkConfig, apply_event, compile_scenario, sample_scenario
 
@@ -136,6 +136,9 @@ class MicrogridCore:
         self.u_prev = np.zeros(shape)
         self.g = np.zeros((self.n_envs, n, n))
         self.b = np.zeros((self.n_envs, n, n))
+        # the same admittances with rows innermost, as the SIMD kernels read them
+        self.g_t = np.zeros((n, n, self.n_envs))
+        self.b_t = np.zeros((n, n, self.n_envs))
         self.adjacency = np.zeros((self.n_envs, n, n))
         self.lap = np.zeros((self.n_envs, n, n))
         self.degree = np.zeros(shape)
@@ -152,6 +155,15 @@ class MicrogridCore:
         self.band_hi = np.full(self.n_envs, np.inf)
         # the next step index at which a row has events (a large number when none is left)
         self.next_event = np.full(self.n_envs, np.iinfo(np.int64).max, dtype=np.int64)
+        # numba post-step kernel (observation, reward, failure in one pass) unless backend="numpy"
+        self._fast = HAVE_NUMBA and backend != "numpy"
+        self._last_obs: np.ndarray | None = None
+        self._par = pack_params(self.params)
+        w = self.weights
+        self._post_consts = np.array([
+            P_SCALE_W, Q_SCALE_VAR, OMEGA_SCALE_RAD_S, float(max(1, n - 1)), OBS_CLIP, w.q, w.r, w.s,
+            1.0 if w.input_term == "delta_u" else 0.0, w.band_frac, w.band_penalty, w.cost_scale_v2,
+        ])
 
     # ------------------------------------------------------------------ configuration
     @property
@@ -186,15 +198,19 @@ class MicrogridCore:
             self._network_cache.move_to_end(key)
         return hit
 
-    def _set_config(self, r: int, config: NetworkConfig) -> None:
-        self.config[r] = config
+    def _set_config(self, rows, config: NetworkConfig) -> None:
+        """Give ``rows`` (an index or an index array) the network configuration ``config``."""
         g, b, dropped = self._network(config)
-        self.g[r] = g
-        self.b[r] = b
-        self.dropped[r] = dropped
-        self.adjacency[r] = config.adjacency
-        self.lap[r] = laplacian(config.adjacency)
-        self.degree[r] = config.adjacency.sum(axis=1)
+        for r in np.atleast_1d(rows):
+            self.config[r] = config
+            self.dropped[r] = dropped
+        self.g[rows] = g
+        self.b[rows] = b
+        self.g_t[:, :, rows] = g[..., None] if np.ndim(rows) else g
+        self.b_t[:, :, rows] = b[..., None] if np.ndim(rows) else b
+        self.adjacency[rows] = config.adjacency
+        self.lap[rows] = laplacian(config.adjacency)
+        self.degree[rows] = config.adjacency.sum(axis=1)
 
     # ------------------------------------------------------------------ reset / step
     def seed_row(self, r: int, seed) -> None:
@@ -202,39 +218,59 @@ class MicrogridCore:
 
     def reset_row(self, r: int, seed=None) -> list[str]:
         """Reset row ``r`` (re-seeding its generator when ``seed`` is given); returns t = 0 event labels."""
-        if seed is not None:
-            self.seed_row(r, seed)
-        rng = self.rngs[r]
-        if self._fixed is not None:
-            compiled = self._fixed
-        else:
-            salt = self.scenario.random.salt
-            draw = np.random.default_rng([salt, int(rng.integers(0, 2**63 - 1))])
-            compiled = compile_scenario(sample_scenario(self.scenario, self.grid, draw), self.grid, self.preset)
-        self.compiled[r] = compiled
-        self._set_config(r, compiled.initial)
-        sc = compiled.scenario
-        if sc.initial_voltage == "uniform":
-            lo, hi = sc.initial_voltage_frac
-            self.v[r] = rng.uniform(lo, hi, self.n_inv) * self.v_ref
-        else:
-            self.v[r] = self.v_ref
-        self.zr[r] = 1.0
-        self.zi[r] = 0.0
-        self.omega[r] = 0.0
-        self.u[r] = 0.0
-        self.u_prev[r] = 0.0
-        self.steps[r] = 0
-        self.clip_total[r] = 0
-        self.needs_reset[r] = False
-        self.failure[r] = None
-        band = sc.failure_band_frac
-        self.band_lo[r], self.band_hi[r] = (-np.inf, np.inf) if band is None else band
-        self._schedule_next(r)
-        p, q = bus_powers(self.zr[r:r + 1], self.zi[r:r + 1], self.v[r:r + 1], self.g[r:r + 1], self.b[r:r + 1])
-        self.p[r] = p[0]
-        self.q[r] = q[0]
-        return list(compiled.initial_labels)
+        return self.reset_rows([r], [seed])[r]
+
+    def reset_rows(self, rows, seeds=None) -> dict[int, list[str]]:
+        """Reset several rows at once; ``seeds[k]`` (or None) re-seeds row ``rows[k]``.
+
+        Returns the labels of the t = 0 events of every reset row. Rows that share a compiled
+        scenario are configured together (one network lookup, one assignment).
+        """
+        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+        seeds = [None] * len(rows) if seeds is None else list(seeds)
+        groups: dict[int, tuple[CompiledScenario, list[int]]] = {}
+        for r, seed in zip(rows.tolist(), seeds):
+            if seed is not None:
+                self.seed_row(r, seed)
+            if self._fixed is not None:
+                compiled = self._fixed
+            else:
+                salt = self.scenario.random.salt
+                draw = np.random.default_rng([salt, int(self.rngs[r].integers(0, 2**63 - 1))])
+                compiled = compile_scenario(sample_scenario(self.scenario, self.grid, draw), self.grid, self.preset)
+            self.compiled[r] = compiled
+            groups.setdefault(id(compiled), (compiled, []))[1].append(r)
+        labels = {}
+        for compiled, members in groups.values():
+            idx = np.array(members)
+            self._set_config(idx, compiled.initial)
+            sc = compiled.scenario
+            if sc.initial_voltage == "uniform":
+                lo, hi = sc.initial_voltage_frac
+                for r in members:
+                    self.v[r] = self.rngs[r].uniform(lo, hi, self.n_inv) * self.v_ref
+            else:
+                self.v[idx] = self.v_ref
+            band = sc.failure_band_frac
+            self.band_lo[idx], self.band_hi[idx] = (-np.inf, np.inf) if band is None else band
+            first = min(compiled.events_by_step, default=np.iinfo(np.int64).max)
+            self.next_event[idx] = first
+            for r in members:
+                labels[r] = list(compiled.initial_labels)
+                self.failure[r] = None
+        self.zr[rows] = 1.0
+        self.zi[rows] = 0.0
+        self.omega[rows] = 0.0
+        self.u[rows] = 0.0
+        self.u_prev[rows] = 0.0
+        self.steps[rows] = 0
+        self.clip_total[rows] = 0
+        self.needs_reset[rows] = False
+        p, q = bus_powers(self.zr[rows], self.zi[rows], self.v[rows], self.g[rows], self.b[rows])
+        self.p[rows] = p
+        self.q[rows] = q
+        self._last_obs = None
+        return labels
 
     def _schedule_next(self, r: int) -> None:
         later = [k for k in self.compiled[r].events_by_step if k >= self.steps[r]]
@@ -258,7 +294,8 @@ class MicrogridCore:
         """Advance every row by one control period with normalised ``actions`` (n_envs, n_inv).
 
         Returns ``(reward (n_envs, n_inv), terminated (n_envs,), truncated (n_envs,), events, clipped)``
-        where ``events[r]`` lists the labels of the events that fired at the start of the step and
+        where ``events`` maps a row to the labels of the events that fired at the start of the
+        step (rows without events are absent) and
         ``clipped`` (n_envs, n_inv) flags actions that were outside [-1, 1]. State, observation
         and info arrays are updated in place.
         """
@@ -267,31 +304,71 @@ class MicrogridCore:
         clipped = np.abs(actions) > 1.0
         a = np.clip(actions, -1.0, 1.0)
         self.clip_total += clipped
-        events: list[list[str]] = [[] for _ in range(self.n_envs)]
-        for r in np.flatnonzero(self.steps == self.next_event):
+        events: dict[int, list[str]] = {}
+        for r in np.flatnonzero(self.steps == self.next_event).tolist():
             config = self.config[r]
+            fired = events[r] = []
             for ev in self.compiled[r].events_by_step[int(self.steps[r])]:
                 config = apply_event(config, ev, self.grid, self.preset)
-                events[r].append(ev.label)
+                fired.append(ev.label)
             self._set_config(r, config)
             self.steps[r] += 1  # find the next event strictly after this step
             self._schedule_next(r)
             self.steps[r] -= 1
         self.u_prev[:] = self.u
-        self.u[:] = a * self.u_max
-        self.zr, self.zi, self.omega, self.v, self.p, self.q = rk4_step(
-            self.zr, self.zi, self.omega, self.v, self.u, self.g, self.b, self.params,
-            self.dt, self.n_sub, self.phasor, self.backend,
-        )
+        np.multiply(a, self.u_max, out=self.u)
+        if self._fast:
+            rk4_step_into(self.zr, self.zi, self.omega, self.v, self.u, self.g, self.b, self._par,
+                          self.dt, self.n_sub, self.phasor, self.p, self.q, self.g_t, self.b_t)
+        else:
+            self.zr, self.zi, self.omega, self.v, self.p, self.q = rk4_step(
+                self.zr, self.zi, self.omega, self.v, self.u, self.g, self.b, self.params,
+                self.dt, self.n_sub, self.phasor, self.backend,
+            )
         self.steps += 1
-        lv = np.einsum("bij,bj->bi", self.lap, self.v)
-        rew = reward(self.v, self.u, self.u_prev, lv, self.v_ref, self.weights)
-        terminated, failures = self.failures()
-        rew = np.where(np.isfinite(rew), rew, -1e6)
+        if self._fast:
+            obs, rew, _, bad = self._post_step_numba()
+            self._last_obs = obs
+            terminated = bad != 0
+            failures = self._reasons(bad)
+        else:
+            self._last_obs = None
+            lv = np.einsum("bij,bj->bi", self.lap, self.v)
+            rew = reward(self.v, self.u, self.u_prev, lv, self.v_ref, self.weights)
+            terminated, failures = self.failures()
+            rew = np.where(np.isfinite(rew), rew, -1e6)
         truncated = (self.steps >= self._max_cycles) & ~terminated
         self.needs_reset |= terminated | truncated
         self.failure = failures
         return rew, terminated, truncated, events, clipped
+
+    def _post_step_numba(self):
+        """(obs, reward, (L V), bad codes) from the numba kernel (see :func:`mg_envs._kernel.post_step`)."""
+        from mg_envs._kernel import post_step
+
+        nb, n = self.v.shape
+        obs = np.empty((nb, n, OBS_DIM), dtype=np.float32)
+        rew = np.empty((nb, n))
+        lv = np.empty((nb, n))
+        bad = np.empty(nb, dtype=np.int8)
+        post_step(self.v, self.p, self.q, self.omega, self.u, self.u_prev, self.adjacency, self.degree,
+                  self.params.n_v_per_var, self.v_ref, self.u_max, self._post_consts,
+                  self.band_lo, self.band_hi, obs, rew, lv, bad)
+        return obs, rew, lv, bad
+
+    def _reasons(self, bad: np.ndarray) -> list[str | None]:
+        reasons: list[str | None] = [None] * self.n_envs
+        for r in np.flatnonzero(bad).tolist():
+            reasons[r] = self._reason(r, bool(bad[r] == 1))
+        return reasons
+
+    def _reason(self, r: int, nonfinite: bool) -> str:
+        if nonfinite:
+            return "non-finite state (the simulation diverged)"
+        ratio = self.v[r] / self.v_ref
+        i = int(np.flatnonzero((ratio < self.band_lo[r]) | (ratio > self.band_hi[r]))[0])
+        return (f"voltage collapse: {self.agents[i]} at {self.v[r, i]:.2f} V is outside "
+                f"{self.band_lo[r]:g}-{self.band_hi[r]:g} x V_ref")
 
     def failures(self):
         """(terminated (n_envs,), reasons) for non-finite states or voltages outside the failure band."""
@@ -301,20 +378,25 @@ class MicrogridCore:
         out = (ratio < self.band_lo[:, None]) | (ratio > self.band_hi[:, None])
         terminated = ~finite | out.any(axis=1)
         reasons: list[str | None] = [None] * self.n_envs
-        for r in np.flatnonzero(terminated):
-            if not finite[r]:
-                reasons[r] = "non-finite state (the simulation diverged)"
-                continue
-            i = int(np.flatnonzero(out[r])[0])
-            reasons[r] = (
-                f"voltage collapse: {self.agents[i]} at {self.v[r, i]:.2f} V is outside "
-                f"{self.band_lo[r]:g}-{self.band_hi[r]:g} x V_ref"
-            )
+        for r in np.flatnonzero(terminated).tolist():
+            reasons[r] = self._reason(r, not finite[r])
         return terminated, reasons
 
     # ------------------------------------------------------------------ observation / info
     def observations(self) -> np.ndarray:
-        """(n_envs, n_inv, OBS_DIM) float32 observations (see :mod:`mg_envs.observation`)."""
+        """(n_envs, n_inv, OBS_DIM) float32 observations (see :mod:`mg_envs.observation`).
+
+        Computed by the numba post-step kernel (during ``step``, or here after a reset), or by the
+        numpy reference :meth:`observations_numpy` when ``backend="numpy"``.
+        """
+        if not self._fast:
+            return self.observations_numpy()
+        if self._last_obs is None:
+            self._last_obs = self._post_step_numba()[0]
+        return self._last_obs
+
+    def observations_numpy(self) -> np.ndarray:
+        """The numpy reference of the observation (the kernel's twin; the tests compare them)."""
         v = self.v
         vs = 0.05 * self.v_ref
         deg = self.degree

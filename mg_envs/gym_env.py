@@ -68,7 +68,7 @@ class MicrogridEnv(gym.Env):
         if a.shape != (self.core.n_inv,):
             raise ActionError(f"expected an action of shape ({self.core.n_inv},) (one per inverter) but found {a.shape}")
         rew, term, trunc, events, clipped = self.core.step(a[None, :])
-        info = row_info(self.core, 0, events[0], clipped[0])
+        info = row_info(self.core, 0, events.get(0, ()), clipped[0])
         if self.render_mode is not None:
             self._history.append((self.core.time_s(0), self.core.v[0].copy()))
         if self.render_mode == "human":

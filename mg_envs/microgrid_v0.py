@@ -46,7 +46,7 @@ from pettingzoo import ParallelEnv
 from pettingzoo.utils.conversions import parallel_to_aec
 
 from mg_envs._faces import (
-    agent_action_space, agent_info, agent_observation_space, check_keywords, check_render_mode,
+    agent_action_space, agent_infos, agent_observation_space, check_keywords, check_render_mode,
 )
 from mg_envs.core import MicrogridCore
 from mg_envs.errors import ActionError, did_you_mean
@@ -98,8 +98,7 @@ class raw_env(ParallelEnv):
         labels = self.core.reset_row(0, seed)
         self.agents = list(self.possible_agents)
         self._history = [(0.0, self.core.v[0].copy())]
-        infos = {a: agent_info(self.core, 0, i, labels, False, self.core.dropped[0])
-                 for i, a in enumerate(self.possible_agents)}
+        infos = dict(zip(self.possible_agents, agent_infos(self.core, 0, labels, None)))
         if self.render_mode == "human":
             self.render()
         return self._observe(), infos
@@ -109,26 +108,32 @@ class raw_env(ParallelEnv):
             raise ResetNeeded("mg_envs/Microgrid-v0: call reset() before step() (the episode has ended or not started)")
         if not isinstance(actions, dict):
             raise ActionError(f"expected a dict {{agent: action}} for {self.agents}, got {type(actions).__name__}")
-        for agent in actions:
-            if agent not in self._index:
-                raise ActionError(f"unknown agent {agent!r}{did_you_mean(str(agent), self.possible_agents)}; agents are {self.agents}")
+        if len(actions) != len(self.possible_agents):
+            for agent in actions:
+                if agent not in self._index:
+                    raise ActionError(f"unknown agent {agent!r}{did_you_mean(str(agent), self.possible_agents)}; "
+                                      f"agents are {self.agents}")
         buf = self._actions
         for i, agent in enumerate(self.possible_agents):
-            if agent not in actions:
-                raise ActionError(f"missing action for agent {agent!r}; expected one action for each of {self.agents}")
-            a = np.asarray(actions[agent], dtype=np.float64)
-            if a.shape not in ((1,), ()):
-                raise ActionError(f"action for agent {agent!r} has shape {a.shape}; expected shape (1,)")
-            buf[0, i] = a.reshape(())
+            try:
+                a = actions[agent]
+            except KeyError:
+                raise ActionError(f"missing action for agent {agent!r}; expected one action for each of "
+                                  f"{self.agents}") from None
+            if type(a) is not np.ndarray or a.shape != (1,):  # the common case skips the conversion
+                a = np.asarray(a, dtype=np.float64)
+                if a.shape not in ((1,), ()):
+                    raise ActionError(f"action for agent {agent!r} has shape {a.shape}; expected shape (1,)")
+                a = a.reshape(1)
+            buf[0, i] = a[0]
         rew, term, trunc, events, clipped = self.core.step(buf)
         obs = self._observe()
         t, tr = bool(term[0]), bool(trunc[0])
-        dropped = self.core.dropped[0]
-        infos = {a: agent_info(self.core, 0, i, events[0], clipped[0, i], dropped)
-                 for i, a in enumerate(self.possible_agents)}
-        rewards = {a: float(rew[0, i]) for i, a in enumerate(self.possible_agents)}
-        terminations = {a: t for a in self.possible_agents}
-        truncations = {a: tr for a in self.possible_agents}
+        agents = self.possible_agents
+        infos = dict(zip(agents, agent_infos(self.core, 0, events.get(0, ()), clipped[0])))
+        rewards = dict(zip(agents, rew[0].tolist()))
+        terminations = dict.fromkeys(agents, t)
+        truncations = dict.fromkeys(agents, tr)
         if self.render_mode is not None:
             self._history.append((self.core.time_s(0), self.core.v[0].copy()))
         if t or tr:

@@ -115,6 +115,11 @@ BLOCK_MIN_ROWS = 32
 PARALLEL_MIN_ROWS = 512
 
 
+def pack_params(params: DroopParams) -> np.ndarray:
+    """(6, n_inv) float64: the parameters stacked in DroopParams order, as the kernels take them."""
+    return np.ascontiguousarray(np.stack([np.asarray(a, dtype=np.float64) for a in params]))
+
+
 def rk4_step(zr, zi, omega, v, u, g, b, params: DroopParams, dt_s: float, n_sub: int,
              phasor: bool = True, backend: str = "auto"):
     """Same contract as :func:`rk4_step_numpy`; ``backend`` is ``"auto"``, ``"numba"`` or ``"numpy"``."""
@@ -122,20 +127,33 @@ def rk4_step(zr, zi, omega, v, u, g, b, params: DroopParams, dt_s: float, n_sub:
         return rk4_step_numpy(zr, zi, omega, v, u, g, b, params, dt_s, n_sub, phasor)
     if not HAVE_NUMBA:
         raise ImportError("backend='numba' needs numba: pip install numba")
-    if np.shape(v)[0] < BLOCK_MIN_ROWS:
-        zr, zi, omega, v = (np.array(a, dtype=np.float64, order="C") for a in (zr, zi, omega, v))
-        p = np.empty_like(v)
-        q = np.empty_like(v)
-        _rk4_rows(zr, zi, omega, v, np.ascontiguousarray(u, dtype=np.float64), np.ascontiguousarray(g),
-                  np.ascontiguousarray(b), *params, float(dt_s), int(n_sub), bool(phasor), p, q)
-        return zr, zi, omega, v, p, q
-    # the block kernels want rows innermost: (n_inv, n_rows) state, (n_inv, n_inv, n_rows) admittances
-    zr, zi, omega, v, u = (np.ascontiguousarray(np.asarray(a, dtype=np.float64).T) for a in (zr, zi, omega, v, u))
-    g = np.ascontiguousarray(np.moveaxis(np.asarray(g, dtype=np.float64), 0, -1))
-    b = np.ascontiguousarray(np.moveaxis(np.asarray(b, dtype=np.float64), 0, -1))
+    zr, zi, omega, v = (np.array(a, dtype=np.float64, order="C") for a in (zr, zi, omega, v))
     p = np.empty_like(v)
     q = np.empty_like(v)
-    kernel = _rk4_blocks_parallel if v.shape[1] >= PARALLEL_MIN_ROWS else _rk4_blocks
-    kernel(zr, zi, omega, v, u, g, b, *params, float(dt_s), int(n_sub), bool(phasor), p, q)
-    zr, zi, omega, v, p, q = (np.ascontiguousarray(a.T) for a in (zr, zi, omega, v, p, q))
+    rk4_step_into(zr, zi, omega, v, np.ascontiguousarray(u, dtype=np.float64), np.ascontiguousarray(g, dtype=np.float64),
+                  np.ascontiguousarray(b, dtype=np.float64), pack_params(params), dt_s, n_sub, phasor, p, q)
     return zr, zi, omega, v, p, q
+
+
+def rk4_step_into(zr, zi, omega, v, u, g, b, par, dt_s, n_sub, phasor, p_out, q_out, g_t=None, b_t=None) -> None:
+    """The numba RK4 in place: (zr, zi, omega, v) advanced by ``dt_s``; end powers into p_out, q_out.
+
+    All arrays C-contiguous float64: state, ``u``, ``p_out``, ``q_out`` (n_rows, n_inv); ``g``, ``b``
+    (n_rows, n_inv, n_inv); ``par`` from :func:`pack_params`. ``g_t``, ``b_t`` optionally hold the
+    admittances laid out (n_inv, n_inv, n_rows) for the SIMD kernels (the env keeps them so).
+    This is the env's hot path: no copies for small batches.
+    """
+    rows = v.shape[0]
+    if rows < BLOCK_MIN_ROWS:
+        _rk4_rows(zr, zi, omega, v, u, g, b, par, float(dt_s), int(n_sub), bool(phasor), p_out, q_out)
+        return
+    # the block kernels want rows innermost: (n_inv, n_rows) state, (n_inv, n_inv, n_rows) admittances
+    st = [np.ascontiguousarray(a.T) for a in (zr, zi, omega, v)]
+    g_t = np.ascontiguousarray(np.moveaxis(g, 0, -1)) if g_t is None else g_t
+    b_t = np.ascontiguousarray(np.moveaxis(b, 0, -1)) if b_t is None else b_t
+    p_t = np.empty_like(st[3])
+    q_t = np.empty_like(st[3])
+    kernel = _rk4_blocks_parallel if rows >= PARALLEL_MIN_ROWS else _rk4_blocks
+    kernel(*st, np.ascontiguousarray(u.T), g_t, b_t, par, float(dt_s), int(n_sub), bool(phasor), p_t, q_t)
+    for dst, src in zip((zr, zi, omega, v, p_out, q_out), (*st, p_t, q_t)):
+        dst[...] = src.T

@@ -73,11 +73,25 @@ class RewardWeights:
         raise TypeError(f"reward_weights must be a dict or RewardWeights, got {type(value).__name__}")
 
 
+def quadratic_cost(dv, inp, lv, q, r, s):
+    """Q dv^2 + R inp^2 + S lv^2, elementwise (V^2).
+
+    Plain arithmetic on purpose: numpy evaluates it on arrays here, and the env's numba kernel
+    (:mod:`mg_envs._kernel`) compiles this very function, so the cost exists once.
+    """
+    return q * dv * dv + r * inp * inp + s * lv * lv
+
+
+def scaled_reward(cost, outside, cost_scale, band_penalty):
+    """The reward of a stage cost: ``-cost / cost_scale - band_penalty * outside`` (elementwise)."""
+    return -cost / cost_scale - band_penalty * outside
+
+
 def stage_cost(v_v, u_v, u_prev_v, lv_v, v_ref_v, weights: RewardWeights):
     """Quadratic stage cost per inverter (V^2); arrays broadcast, e.g. (n_envs, n_inv)."""
     inp = u_v if weights.input_term == "u" else np.subtract(u_v, u_prev_v)
     dv = np.subtract(v_v, v_ref_v)
-    return weights.q * dv * dv + weights.r * inp * inp + weights.s * np.square(lv_v)
+    return quadratic_cost(dv, inp, np.asarray(lv_v), weights.q, weights.r, weights.s)
 
 
 def outside_band(v_v, v_ref_v, band_frac: float = 0.05):
@@ -88,6 +102,5 @@ def outside_band(v_v, v_ref_v, band_frac: float = 0.05):
 def reward(v_v, u_v, u_prev_v, lv_v, v_ref_v, weights: RewardWeights):
     """The env's per-inverter reward: minus the scaled stage cost minus the band penalty."""
     cost = stage_cost(v_v, u_v, u_prev_v, lv_v, v_ref_v, weights)
-    return -cost / weights.cost_scale_v2 - weights.band_penalty * outside_band(
-        v_v, v_ref_v, weights.band_frac
-    )
+    outside = outside_band(v_v, v_ref_v, weights.band_frac)
+    return scaled_reward(cost, outside, weights.cost_scale_v2, weights.band_penalty)

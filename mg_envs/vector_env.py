@@ -63,7 +63,8 @@ class MicrogridVectorEnv(VectorEnv):
         # object-valued entries follow Gymnasium's convention: an array per key plus a "_key" mask,
         # present only when some row has a value
         for key, values in (("events", events), ("dropped_buses", c.dropped), ("failure", c.failure)):
-            rows = [r for r, value in enumerate(values) if value]
+            items = values.items() if isinstance(values, dict) else enumerate(values)
+            rows = [r for r, value in items if value]
             if rows:
                 arr = np.empty(self.num_envs, dtype=object)
                 mask = np.zeros(self.num_envs, dtype=bool)
@@ -82,7 +83,7 @@ class MicrogridVectorEnv(VectorEnv):
             seeds = list(seed)
             if len(seeds) != self.num_envs:
                 raise ValueError(f"expected {self.num_envs} seeds (one per row) but found {len(seeds)}")
-        labels = [self.core.reset_row(r, s) for r, s in enumerate(seeds)]
+        labels = self.core.reset_rows(np.arange(self.num_envs), seeds)
         self._started = True
         return self._obs(), self._info(labels, np.zeros((self.num_envs, self.core.n_inv), bool))
 
@@ -99,11 +100,14 @@ class MicrogridVectorEnv(VectorEnv):
             a = np.where(autoreset[:, None], 0.0, a)  # ignored rows: keep a NaN there from raising
         rew, term, trunc, events, clipped = self.core.step(a)
         reward = rew.sum(axis=1)
-        for r in np.flatnonzero(autoreset):
-            events[r] = self.core.reset_row(int(r))
-            reward[r] = 0.0
-            term[r] = trunc[r] = False
-            clipped[r] = False
+        rows = np.flatnonzero(autoreset)
+        if rows.size:
+            for r in rows.tolist():
+                events.pop(r, None)
+            events.update(self.core.reset_rows(rows))
+            reward[rows] = 0.0
+            term[rows] = trunc[rows] = False
+            clipped[rows] = False
         return self._obs(), reward, term, trunc, self._info(events, clipped)
 
     def render(self):
