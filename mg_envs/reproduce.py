@@ -24,6 +24,10 @@ Items, in the paper's order (labels are the paper's figure and table labels):
 
 This module imports baselines inside its functions only (DESIGN §8: mg_envs never imports them at
 module level); it sits, like the CLI, on top of both. The long parts show tqdm progress bars.
+
+It is longer than our usual module (about 700 lines) on purpose: it is one report, one section
+function per item above, all sharing the run's context and the report's table helpers; split by
+items it would only scatter the report over files.
 """
 
 from __future__ import annotations

@@ -18,7 +18,7 @@ from pettingzoo.test import (
     api_test, max_cycles_test, parallel_api_test, parallel_seed_test, render_test, seed_test,
 )
 
-import mg_envs
+import mg_envs  # noqa: F401 - registers the envs
 from mg_envs import microgrid_v0
 from mg_envs.core import MicrogridCore
 from mg_envs.gym_env import MicrogridEnv
