@@ -220,8 +220,9 @@ def _row_powers(x, g, b, er, ei, p, q):
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def post_step(v, p, q, om, u, u_prev, adj, deg, nq, v_ref, u_max, consts, band_lo, band_hi,
               obs, rew, lv_out, bad):
-    """Everything after the integration, for every row, in one pass (the numba twin of
-    ``MicrogridCore._post_step_numpy``, which the tests compare it with).
+    """Everything after the integration, for every row, in one pass. Its numpy twins are
+    ``MicrogridCore.observations_numpy``, ``mg_envs.reward.reward`` and
+    ``MicrogridCore.failures`` (tests/test_post_step.py compares them).
 
     Writes ``obs`` (n_rows, n_inv, 9) float32 (fields of :mod:`mg_envs.observation`, non-finite
     values set to 0 / +-clip, then clipped), ``rew`` (n_rows, n_inv) (non-finite -> -1e6),

@@ -272,10 +272,6 @@ class MicrogridCore:
         self._last_obs = None
         return labels
 
-    def _schedule_next(self, r: int) -> None:
-        later = [k for k in self.compiled[r].events_by_step if k >= self.steps[r]]
-        self.next_event[r] = min(later) if later else np.iinfo(np.int64).max
-
     def check_actions(self, actions: np.ndarray) -> None:
         """Raise :class:`ActionError` for a wrong shape or a non-finite entry, naming the agent."""
         if actions.shape != (self.n_envs, self.n_inv):
@@ -305,16 +301,23 @@ class MicrogridCore:
         a = np.clip(actions, -1.0, 1.0)
         self.clip_total += clipped
         events: dict[int, list[str]] = {}
+        # rows that share configuration, scenario and step share the event's result: group them
+        groups: dict[tuple, list[int]] = {}
         for r in np.flatnonzero(self.steps == self.next_event).tolist():
-            config = self.config[r]
-            fired = events[r] = []
-            for ev in self.compiled[r].events_by_step[int(self.steps[r])]:
+            key = (id(self.config[r]), id(self.compiled[r]), int(self.steps[r]))
+            groups.setdefault(key, []).append(r)
+        for members in groups.values():
+            r0 = members[0]
+            config = self.config[r0]
+            fired = []
+            for ev in self.compiled[r0].events_by_step[int(self.steps[r0])]:
                 config = apply_event(config, ev, self.grid, self.preset)
                 fired.append(ev.label)
-            self._set_config(r, config)
-            self.steps[r] += 1  # find the next event strictly after this step
-            self._schedule_next(r)
-            self.steps[r] -= 1
+            self._set_config(np.array(members), config)
+            later = [k for k in self.compiled[r0].events_by_step if k > self.steps[r0]]
+            self.next_event[members] = min(later) if later else np.iinfo(np.int64).max
+            for r in members:
+                events[r] = list(fired)
         self.u_prev[:] = self.u
         np.multiply(a, self.u_max, out=self.u)
         if self._fast:
