@@ -12,32 +12,23 @@ from __future__ import annotations
 import argparse
 import json
 import zipfile
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, field, fields
 from pathlib import Path
 
 
 @dataclass(frozen=True)
 class TrainArgs:
-    algo: str = "ppo"
-    """stable-baselines3 algorithm: ppo, sac or td3"""
-    scenario: str = "random"
-    """training scenario (the randomized training split by default)"""
-    preset: str = "paper"
-    """parameter preset"""
-    timesteps: int = 200_000
-    """total agent-steps (every inverter step counts)"""
-    n_grids: int = 8
-    """microgrids simulated in parallel"""
-    seed: int = 0
-    """seed of the env generators and of the network initialisation"""
-    r_weight: float = 0.2
-    """weight R of the (u_k - u_{k-1})^2 term of the training reward (the env default is 5: with
-    exploration noise that large a penalty teaches PPO to park u at a bound, where clipping makes
-    u constant; evaluation always reports the common metrics)"""
-    log_std_init: float = -1.5
-    """initial log standard deviation of PPO's Gaussian actions (exp(-1.5) = 0.22, about 3.8 V)"""
-    out: str = "agents/checkpoints/ppo_shared_paper.zip"
-    """checkpoint path"""
+    """Arguments of a training run; each field's help becomes its ``--help`` line."""
+
+    algo: str = field(default="ppo", metadata={"help": 'stable-baselines3 algorithm: ppo, sac or td3'})
+    scenario: str = field(default="random", metadata={"help": 'training scenario (the randomized training split by default)'})
+    preset: str = field(default="paper", metadata={"help": 'parameter preset'})
+    timesteps: int = field(default=200_000, metadata={"help": 'total agent-steps (every inverter step counts)'})
+    n_grids: int = field(default=8, metadata={"help": 'microgrids simulated in parallel'})
+    seed: int = field(default=0, metadata={"help": 'seed of the env generators and of the network initialisation'})
+    r_weight: float = field(default=0.2, metadata={"help": 'weight R of the (u_k - u_{k-1})^2 term of the training reward (the env default is 5: with exploration noise that large a penalty teaches PPO to park u at a bound, where clipping makes u constant; evaluation always reports the common metrics)'})
+    log_std_init: float = field(default=-1.5, metadata={"help": "initial log standard deviation of PPO's Gaussian actions (exp(-1.5) = 0.22, about 3.8 V)"})
+    out: str = field(default="agents/checkpoints/ppo_shared_paper.zip", metadata={"help": 'checkpoint path'})
 
 
 def train(args: TrainArgs):
@@ -69,9 +60,9 @@ def train(args: TrainArgs):
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m agents.train", description=__doc__.splitlines()[0])
-    defaults = TrainArgs()
-    for name, value in asdict(defaults).items():
-        parser.add_argument(f"--{name.replace('_', '-')}", type=type(value), default=value)
+    for f in fields(TrainArgs):
+        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default,
+                            help=f"{f.metadata['help']} (default: {f.default})")
     ns = parser.parse_args(argv)
     if ns.algo not in ("ppo", "sac", "td3"):
         parser.error(f"--algo {ns.algo!r}: expected ppo, sac or td3")

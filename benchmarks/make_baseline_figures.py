@@ -1,16 +1,21 @@
 """Regenerate the figures and the tables of docs/baselines.md.
 
-Writes PNG files into ``docs/figures/`` and prints the Markdown tables (model validation from
-the shipped bundles' validation blocks, closed-loop deviations) to stdout::
+Writes PNG files into ``docs/figures/`` and prints the Markdown tables and the figures quoted
+in the text to stdout: model validation from the shipped bundles' validation blocks, eigenvalues
+and ranks, closed-loop deviations, the consensus controller's equilibria, Koopman-DMPC with
+exchange rounds, and the NMPC baseline::
 
-    PYTHONPATH=. python benchmarks/make_baseline_figures.py [--out docs/figures] [--no-closed-loop]
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/make_baseline_figures.py [--out DIR] [--no-closed-loop]
 
-Needs matplotlib (``pip install mg-envs[plot]``). About 20 s on two cores.
+Needs matplotlib (``pip install mg-envs[plot]``). About 25 s on two cores (the NMPC runs
+take half of it); the cycle times it prints depend on the machine's load (printed too).
 """
 
 from __future__ import annotations
 
 import argparse
+import os
+from dataclasses import replace
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +25,12 @@ from baselines.droop import droop_policy
 from baselines.identification import collect_identification_data
 from baselines.koopman import EXCITATION_V, OBSERVABLE_SETS, load_bundle
 from baselines.koopman_dmpc import koopman_dmpc_policy
-from mg_envs.policy import rollout
+from baselines.nmpc import nmpc_policy
+from baselines.observables import get_observables
+from mg_envs.metrics import q_sharing_error
+from mg_envs.microgrid_v0 import parallel_env
+from mg_envs.policy import make_context, rollout
+from mg_envs.scenarios import load_scenario
 
 PRESETS = ("paper", "stressed")
 SCENARIOS = ("load_step", "line_switch", "comm_change")
@@ -54,14 +64,19 @@ def validation_table() -> str:
     return "\n".join(rows)
 
 
-def figure_prediction(out: Path, preset: str = "paper") -> Path:
+def identification_data(preset: str = "paper"):
+    """The shipped bundles' data (seed 0) at T_s = 0.1 s, split as ``identify`` splits it."""
+    data = collect_identification_data(preset, seed=0, amplitude_v=EXCITATION_V[preset]).resample(0.1)
+    return data.split(load_scenario("identification").excitation.validation_fraction)
+
+
+def figure_prediction(out: Path, preset: str = "paper", split=None) -> Path:
     """Measured V_i against the open-loop model prediction on the first held-out window.
 
     Left: the whole window from its random initial state; right: zoom on 1-10 s around V_ref.
     """
     plt = _plt()
-    data = collect_identification_data(preset, seed=0, amplitude_v=EXCITATION_V[preset]).resample(0.1)
-    _, val = data.split(0.25)
+    _, val = identification_data(preset) if split is None else split
     w = 0
     t = np.arange(val.v.shape[1]) * val.dt_s
     v_ref = 120 * np.sqrt(2)
@@ -151,6 +166,38 @@ def figure_multistep(out: Path) -> Path:
     return path
 
 
+def eigenvalue_summary() -> str:
+    """Spectral radii, the largest eigenvalue below 1, imaginary parts: per preset and set."""
+    lines = []
+    for preset in PRESETS:
+        for obs in OBSERVABLE_SETS:
+            invs = load_bundle(preset, obs).validation["inverters"]
+            radii = [inv["spectral_radius"] for inv in invs]
+            eig = [np.asarray(inv["eigenvalues_re"]) + 1j * np.asarray(inv["eigenvalues_im"]) for inv in invs]
+            second = [np.sort(np.abs(e))[-2] for e in eig]
+            smallest = [np.abs(e).min() for e in eig]
+            lines.append(
+                f"- {preset} / {obs}: spectral radius {min(radii):.6f}-{max(radii):.6f} "
+                f"(|rho - 1| <= {max(abs(r - 1) for r in radii):.1e}); second largest |eig| "
+                f"{min(second):.4f}-{max(second):.4f}; smallest |eig| <= {max(smallest):.1e}; "
+                f"max |Im eig| {max(np.abs(e.imag).max() for e in eig):.1e}")
+    return "\n".join(lines)
+
+
+def rank_summary(fit) -> str:
+    """Numerical rank of the column-scaled Psi(X) on the fit windows (all inverters), per set."""
+    lines = []
+    for name in (*OBSERVABLE_SETS, "rich"):
+        obs = get_observables(name)
+        ranks = []
+        for i in range(fit.v.shape[2]):
+            xs, _ = fit.local(i)
+            psi = obs(np.concatenate([x[:-1] for x in xs]))
+            ranks.append(int(np.linalg.matrix_rank(psi / np.sqrt(np.mean(psi**2, axis=0)))))
+        lines.append(f"- {name}: n_lift {obs.n_lift}, rank of Psi(X) {sorted(set(ranks))}")
+    return "\n".join(lines)
+
+
 # --- closed loop ------------------------------------------------------------------------------
 
 def worst_dev_pct_after_event(tr, delay_s: float = 5.0) -> float:
@@ -178,6 +225,35 @@ def closed_loop_table(runs: dict) -> str:
         cells = [f"{worst_dev_pct_after_event(runs[name, p, s]):.3f}" for p in PRESETS for s in SCENARIOS]
         rows.append(f"| {name} | " + " | ".join(cells) + " |")
     return "\n".join(rows)
+
+
+def closed_loop_summary(runs: dict) -> str:
+    """The figures quoted around the closed-loop table."""
+    lines = []
+    for preset in PRESETS:
+        for h in (3, 10):
+            ratios = [worst_dev_pct_after_event(runs[f"koopman-dmpc paper, H_p = {h}", preset, s])
+                      / worst_dev_pct_after_event(runs[f"koopman-dmpc offset_free, H_p = {h}", preset, s])
+                      for s in SCENARIOS]
+            lines.append(f"- {preset}, H_p = {h}: paper / offset_free at t = 10 s = "
+                         f"{min(ratios):.1f}-{max(ratios):.1f}")
+    for preset in PRESETS:
+        for h in (3, 10):
+            worst = [np.max(np.abs(runs[f"koopman-dmpc offset_free, H_p = {h}", preset, s].v[1:]
+                                   / runs[f"koopman-dmpc offset_free, H_p = {h}", preset, s].v_ref_v - 1)) * 100
+                     for s in SCENARIOS]
+            lines.append(f"- offset_free H_p = {h}, {preset}: worst |V - V_ref| / V_ref over the episode "
+                         + " / ".join(f"{s} {w:.2f} %" for s, w in zip(SCENARIOS, worst)))
+    for preset in PRESETS:
+        for s in SCENARIOS:
+            tr = runs["droop", preset, s]
+            dev = (tr.v / tr.v_ref_v - 1) * 100
+            before = tr.t_s < EVENT_T_S
+            lines.append(f"- droop {preset} {s}: (V - V_ref) / V_ref at t = 10 s {dev[-1].min():+.2f} to "
+                         f"{dev[-1].max():+.2f} % (worst: {tr.agents[int(np.argmax(np.abs(dev[-1])))]}); "
+                         f"first 5 s after 1 s: {dev[(tr.t_s >= 1) & before].min():+.2f} to "
+                         f"{dev[(tr.t_s >= 1) & before].max():+.2f} %")
+    return "\n".join(lines)
 
 
 def figure_closed_loop(out: Path, runs: dict, scenario: str = "load_step") -> Path:
@@ -209,20 +285,153 @@ def figure_closed_loop(out: Path, runs: dict, scenario: str = "load_step") -> Pa
     return path
 
 
+# --- consensus ---------------------------------------------------------------------------------
+
+def _load_step(duration_s: float):
+    sc = load_scenario("load_step")
+    return sc if duration_s == sc.duration_s else replace(sc, name=f"load_step_{duration_s:g}s", duration_s=duration_s)
+
+
+def consensus_summary() -> str:
+    """What tests/test_consensus.py checks, measured: equilibria with k_q = 0 and k_q = 0.5."""
+    lines = []
+    runs = {(k_q, preset, d): rollout(consensus_policy(k_v=2.0, k_q=k_q), scenario=_load_step(d), preset=preset)
+            for k_q, preset, d in ((0.0, "paper", 10.0), (0.0, "stressed", 20.0),
+                                   (0.0, "paper", 30.0), (0.0, "stressed", 30.0),
+                                   (0.5, "paper", 30.0), (0.5, "stressed", 30.0))}
+    for preset, d in (("paper", 10.0), ("stressed", 20.0)):
+        tr = runs[0.0, preset, d]
+        err = np.abs(tr.v - tr.v_ref_v).max(axis=1)
+        at = [(t, err[np.argmin(np.abs(tr.t_s - t))]) for t in (10.0, 15.0, 20.0) if t <= d]
+        lines.append(f"- k_q = 0, {preset}: worst |V - V_ref| " + ", ".join(f"{e:.1e} V at {t:g} s" for t, e in at))
+    for preset in PRESETS:
+        shared, unshared = runs[0.5, preset, 30.0], runs[0.0, preset, 30.0]
+        dev = shared.v[-1] - shared.v_ref_v
+        last = shared.t_s >= 25.0
+        e_shared, _ = q_sharing_error(shared.q[last], shared.n_v_per_var)
+        e_unshared, _ = q_sharing_error(unshared.q[last], unshared.n_v_per_var)
+        lines.append(f"- k_q = 0.5, {preset}, t = 30 s: |mean(V - V_ref)| {abs(dev.mean()):.1e} V, "
+                     f"max |V_i - V_ref| {np.abs(dev).max():.3f} V; sharing error (last 5 s) "
+                     f"{e_unshared:.4f} V (k_q = 0) -> {e_shared:.4f} V (k_q = 0.5)")
+    for preset in PRESETS:
+        u = max(np.abs(tr.u).max() for (k, p, d), tr in runs.items() if p == preset)
+        lines.append(f"- largest |u| in these runs, {preset}: {u:.1f} V (u_max = {0.1 * 120 * np.sqrt(2):.1f} V)")
+    return "\n".join(lines)
+
+
+# --- Koopman-DMPC with exchange rounds -----------------------------------------------------------
+
+EXCHANGE_SCENARIOS = ("load_step", "comm_change")
+
+
+def exchange_table(rounds=(0, 1, 2), horizon: int = 3, timing_repeats: int = 3) -> str:
+    """Final worst deviation, RMS consensus error and cycle time for exchange_rounds = 0, 1, 2.
+
+    The episodes are deterministic; the cycle time (per inverter and step, the exchange rounds'
+    re-solves included) is the median over ``timing_repeats`` identical episodes.
+    """
+    rows = ["| preset | scenario | exchange_rounds | worst abs(V - V_ref) / V_ref at t = 10 s (%) "
+            "| RMS consensus error (V) | worst over the episode (%) | cycle median (µs) | failures |",
+            "|---|---|---|---|---|---|---|---|"]
+    for preset in PRESETS:
+        for sc in EXCHANGE_SCENARIOS:
+            for r in rounds:
+                cycles = []
+                for _ in range(timing_repeats):
+                    policy = koopman_dmpc_policy(preset=preset, horizon=horizon, exchange_rounds=r)
+                    tr = rollout(policy, scenario=sc, preset=preset, seed=0)
+                    cycles.append(tr.cycle_time_s.ravel())
+                m = tr.metrics()
+                rows.append(f"| {preset} | {sc} | {r} | {np.abs(tr.v[-1] / tr.v_ref_v - 1).max() * 100:.4f} | "
+                            f"{m['consensus_err_rms_v']:.4f} | {np.abs(tr.v[1:] / tr.v_ref_v - 1).max() * 100:.3f} | "
+                            f"{np.median(np.concatenate(cycles)) * 1e6:.0f} | {policy.n_failures} |")
+    return "\n".join(rows)
+
+
+def locality_check(rounds=(0, 1, 2), i: int = 0) -> str:
+    """Does inverter i's action depend on a non-neighbour's observation? (as in
+    tests/test_koopman_dmpc.py: the non-neighbours' observations are forged, the env is driven by
+    the honest policy's actions; load_step, paper preset, H_p = 3)."""
+    lines = []
+    for r in rounds:
+        env = parallel_env(scenario="load_step", preset="paper")
+        obs, _ = env.reset(seed=0)
+        context = make_context(env)
+        honest = koopman_dmpc_policy(horizon=3, exchange_rounds=r)
+        fooled = koopman_dmpc_policy(horizon=3, exchange_rounds=r)
+        honest.reset(context)
+        fooled.reset(context)
+        agents = context.agents
+        strangers = [j for j in range(len(agents)) if j != i and context.adjacency[i, j] == 0]
+        rng = np.random.default_rng(0)
+        first, worst, k = None, 0.0, 0
+        while env.agents:
+            forged = dict(obs)
+            for j in strangers:
+                fake = obs[agents[j]].copy()
+                fake[:8] += rng.uniform(-0.05, 0.05, 8).astype(np.float32)
+                forged[agents[j]] = fake
+            a_honest, a_fooled = honest.act(obs), fooled.act(forged)
+            d = abs(float(a_honest[agents[i]][0]) - float(a_fooled[agents[i]][0]))
+            if d > 0 and first is None:
+                first = k
+            worst = max(worst, d)
+            obs, *_ = env.step(a_honest)
+            k += 1
+        lines.append(f"- exchange_rounds = {r}: {agents[i]}'s action "
+                     + ("never changes" if first is None else
+                        f"first changes at step {first} (max |delta a| {worst:.1e} over {k} steps)")
+                     + f" when the observations of {[agents[j] for j in strangers]} are forged")
+    return "\n".join(lines)
+
+
+# --- NMPC ---------------------------------------------------------------------------------------
+
+def nmpc_table() -> str:
+    """NMPC (defaults / the scenario's controller block) against droop, paper preset."""
+    rows = ["| scenario | policy | V at the end (V) | worst abs(V - V_ref) / V_ref at the end (%) "
+            "| solve median (ms) | failures |", "|---|---|---|---|---|---|"]
+    for sc in ("load_step", "nmpc_compare"):
+        for name, make in (("droop", droop_policy), ("nmpc", nmpc_policy)):
+            policy = make()
+            tr = rollout(policy, scenario=sc, preset="paper", seed=0)
+            solve = np.nanmedian(tr.solver_time_s) * 1e3 if np.isfinite(tr.solver_time_s).any() else float("nan")
+            rows.append(f"| {sc} (t = {tr.t_s[-1]:g} s) | {name} | {tr.v[-1].min():.3f}-{tr.v[-1].max():.3f} | "
+                        f"{np.abs(tr.v[-1] / tr.v_ref_v - 1).max() * 100:.3f} | "
+                        f"{'-' if np.isnan(solve) else f'{solve:.1f}'} | {getattr(policy, 'n_failures', 0)} |")
+    return "\n".join(rows)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=Path(__file__).resolve().parents[1] / "docs" / "figures")
-    parser.add_argument("--no-closed-loop", action="store_true", help="skip the closed-loop runs")
+    parser.add_argument("--no-closed-loop", action="store_true",
+                        help="skip every closed-loop run (sections 4-8 of docs/baselines.md)")
     args = parser.parse_args(argv)
     args.out.mkdir(parents=True, exist_ok=True)
-    paths = [figure_prediction(args.out), figure_eigenvalues(args.out), figure_multistep(args.out)]
+    split = identification_data("paper")
+    paths = [figure_prediction(args.out, split=split), figure_eigenvalues(args.out), figure_multistep(args.out)]
     print("## Validation of the shipped models\n")
     print(validation_table())
+    print("\n## Eigenvalues of A\n")
+    print(eigenvalue_summary())
+    print("\n## Rank of Psi(X), paper preset fit windows\n")
+    print(rank_summary(split[0]))
     if not args.no_closed_loop:
         runs = closed_loop_runs()
         paths.append(figure_closed_loop(args.out, runs))
         print("\n## Worst |V - V_ref| / V_ref (%) 5 s after the event (t = 10 s)\n")
         print(closed_loop_table(runs))
+        print()
+        print(closed_loop_summary(runs))
+        print("\n## Consensus secondary control\n")
+        print(consensus_summary())
+        print(f"\n## Koopman-DMPC with exchange rounds (H_p = 3; load average {os.getloadavg()[0]:.2f})\n")
+        print(exchange_table())
+        print()
+        print(locality_check())
+        print(f"\n## NMPC, paper preset (load average {os.getloadavg()[0]:.2f})\n")
+        print(nmpc_table())
     print("\nfigures:", *(str(p) for p in paths), sep="\n  ")
     return 0
 

@@ -283,10 +283,10 @@ class MicrogridCore:
             r, i = map(int, np.argwhere(bad)[0])
             where = f"row {r}, " if self.n_envs > 1 else ""
             raise ActionError(
-                f"action for {where}agent {self.agents[i]!r} is {actions[r, i]!r}; expected a finite number in [-1, 1]"
+                f"action for {where}agent {self.agents[i]!r} is {float(actions[r, i])!r}; expected a finite number in [-1, 1]"
             )
 
-    def step(self, actions: np.ndarray, rows=None):
+    def step(self, actions: np.ndarray):
         """Advance every row by one control period with normalised ``actions`` (n_envs, n_inv).
 
         Returns ``(reward (n_envs, n_inv), terminated (n_envs,), truncated (n_envs,), events, clipped)``
@@ -426,4 +426,5 @@ class MicrogridCore:
         return float(self.steps[r]) * self.dt
 
     def consensus_error(self) -> np.ndarray:
+        """(L V)_i per row and inverter (V), float64."""
         return np.einsum("bij,bj->bi", self.lap, self.v)

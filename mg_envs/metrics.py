@@ -63,7 +63,9 @@ def _times(t_s, n_rows: int) -> np.ndarray:
     if t.shape != (n_rows,):
         raise ValueError(f"expected t_s with shape ({n_rows},) like v_v's rows but found {t.shape}")
     if t.size > 1 and not np.all(np.diff(t) > 0):
-        raise ValueError("expected t_s strictly increasing; sort the record or drop duplicate samples")
+        k = int(np.flatnonzero(~(np.diff(t) > 0))[0])
+        raise ValueError(f"expected t_s strictly increasing but t_s[{k}] = {t[k]!r} and t_s[{k + 1}] = "
+                         f"{t[k + 1]!r}; sort the record or drop duplicate samples")
     return t
 
 

@@ -16,6 +16,7 @@ import numpy as np
 from mg_envs.network import reduce_network
 from mg_envs.observation import ObservationSpec
 from mg_envs.physics import DroopParams
+from mg_envs.reward import RewardWeights
 from mg_envs.scenarios import Scenario
 
 
@@ -191,6 +192,7 @@ class Trajectory:
     failure: str | None = None
     solver_time_s: np.ndarray | None = None
     cycle_time_s: np.ndarray | None = None
+    weights: RewardWeights = field(default_factory=RewardWeights)
 
     @property
     def event_times_s(self) -> list[float]:
@@ -198,7 +200,12 @@ class Trajectory:
         return sorted({t for t, _ in self.events if t > 0})
 
     def metrics(self, weights=None) -> dict:
-        """:func:`mg_envs.metrics.compute_metrics` over steps 1..T."""
+        """:func:`mg_envs.metrics.compute_metrics` over steps 1..T.
+
+        ``weights`` default to the env's reward weights, so ``episode_cost`` is the cost the
+        rewards of this episode were made of.
+        """
+        weights = self.weights if weights is None else weights
         from mg_envs.metrics import compute_metrics
 
         return compute_metrics(
@@ -238,7 +245,6 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
     policy.reset(make_context(env, with_model=with_model))
     agents = tuple(env.possible_agents)
     n_steps = core.max_cycles
-    spec = core.obs_spec
     rows = {k: [] for k in ("v", "p", "q", "omega", "u", "lv")}
     t_s, actions_log, rewards_log, events, solver_t, cycle_t = [], [], [], [], [], []
 
@@ -247,7 +253,7 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         t_s.append(first["t"])
         for key in ("v", "p", "q", "omega", "u"):
             rows[key].append([infos[a][key] for a in agents])
-        rows["lv"].append([spec.decode(obs[a], i)["consensus_err"] for i, a in enumerate(agents)])
+        rows["lv"].append(core.consensus_error()[0].tolist())  # (L V)_i in float64, not the clipped float32 obs
         # events fire at the start of the step that just ended: at (steps - 1) T_s, or 0 at reset
         t_event = max(int(core.steps[0]) - 1, 0) * core.dt
         events.extend((t_event, e) for e in first["events"])
@@ -284,7 +290,7 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         **{k: np.array(v, dtype=float) for k, v in rows.items()},
         actions=np.array(actions_log, dtype=float).reshape(-1, len(agents)),
         rewards=np.array(rewards_log, dtype=float).reshape(-1, len(agents)),
-        events=events, failure=failure,
+        events=events, failure=failure, weights=core.weights,
         solver_time_s=np.array(solver_t).reshape(-1, len(agents)),
         cycle_time_s=np.array(cycle_t).reshape(-1, len(agents)),
     )

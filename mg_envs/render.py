@@ -5,7 +5,7 @@ from __future__ import annotations
 import numpy as np
 
 
-def ansi_table(core, row: int = 0, history=None) -> str:
+def ansi_table(core, row: int = 0) -> str:
     """A text table of every inverter's voltage, powers, frequency and input for one row."""
     t = core.time_s(row)
     lines = [
@@ -27,9 +27,6 @@ def ansi_table(core, row: int = 0, history=None) -> str:
 def rgb_plot(core, history: list[tuple[float, np.ndarray]], row: int = 0) -> np.ndarray:
     """(H, W, 3) uint8 plot of the voltages so far (matplotlib imported only here)."""
     try:
-        import matplotlib
-
-        matplotlib.use("Agg", force=False)
         from matplotlib.figure import Figure
         from matplotlib.backends.backend_agg import FigureCanvasAgg
     except ImportError as exc:  # pragma: no cover - depends on the installed extras

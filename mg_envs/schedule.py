@@ -48,12 +48,12 @@ class CompiledScenario:
 
 def _check_refs(scenario: Scenario, grid: Grid) -> None:
     where = f"scenario {scenario.name!r} on grid {grid.name!r}"
-    loadable = set(grid.load_buses)
+    # a load may sit at any bus (DESIGN: "load change at any bus"); the grid's load_buses are
+    # where the default level applies and where random scenarios put loads
     for bus, _ in scenario.bus_loads:
-        if bus not in loadable:
+        if not 1 <= bus <= grid.n_buses:
             raise ScenarioError(
-                f"{where}: initial.loads.buses names bus {bus}, which is not a load bus; "
-                f"load buses are {sorted(loadable)}"
+                f"{where}: initial.loads.buses names bus {bus}; the grid's buses are 1..{grid.n_buses}"
             )
     for name in scenario.open_lines:
         _line(grid, name, f"{where}: initial.open_lines")
@@ -63,10 +63,8 @@ def _check_refs(scenario: Scenario, grid: Grid) -> None:
         loc = f"{where}: events[{k}]"
         if ev.kind == "load":
             for bus in ev.buses:
-                if bus not in loadable:
-                    raise ScenarioError(
-                        f"{loc}.buses names bus {bus}, which is not a load bus; load buses are {sorted(loadable)}"
-                    )
+                if not 1 <= bus <= grid.n_buses:
+                    raise ScenarioError(f"{loc}.buses names bus {bus}; the grid's buses are 1..{grid.n_buses}")
         elif ev.kind == "line":
             for name in ev.lines:
                 _line(grid, name, f"{loc}.lines")

@@ -49,7 +49,7 @@ def test_non_finite_action_names_the_agent(par, bad):
 def test_a_rejected_action_leaves_the_state_untouched(par):
     acts = zeros()
     acts["inverter_2"] = np.array([np.nan], np.float32)
-    with pytest.raises(ActionError):
+    with pytest.raises(ActionError, match=r"agent 'inverter_2' is nan"):
         par.step(acts)
     obs, *_ = par.step(zeros())
     fresh = microgrid_v0.parallel_env()
@@ -261,10 +261,10 @@ GRID_REF_ERRORS = [
      r"events\[0\]\.lines: grid 'ieee14_paper' has no line 'B44' \(did you mean 'B4'\?\)"),
     ("unknown_open_line", lambda d: d["initial"].update(open_lines=["B4x"]),
      r"initial\.open_lines: grid 'ieee14_paper' has no line 'B4x' \(did you mean 'B4'\?\)"),
-    ("not_a_load_bus", lambda d: d["events"][0].update(buses=[3, 7]),
-     r"events\[0\]\.buses names bus 7, which is not a load bus; load buses are \[2, 3, 4, 5, 6, 9, 10, 11, 12, 13, 14\]"),
-    ("initial_not_a_load_bus", lambda d: d["initial"]["loads"]["buses"].update({"1": "off"}),
-     r"initial\.loads\.buses names bus 1, which is not a load bus"),
+    ("bus_outside_the_grid", lambda d: d["events"][0].update(buses=[3, 15]),
+     r"events\[0\]\.buses names bus 15; the grid's buses are 1\.\.14"),
+    ("initial_bus_outside_the_grid", lambda d: d["initial"]["loads"]["buses"].update({"0": "off"}),
+     r"initial\.loads\.buses names bus 0; the grid's buses are 1\.\.14"),
     ("unknown_graph", lambda d: d["initial"].update(comm_graph="L3"),
      r"initial\.comm_graph: grid 'ieee14_paper' has no communication graph 'L3' \(did you mean 'L[12]'\?\)"),
 ]

@@ -14,7 +14,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mg_envs.cli import main
+from baselines.cli import main
 from mg_envs.metrics import METRIC_UNITS
 
 REPO = Path(__file__).resolve().parents[1]
@@ -138,7 +138,7 @@ def test_unknown_policy_is_exit_2_with_did_you_mean(tmp_path, capsys):
 
 def test_unknown_scenario_via_subprocess(tmp_path):
     env = {**os.environ, "PYTHONPATH": os.pathsep.join([str(REPO), os.environ.get("PYTHONPATH", "")])}
-    proc = subprocess.run([sys.executable, "-m", "mg_envs.cli", "run", "droop", "--scenario", "load_stp",
+    proc = subprocess.run([sys.executable, "-m", "baselines.cli", "run", "droop", "--scenario", "load_stp",
                            "--out", str(tmp_path / "x")], capture_output=True, text=True, env=env, timeout=120)
     assert proc.returncode == 2
     assert "did you mean 'load_step'" in proc.stderr
@@ -246,10 +246,30 @@ def test_parquet_without_pyarrow_is_a_clear_error(tmp_path, capsys):
     assert "pyarrow" in capsys.readouterr().err
 
 
-def test_cli_modules_import_baselines_and_agents_lazily():
-    # not even deferred import statements: the pre-stop check greps indented ones too
-    pattern = re.compile(r"^\s*(from|import)\s+(baselines|agents)\b|^(from|import)\s+matplotlib\b", re.M)
-    for name in ("cli.py", "plots.py", "reproduce.py"):
-        source = (REPO / "mg_envs" / name).read_text()
-        assert not pattern.search(source), name
-        assert not re.search(r"^\s*(from|import)\s+torch\b", source, re.M), name
+def test_mg_envs_and_baselines_never_import_agents_or_torch():
+    """DESIGN §8: the CLI and the reproduction live in baselines, above mg_envs; checkpoints come
+    through the ``mg_envs.checkpoint_loaders`` entry points, so no import of agents or torch."""
+    up = re.compile(r"^\s*(from|import)\s+(baselines|agents)\b", re.M)
+    for path in (REPO / "mg_envs").glob("*.py"):
+        assert not up.search(path.read_text()), path.name
+    heavy = re.compile(r"^\s*(from|import)\s+(agents|torch|stable_baselines3)\b|^(from|import)\s+matplotlib\b", re.M)
+    for path in (REPO / "baselines").glob("*.py"):
+        assert not heavy.search(path.read_text()), path.name
+
+
+def test_output_folder_that_cannot_be_created_even_by_root(capsys):
+    # /proc refuses new folders to everyone, root included (CI runs as root)
+    assert main(["run", "droop", "--max-cycles", "2", "--out", "/proc/mg-eval-cannot-exist", "--quiet"]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "mg-eval: error:" in err[0] and "/proc/mg-eval-cannot-exist" in err[0]
+
+
+def test_shipped_checkpoint_runs_through_the_entry_point_loader(tmp_path, capsys):
+    pytest.importorskip("stable_baselines3")
+    ckpt = REPO / "agents" / "checkpoints" / "ppo_shared_paper.zip"
+    assert main(["run", str(ckpt), "--scenario", "load_step", "--max-cycles", "5", "--out", str(tmp_path),
+                 "--no-plots", "--quiet"]) == 0
+    out = capsys.readouterr().out
+    assert "ppo-shared" in out
+    record = json.loads((tmp_path / "ppo-shared" / "load_step_paper_seed0.json").read_text())
+    assert record["metrics"]["n_steps"] == 5

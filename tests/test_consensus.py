@@ -5,7 +5,8 @@ Measured when these tests were written (k_v = 2 1/s): with k_q = 0 the worst |V 
 6e-7 V at t = 10 s on load_step (paper) but still 2.2e-3 V on the stressed preset, whose slow
 mode takes longer (3e-5 V at 15 s, 5e-7 V at 20 s); with k_q = 0.5 the mean deviation is below
 1e-7 V after 30 s while single voltages sit up to 3 V off, and the sharing error drops from
-2.93 V to 2.36 V (stressed) and from 0.0742 V to 0.0729 V (paper).
+2.93 V to 2.36 V (stressed) and from 0.0742 V to 0.0729 V (paper). The largest input stays below
+10 V (u_max = 17 V).
 """
 
 from __future__ import annotations
@@ -25,12 +26,12 @@ from mg_envs.scenarios import load_scenario
 _runs: dict[tuple, object] = {}
 
 
-def run(k_q: float, preset: str, duration_s: float = 10.0):
-    key = (k_q, preset, duration_s)
+def run(k_q: float, preset: str, duration_s: float = 10.0, name: str = "load_step"):
+    key = (k_q, preset, duration_s, name)
     if key not in _runs:
-        scenario = load_scenario("load_step")
+        scenario = load_scenario(name)
         if duration_s != scenario.duration_s:
-            scenario = replace(scenario, name=f"load_step_{duration_s:g}s", duration_s=duration_s)
+            scenario = replace(scenario, name=f"{name}_{duration_s:g}s", duration_s=duration_s)
         _runs[key] = rollout(consensus_policy(k_v=2.0, k_q=k_q), scenario=scenario, preset=preset)
     return _runs[key]
 
@@ -46,6 +47,23 @@ def test_voltage_integral_alone_restores_every_voltage_to_v_ref(preset, duration
     assert tr.failure is None
     assert_never_saturated(tr)
     assert np.abs(tr.v[-1] - tr.v_ref_v).max() < 1e-3
+
+
+@pytest.mark.parametrize("name", ["line_switch", "comm_change"])
+def test_voltage_integral_alone_restores_v_ref_after_line_switching_and_graph_changes(name):
+    """The same promise on the paper's other two scenarios (paper preset): an integrator with no
+    sharing term has V_i = V_ref as its only equilibrium, whatever the lines or the graph."""
+    tr = run(0.0, "paper", 10.0, name)
+    assert tr.failure is None
+    assert_never_saturated(tr)
+    assert np.abs(tr.v[-1] - tr.v_ref_v).max() < 1e-3
+
+
+@pytest.mark.parametrize("name", ["line_switch", "comm_change"])
+def test_with_sharing_the_mean_voltage_is_v_ref_after_line_switching_and_graph_changes(name):
+    tr = run(0.5, "paper", 30.0, name)
+    assert_never_saturated(tr)
+    assert abs(np.mean(tr.v[-1] - tr.v_ref_v)) < 1e-3
 
 
 def test_on_the_stressed_preset_the_voltage_integral_is_still_converging_5_s_after_the_step():

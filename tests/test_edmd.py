@@ -193,7 +193,7 @@ def test_not_fitted_error():
     model = EDMDc("paper")
     with pytest.raises(NotFittedError, match=r"not fitted yet; call fit\(X, U, Y\) first"):
         model.predict(np.ones((1, 2)), np.ones((1, 1)))
-    with pytest.raises(RuntimeError):
+    with pytest.raises(RuntimeError, match=r"not fitted yet"):
         model.eigenvalues()
 
 

@@ -1,9 +1,10 @@
 """Koopman-DMPC held to its closed-loop behaviour, its locality, its failure path and its model files.
 
-Closed-loop figures measured when these tests were written (H_p = 3, offset_free, worst
-|V - V_ref| at t = 10 s): paper preset 0.020 / 0.041 / 0.034 % (load_step / line_switch /
-comm_change), stressed 0.254 / 0.254 / 0.257 %; the paper formulation leaves 0.23-0.25 % and
-4.0-4.2 %; droop alone 0.29 % above V_ref (paper) and 1.2-4.8 % below it (stressed).
+Closed-loop figures last measured (H_p = 3, offset_free, worst |V - V_ref| at t = 10 s): paper
+preset 0.019 / 0.038 / 0.036 % (load_step / line_switch / comm_change), stressed 0.207 / 0.207 /
+0.225 %; at t = 5 s of line_switch (5 s after the t = 0 opening of B4 and B17) 0.037 % and
+0.257 %; the paper formulation leaves 0.23-0.25 % and about 4 %; droop alone 0.29 % above V_ref
+(paper) and 1.2-4.8 % below it (stressed).
 """
 
 from __future__ import annotations
@@ -58,6 +59,18 @@ def test_restores_every_voltage_within_5_s_of_the_event_and_stays_in_the_band(sc
     assert tr.t_s[-1] == pytest.approx(10.0)
     assert dev[-1].max() < SETTLED_FRAC[preset], f"worst deviation at t = 10 s: {100 * dev[-1].max():.3f} %"
     assert dev.max() < 0.05, f"left the 0.95-1.05 V_ref band: {100 * dev.max():.2f} %"
+
+
+@pytest.mark.parametrize("preset", ["paper", "stressed"])
+def test_line_switch_settles_after_the_opening_at_t_0_too(preset):
+    """line_switch opens B4 and B17 at t = 0 (with the flat start): 5 s later, just before they
+    close again, every voltage is back within the same bound."""
+    tr = run("kdmpc", "line_switch", preset)
+    assert tr.events[0][0] == 0.0 and "opened" in tr.events[0][1]
+    k = int(np.argmin(np.abs(tr.t_s - 5.0)))
+    assert tr.t_s[k] == pytest.approx(5.0)
+    dev = np.abs(deviation_frac(tr))[k]
+    assert dev.max() < SETTLED_FRAC[preset], f"worst deviation at t = 5 s: {100 * dev.max():.3f} %"
 
 
 @pytest.mark.parametrize("scenario", SCENARIOS)

@@ -224,3 +224,22 @@ def test_an_edited_copy_of_a_shipped_file_works(tmp_path):
     cfg = env.core.config[0]
     assert (cfg.load_p_w[13], cfg.load_q_var[13]) == (2000.0, 500.0)
     assert load_scenario(path).name == "my_load_step"
+
+
+def test_a_load_event_may_sit_at_any_bus_even_an_inverter_bus():
+    """DESIGN: load change at any bus. Bus 8 holds inverter 5 and no load on the paper grid; a
+    load switched on there is drawn by the network: the inverters' total P rises by about its
+    rating (lossless lines, voltages near V_ref)."""
+    from mg_envs.core import MicrogridCore
+
+    sc = {"name": "bus8", "duration_s": 20.0, "initial": {"loads": {"default": "base"}},
+          "events": [{"t_s": 10.0, "kind": "load", "buses": [8], "level": {"p_w": 2000.0, "q_var": 0.0}}]}
+    core = MicrogridCore(1, scenario=sc, preset="paper")
+    core.reset_row(0, 0)
+    zero = np.zeros((1, core.n_inv))
+    for _ in range(100):
+        core.step(zero)
+    before = core.p[0].sum()
+    for _ in range(100):
+        core.step(zero)
+    assert core.p[0].sum() - before == pytest.approx(2000.0, rel=0.02)

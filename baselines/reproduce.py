@@ -22,8 +22,8 @@ Items, in the paper's order (labels are the paper's figure and table labels):
     comparisonKNL);
 (i) the horizon sweep H_p = 2, 5, 10, 15, 20 (Fig. differenthorizon).
 
-This module imports baselines inside its functions only (DESIGN §8: mg_envs never imports them at
-module level); it sits, like the CLI, on top of both. The long parts show tqdm progress bars.
+It lives in ``baselines`` (above mg_envs, DESIGN §8) with the CLI. The long parts show tqdm
+progress bars.
 
 It is longer than our usual module (about 700 lines) on purpose: it is one report, one section
 function per item above, all sharing the run's context and the report's table helpers; split by
@@ -43,8 +43,12 @@ from pathlib import Path
 
 import numpy as np
 
-from mg_envs.cli import json_safe, write_signals
-from mg_envs.cli_policies import lazy_import
+from baselines.cli import json_safe, write_signals
+from baselines.droop import droop_policy
+from baselines.identification import collect_identification_data
+from baselines.koopman import EXCITATION_V, identify
+from baselines.koopman_dmpc import koopman_dmpc_policy
+from baselines.nmpc import nmpc_policy
 from mg_envs.metrics import format_table
 
 #: Numbers printed in the paper, for the report.
@@ -152,8 +156,6 @@ def _bar(ctx: _Ctx, iterable, desc: str, total: int | None = None):
 
 # ------------------------------------------------------------------------ identification and fits
 def _identify(ctx: _Ctx):
-    collect_identification_data = lazy_import("baselines.identification", "collect_identification_data")
-    EXCITATION_V, identify = lazy_import("baselines.koopman", "EXCITATION_V", "identify")
 
     s = ctx.settings
     amp = EXCITATION_V.get(s.preset, 1.0)
@@ -359,7 +361,7 @@ def section_prediction_error(ctx: _Ctx, data, bundles) -> Section:
 def _save_run(ctx: _Ctx, traj, name: str) -> str:
     path = ctx.runs / f"{name}.csv"
     write_signals(traj, path)
-    return f"runs/{path.name}"
+    return Path(os.path.relpath(path, ctx.report.parent)).as_posix()  # a link relative to the report
 
 
 def _rollout(ctx: _Ctx, policy, scenario, max_cycles, progress: bool = False):
@@ -406,8 +408,6 @@ SCENARIO_ITEMS = {
 
 
 def section_scenario(ctx: _Ctx, scenario: str, bundle) -> Section:
-    droop_policy = lazy_import("baselines.droop", "droop_policy")
-    koopman_dmpc_policy = lazy_import("baselines.koopman_dmpc", "koopman_dmpc_policy")
     from mg_envs.plots import plot_trajectory
 
     key, title, paper = SCENARIO_ITEMS[scenario]
@@ -442,7 +442,6 @@ def section_scenario(ctx: _Ctx, scenario: str, bundle) -> Section:
 
 
 def section_nmpc(ctx: _Ctx, bundle, nmpc_dt: float) -> Section:
-    koopman_dmpc_policy = lazy_import("baselines.koopman_dmpc", "koopman_dmpc_policy")
     from mg_envs.plots import plot_mpc_comparison
     from mg_envs.scenarios import load_scenario
 
@@ -456,14 +455,9 @@ def section_nmpc(ctx: _Ctx, bundle, nmpc_dt: float) -> Section:
         trajs[label] = _rollout(ctx, koopman_dmpc_policy(bundle, horizon=horizon, formulation=form, **kw), sc,
                                 s.nmpc_cycles)
     try:
-        nmpc_policy = lazy_import("baselines.nmpc", "nmpc_policy")
-    except (ImportError, AttributeError) as exc:
-        notes.append(f"NMPC not run: baselines.nmpc cannot be imported ({exc}).")
-    else:
-        try:
-            trajs["NMPC"] = _rollout(ctx, nmpc_policy(), sc, s.nmpc_cycles, progress=True)
-        except Exception as exc:  # noqa: BLE001 - report a failing baseline, keep the rest of the report
-            notes.append(f"NMPC failed: {type(exc).__name__}: {exc}")
+        trajs["NMPC"] = _rollout(ctx, nmpc_policy(), sc, s.nmpc_cycles, progress=True)
+    except Exception as exc:  # noqa: BLE001 - report a failing baseline, keep the rest of the report
+        notes.append(f"NMPC failed: {type(exc).__name__}: {exc}")
     stats = {}
     slugs = {"Koopman-DMPC (paper formulation)": "koopman-dmpc-paper", "Koopman-DMPC (offset-free)": "koopman-dmpc",
              "NMPC": "nmpc"}
@@ -529,7 +523,6 @@ def section_nmpc(ctx: _Ctx, bundle, nmpc_dt: float) -> Section:
 
 
 def section_horizons(ctx: _Ctx, bundle) -> Section:
-    koopman_dmpc_policy = lazy_import("baselines.koopman_dmpc", "koopman_dmpc_policy")
     from mg_envs.plots import plot_horizon_sweep
 
     s = ctx.settings

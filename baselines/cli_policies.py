@@ -1,8 +1,9 @@
 """Policies for ``mg-eval``: resolve a name, a checkpoint or ``module:object`` to a policy.
 
-Split from :mod:`mg_envs.cli` (which parses arguments and writes files). baselines and agents
-are imported at call time through :func:`lazy_import` (DESIGN §8: mg_envs never imports them at
-module level).
+Split from :mod:`baselines.cli` (which parses arguments and writes files). Checkpoints are
+loaded by the loaders other packages declare under the entry-point group
+``mg_envs.checkpoint_loaders`` (this project's ``agents`` declares ``sb3 = agents:load_policy``
+in pyproject.toml), so baselines never imports agents (nor torch) itself (DESIGN §8).
 """
 
 from __future__ import annotations
@@ -17,6 +18,11 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+from baselines.consensus import consensus_policy
+from baselines.droop import droop_policy
+from baselines.koopman import identify, load_bundle
+from baselines.koopman_dmpc import koopman_dmpc_policy
+from baselines.nmpc import nmpc_policy
 from mg_envs.errors import did_you_mean
 from mg_envs.scenarios import Scenario
 
@@ -42,18 +48,24 @@ class UsageError(CliError):
     exit_code = 2
 
 
-def lazy_import(module: str, *names: str):
-    """``module`` or its attributes ``names``, imported at call time.
+def checkpoint_loaders() -> dict[str, Callable]:
+    """The checkpoint loaders installed packages declare (entry-point group ``mg_envs.checkpoint_loaders``)."""
+    from importlib.metadata import entry_points
 
-    For the packages above mg_envs (baselines, agents): mg_envs never imports them at module
-    level (DESIGN §8), and going through importlib keeps even the deferred imports out of
-    mg_envs' import statements.
-    """
-    mod = importlib.import_module(module)
-    if not names:
-        return mod
-    values = tuple(getattr(mod, n) for n in names)
-    return values[0] if len(values) == 1 else values
+    loaders = {}
+    for ep in entry_points(group="mg_envs.checkpoint_loaders"):
+        try:
+            loaders[ep.name] = ep.load()
+        except Exception as exc:  # noqa: BLE001 - a broken optional plugin must not break the CLI
+            loaders[ep.name] = _broken_loader(ep.value, exc)
+    return loaders
+
+
+def _broken_loader(target: str, exc: Exception):
+    def load(path):
+        raise ImportError(f"the checkpoint loader {target} cannot be imported ({_one_line(exc)})")
+
+    return load
 
 
 def _one_line(text: object) -> str:
@@ -114,8 +126,6 @@ class KoopmanModels:
     def get(self, preset: str, physics: str, control_period_s: float):
         key = (preset, physics, round(float(control_period_s), 12))
         if key not in self._cache:
-            identify, load_bundle = lazy_import("baselines.koopman", "identify", "load_bundle")
-
             try:
                 bundle = load_bundle(preset)
             except (FileNotFoundError, ValueError):
@@ -134,7 +144,6 @@ def _koopman_source(spec: str, models: KoopmanModels) -> PolicySource:
     formulation = "paper" if spec == "koopman-dmpc-paper" else "offset_free"
 
     def make(run: RunSpec):
-        koopman_dmpc_policy = lazy_import("baselines.koopman_dmpc", "koopman_dmpc_policy")
         block = run.scenario.controller
         horizon = run.horizon or int(block.get("horizon", KOOPMAN_DEFAULT_HORIZON))
         settings = {k: float(block[k]) for k in KOOPMAN_SETTINGS if k in block}
@@ -146,36 +155,34 @@ def _koopman_source(spec: str, models: KoopmanModels) -> PolicySource:
 
 def _builtin_source(spec: str, models: KoopmanModels) -> PolicySource:
     if spec == "droop":
-        droop_policy = lazy_import("baselines.droop", "droop_policy")
         return PolicySource(spec, spec, lambda run: droop_policy())
     if spec == "consensus":
-        consensus_policy = lazy_import("baselines.consensus", "consensus_policy")
         return PolicySource(spec, spec, lambda run: consensus_policy())
     if spec == "nmpc":
-        try:
-            nmpc_policy = lazy_import("baselines.nmpc", "nmpc_policy")
-        except (ImportError, AttributeError) as exc:
-            raise CliError(f"policy 'nmpc' is not available: baselines.nmpc cannot be imported "
-                           f"({_one_line(exc)}); use another policy or update mg-envs") from None
         # None lets the NMPC take the scenario's controller block (H, Q, R, box)
         return PolicySource(spec, spec, lambda run: nmpc_policy(horizon=run.horizon), uses_horizon=True)
     return _koopman_source(spec, models)
 
 
 def _checkpoint_source(spec: str, path: Path) -> PolicySource:
-    try:
-        load_policy = lazy_import("agents", "load_policy")
-    except (ImportError, AttributeError) as exc:
-        raise CliError(f"policy {spec}: loading a checkpoint needs the agents package with torch "
-                       f"and stable-baselines3: {RL_EXTRA_HINT} ({_one_line(exc)})") from None
-    try:
-        policy = load_policy(path)
-    except ImportError as exc:
-        raise CliError(f"cannot load checkpoint {spec}: {_one_line(exc)}; install the rl extra: {RL_EXTRA_HINT}") from None
-    except Exception as exc:  # noqa: BLE001 - any failure of a third-party loader is a bad file
-        raise CliError(f"cannot load checkpoint {spec}: {_one_line(exc) or type(exc).__name__}") from None
+    loaders = checkpoint_loaders()
+    if not loaders:
+        raise CliError(f"policy {spec}: no checkpoint loader is installed; the agents package provides one "
+                       f"(with torch and stable-baselines3): {RL_EXTRA_HINT}")
+    errors = []
+    policy = None
+    for name, load_policy in loaders.items():
+        try:
+            policy = load_policy(path)
+            break
+        except ImportError as exc:
+            errors.append(f"{name}: {_one_line(exc)}; install the rl extra: {RL_EXTRA_HINT}")
+        except Exception as exc:  # noqa: BLE001 - any failure of a third-party loader is a bad file
+            errors.append(f"{name}: {_one_line(exc) or type(exc).__name__}")
+    if policy is None:
+        raise CliError(f"cannot load checkpoint {spec}: " + "; ".join(errors))
     if not _is_policy(policy):
-        raise CliError(f"checkpoint {spec}: agents.load_policy returned {type(policy).__name__}, which has no "
+        raise CliError(f"checkpoint {spec}: the {name} loader returned {type(policy).__name__}, which has no "
                        "reset(context) / act(observations)")
     return PolicySource(spec, _label(policy, path.stem), lambda run: policy)
 

@@ -33,8 +33,9 @@ writable, missing optional dependency, a policy failing during its run); 2 bad a
 (argparse's convention; unknown names come with "did you mean"). ``MG_EVAL_DEBUG=1`` re-raises
 runtime errors with their traceback.
 
-Layering (DESIGN §8): this module sits above mg_envs, baselines and agents; baselines and agents
-are imported inside the functions that need them, and torch only through ``agents``.
+Layering (DESIGN §8): the CLI sits in ``baselines``, above mg_envs; RL checkpoints are loaded by
+the loaders installed packages declare under the entry-point group ``mg_envs.checkpoint_loaders``
+(``agents`` declares one), so neither mg_envs nor baselines imports agents or torch.
 """
 
 from __future__ import annotations
@@ -59,7 +60,7 @@ import numpy as np
 from mg_envs.errors import PresetError, ScenarioError, did_you_mean
 from mg_envs.metrics import METRIC_UNITS, format_table
 from mg_envs.presets import get_preset
-from mg_envs.cli_policies import (
+from baselines.cli_policies import (
     BUILTIN_POLICIES, RL_EXTRA_HINT, CliError, KoopmanModels, PolicySource, RunSpec, UsageError,
     _one_line, _safe_name, _unique_labels, resolve_policy,
 )
@@ -398,7 +399,7 @@ def cmd_reproduce(args) -> int:
         require_matplotlib()
     except ImportError as exc:
         raise CliError(f"reproduce writes figures: {_one_line(exc)}") from None
-    from mg_envs.reproduce import ReproduceSettings, reproduce
+    from baselines.reproduce import ReproduceSettings, reproduce
 
     settings = ReproduceSettings.make(preset=args.preset, quick=args.quick, physics=args.physics, seed=args.seed)
     t0 = time.perf_counter()
