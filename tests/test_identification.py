@@ -3,7 +3,7 @@
 Model quality measured when these tests were written (paper preset, held-out windows at
 T_s = 0.1 s): one-step RMSE of V_i 0.007-0.067 V with the paper's basis plus a constant,
 4.4-6.5 V with the paper's basis alone; spectral radius 1 (to 5e-16) and 1.0017-1.0021.
-Stressed preset (excited with +-10 V), paper basis plus a constant: 0.14-0.75 V.
+Stressed preset (excited with +-10 V), paper basis plus a constant: 0.15-0.87 V.
 """
 
 from __future__ import annotations
@@ -145,7 +145,7 @@ def test_the_constant_term_is_what_makes_the_models_accurate(fresh, full_data):
 def test_stressed_models_are_stable(fresh, full_data):
     bundle = fresh["stressed", "paper+const"]
     assert all(m.spectral_radius() <= 1 + 1e-6 for m in bundle.models)
-    assert np.all(held_out_rmse(bundle, full_data["stressed"]) < 1.0)  # measured 0.14-0.75 V
+    assert np.all(held_out_rmse(bundle, full_data["stressed"]) < 1.0)  # measured 0.15-0.87 V
 
 
 @pytest.mark.parametrize("preset, observables", [("paper", "paper+const"), ("stressed", "paper+const"),
