@@ -27,7 +27,6 @@ from mg_envs.errors import did_you_mean
 from mg_envs.scenarios import Scenario
 
 BUILTIN_POLICIES = ("droop", "consensus", "koopman-dmpc", "koopman-dmpc-paper", "nmpc")
-MPC_POLICIES = ("koopman-dmpc", "koopman-dmpc-paper", "nmpc")
 RL_EXTRA_HINT = "pip install 'mg-envs[rl]'"
 #: Settings of a scenario's ``controller`` block that Koopman-DMPC takes (besides ``horizon``).
 KOOPMAN_SETTINGS = ("q_weight", "r_weight", "s_weight", "v_min_v", "v_max_v")

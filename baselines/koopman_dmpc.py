@@ -144,13 +144,17 @@ class KoopmanMpcController:
         self._cb_v, self._cb_n = float(cb[0]), float(cb[1])
         self._offset_free = self.formulation == "offset_free"
         self.u_v = 0.0
-        self.offset = np.zeros(2)  # [V_i, Vbar] disturbance estimate (V), for inspection
         self._off_v = self._off_n = 0.0
         self._predicted: tuple[float, float] | None = None
         self._psi = None
         self._u_before = 0.0
         self.n_failures = 0
         self.last_solver_time_s = np.nan
+
+    @property
+    def offset(self) -> np.ndarray:
+        """The [V_i, Vbar] output-disturbance estimate (V) added to the predictions."""
+        return np.array([self._off_v, self._off_n])
 
     def act(self, observation) -> float:
         obs = observation.tolist() if isinstance(observation, np.ndarray) else list(observation)
@@ -181,7 +185,6 @@ class KoopmanMpcController:
                 self._off_n += self.gain * (en - self._off_n)
             else:
                 self._off_v, self._off_n = ev, en
-            self.offset[0], self.offset[1] = self._off_v, self._off_n
         res = self.qp.solve(psi, self.v_ref, self.u_v, offset=self._off_v, offset_n=self._off_n)
         self.last_solver_time_s = res.solve_time_s
         self._apply(res, lifted, psi)

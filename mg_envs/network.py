@@ -121,12 +121,3 @@ def laplacian(adjacency: np.ndarray) -> np.ndarray:
     """Graph Laplacian L = D - A of a symmetric adjacency matrix."""
     adjacency = np.asarray(adjacency, dtype=float)
     return np.diag(adjacency.sum(axis=1)) - adjacency
-
-
-def is_connected(adjacency: np.ndarray) -> bool:
-    """True when the undirected graph has one component (second Laplacian eigenvalue > 0)."""
-    n = adjacency.shape[0]
-    if n <= 1:
-        return True
-    eig = np.linalg.eigvalsh(laplacian(adjacency))
-    return bool(eig[1] > 1e-9)
