@@ -1,0 +1,106 @@
+"""Trajectories stay bit-identical: a hash of every shipped grid and scenario, recorded once.
+
+Each case runs a fixed action sequence (drawn from its own seeded generator) through the env
+and hashes the exact float64 bytes of the state, observation and reward at every step. A change
+of layout, of a kernel's code or of the order of a floating-point sum shows up here; a change of
+the physics that is meant (a new model switched on for a grid) is recorded again with
+
+    python tests/test_trajectory_hashes.py --write
+
+and the commit says why the numbers moved.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+HASHES = Path(__file__).with_name("data") / "trajectory_hashes.json"
+STEPS = 60
+
+
+def _cases() -> list[tuple[str, str, str, str, int]]:
+    """(grid, scenario, preset, physics, n_envs) of every shipped grid and scenario."""
+    from mg_envs.grid_io import shipped_grids
+    from mg_envs.scenarios import shipped_scenarios
+
+    cases = []
+    for grid in shipped_grids():
+        for sc in shipped_scenarios(grid):
+            cases.append((grid, sc, "default", "phasor", 1))
+    for sc in ("load_step", "line_switch", "comm_change", "random_train"):
+        cases.append(("ieee14_paper", sc, "stressed", "phasor", 1))
+        cases.append(("ieee14_paper", sc, "paper", "paper", 1))
+    faults = sorted(p.stem for p in (Path(__file__).resolve().parents[1] / "mg_envs" / "data" / "scenarios"
+                                     / "faults").glob("*.json"))
+    for sc in faults:
+        cases.append(("ieee14_paper", f"faults/{sc}", "default", "phasor", 1))
+    cases.append(("synthetic_feeder_40", "random_train", "default", "phasor", 1))
+    cases.append(("synthetic_meshed_12_seed3", "random_test", "default", "phasor", 1))
+    cases.append(("ieee14_paper", "random_train", "default", "phasor", 3))
+    cases.append(("ieee33", "random_train", "default", "phasor", 3))
+    return cases
+
+
+def _case_id(case) -> str:
+    grid, sc, preset, physics, n_envs = case
+    return f"{grid}:{sc}:{preset}:{physics}:{n_envs}"
+
+
+def trajectory_hash(grid: str, scenario: str, preset: str, physics: str, n_envs: int) -> str:
+    """sha256 of the exact bytes of (state, observation, reward) over STEPS steps of the core."""
+    from mg_envs.core import MicrogridCore
+
+    kw = {} if preset == "default" else {"preset": preset}
+    core = MicrogridCore(n_envs, scenario=scenario, grid=grid, physics=physics, **kw)
+    core.reset_rows(np.arange(n_envs), [11 + r for r in range(n_envs)])
+    rng = np.random.default_rng(2024)
+    h = hashlib.sha256()
+    for k in range(STEPS):
+        a = 0.4 * rng.uniform(-1.0, 1.0, size=(n_envs, core.n_inv))
+        rew, term, trunc, _, _ = core.step(a)
+        for arr in (core.v, core.omega, core.p, core.q, core.zr, core.zi, np.asarray(rew, dtype=np.float64),
+                    np.asarray(core.observations(), dtype=np.float64)):
+            h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
+        done = np.flatnonzero(np.asarray(term) | np.asarray(trunc))
+        if done.size:
+            core.reset_rows(done, [1000 + 7 * k + int(r) for r in done])
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def recorded() -> dict[str, str]:
+    return json.loads(HASHES.read_text())
+
+
+@pytest.mark.parametrize("case", _cases(), ids=_case_id)
+def test_the_trajectory_is_bit_identical_to_the_recorded_one(case, recorded):
+    key = _case_id(case)
+    assert key in recorded, f"{key} has no recorded hash: run python tests/test_trajectory_hashes.py --write"
+    assert trajectory_hash(*case) == recorded[key]
+
+
+def test_the_hash_sees_a_change_in_the_last_bit():
+    from mg_envs.core import MicrogridCore
+
+    core = MicrogridCore(1, scenario="load_step")
+    core.reset_rows([0], [11])
+    a = np.full((1, core.n_inv), 0.1)
+    core.step(a)
+    before = hashlib.sha256(core.v.tobytes()).hexdigest()
+    core.v[0, 0] = np.nextafter(core.v[0, 0], np.inf)
+    assert hashlib.sha256(core.v.tobytes()).hexdigest() != before
+
+
+if __name__ == "__main__":
+    if sys.argv[1:] != ["--write"]:
+        sys.exit("usage: python tests/test_trajectory_hashes.py --write")
+    out = {_case_id(c): trajectory_hash(*c) for c in _cases()}
+    HASHES.parent.mkdir(exist_ok=True)
+    HASHES.write_text(json.dumps(out, indent=1, sort_keys=True) + "\n")
+    print(f"{len(out)} hashes written to {HASHES}")
