@@ -12,8 +12,8 @@ Pure numpy functions on one episode's arrays. Conventions (units in the names):
 - ``lv_v`` (T, n_inv): consensus error (L V)_i of the sample ``v_v[k]``, in V.
 
 Non-finite voltages (a failed episode) are allowed. The single-metric functions propagate NaN,
-except the band-based ones (settling, time outside band), which count a non-finite sample as
-outside the band. :func:`compute_metrics` computes the other metrics over the finite prefix (the
+except the band-based ones (settling, time outside the band or a box), which count a non-finite
+sample as outside. :func:`compute_metrics` computes the other metrics over the finite prefix (the
 rows before the first non-finite value) and reports ``failed`` and ``n_steps_finite``.
 """
 
@@ -175,6 +175,36 @@ def time_outside_band_s(t_s, v_v, v_ref_v, band_frac: float = 0.05, dt_s: float 
     t, ref = _times(t_s, v.shape[0]), _v_ref(v_ref_v, v.shape[1])
     dt = _control_period_s(t) if dt_s is None else float(dt_s)
     out = outside_band(v, ref, band_frac) | ~np.isfinite(v)
+    return np.sum(out, axis=0) * dt if per_inverter else float(np.sum(out.any(axis=1)) * dt)
+
+
+#: Default tolerance of :func:`time_outside_box_s` (V): a soft box held by a slack penalty lets
+#: the voltage sit a few 1e-5 V past its edge, which is the solver's rounding, not a violation.
+BOX_TOL_V = 0.01
+
+
+def time_outside_box_s(t_s, v_v, v_min_v, v_max_v, tol_v: float = BOX_TOL_V, dt_s: float | None = None,
+                       per_inverter: bool = False):
+    """Time outside the voltage box [v_min_v, v_max_v] (V) by more than ``tol_v``, in s.
+
+    The box is absolute (a controller's constraint such as 170-171 V), where
+    :func:`time_outside_band_s` is relative to V_ref. ``v_min_v`` and ``v_max_v`` are scalars or
+    (n_inv,) in V. A sample is outside when V < v_min_v - tol_v or V > v_max_v + tol_v, or V is
+    non-finite; the result counts samples times the control period ``dt_s`` (inferred from
+    ``t_s`` if None): the samples where ANY inverter is outside (a float), or per inverter
+    (n_inv,) with ``per_inverter=True``.
+    """
+    v = _as_2d("v_v", v_v)
+    t = _times(t_s, v.shape[0])
+    lo, hi = _per_inverter("v_min_v", v_min_v, v.shape[1]), _per_inverter("v_max_v", v_max_v, v.shape[1])
+    if not (math.isfinite(float(tol_v)) and float(tol_v) >= 0.0):
+        raise ValueError(f"tol_v={tol_v!r}: expected a finite tolerance >= 0 V")
+    if not np.all(np.isfinite(lo) & np.isfinite(hi) & (lo <= hi)):
+        raise ValueError(f"expected a box with finite v_min_v <= v_max_v but found v_min_v={lo.tolist()}, "
+                         f"v_max_v={hi.tolist()}")
+    dt = _control_period_s(t) if dt_s is None else float(dt_s)
+    with np.errstate(invalid="ignore"):
+        out = (v < lo - tol_v) | (v > hi + tol_v) | ~np.isfinite(v)
     return np.sum(out, axis=0) * dt if per_inverter else float(np.sum(out.any(axis=1)) * dt)
 
 

@@ -115,6 +115,26 @@ def test_time_outside_band_counts_samples_times_the_control_period():
     assert metrics.time_outside_band_s(t, v[:, :1], V_REF, band_frac=0.07) == 0.0
 
 
+def test_time_outside_an_absolute_box_counts_past_the_tolerance_only():
+    t = grid(40)
+    v = np.full((40, 2), 170.5)
+    v[5:9, 0] = 169.995        # 4 samples 5 mV below 170 V: inside the default 10 mV tolerance
+    v[10:16, 0] = 169.9        # 6 samples below the box
+    v[14:20, 1] = 171.2        # 6 samples above it, overlapping 2
+    assert metrics.time_outside_box_s(t, v, 170.0, 171.0) == pytest.approx(1.0)
+    np.testing.assert_allclose(metrics.time_outside_box_s(t, v, 170.0, 171.0, per_inverter=True), [0.6, 0.6])
+    assert metrics.time_outside_box_s(t, v, 170.0, 171.0, tol_v=0.0) == pytest.approx(1.4)
+    assert metrics.time_outside_box_s(t, v, [169.0, 170.0], [171.0, 172.0]) == 0.0  # per-inverter boxes
+    v[30, 1] = np.nan
+    assert metrics.time_outside_box_s(t, v, 170.0, 171.0, dt_s=0.2) == pytest.approx(2.2)
+    with pytest.raises(ValueError, match=r"expected a box with finite v_min_v <= v_max_v but found v_min_v=\[171.0, 171.0\]"):
+        metrics.time_outside_box_s(t, v, 171.0, 170.0)
+    with pytest.raises(ValueError, match=r"tol_v=-1.0: expected a finite tolerance >= 0 V"):
+        metrics.time_outside_box_s(t, v, 170.0, 171.0, tol_v=-1.0)
+    with pytest.raises(ValueError, match=r"expected v_max_v scalar or shape \(2,\) but found \(3,\)"):
+        metrics.time_outside_box_s(t, v, 170.0, [171.0] * 3)
+
+
 # --- reactive-power sharing, consensus, effort --------------------------------------------------
 
 def test_q_sharing_error_zero_for_proportional_sharing_and_known_spread():
