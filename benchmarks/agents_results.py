@@ -12,9 +12,11 @@ presets, through :func:`mg_envs.policy.rollout` and scored by
 :func:`mg_envs.metrics.compute_metrics` (the env's default reward weights for the cost). The
 shipped checkpoints of each preset are evaluated: ``ppo_shared_<preset>.zip`` (shared PPO) and
 ``ppo_central_<preset>.zip`` (shared actor trained with a centralised critic). Writes
-``benchmarks/results_agents.json`` and, unless ``--no-docs``, the table between the
-``rl-results`` markers of docs/agents.md, followed by the training throughput of
-``benchmarks/results_training.json`` (written by ``bench_training.py --out``) when it exists.
+``benchmarks/results_agents.json`` (with what each policy is held to: Koopman-DMPC its box,
+horizon and weights, the checkpoints their training reward) and, unless ``--no-docs``, the
+blocks of docs/agents.md through ``benchmarks/update_docs.py``: ``rl-results`` (this file) and
+``sb3-training`` (the training throughput of ``benchmarks/results_training.json``, written by
+``bench_training.py --out``; docs/scale-out.md shows the same block).
 """
 
 from __future__ import annotations
@@ -40,8 +42,8 @@ METRICS = (
     ("v_max_dev_pct", "max \\|V − V_ref\\| over the episode (%)", lambda traj, m: m["v_max_dev_pct"]),
     ("v_rms_dev_pct", "RMS deviation (%)", lambda traj, m: m["v_rms_dev_pct"]),
     ("episode_cost", "episode cost (env default weights)", lambda traj, m: m["episode_cost"]),
+    ("time_outside_band_s", "time outside 0.95–1.05 V_ref (s)", lambda traj, m: m["time_outside_band_s"]),
 )
-BEGIN, END = "<!-- rl-results:begin (benchmarks/agents_results.py) -->", "<!-- rl-results:end -->"
 
 
 def log(msg: str) -> None:
@@ -73,6 +75,17 @@ def policies(preset: str) -> dict:
     }
 
 
+def held_to(name: str, preset: str, v_ref_v: float) -> dict:
+    """What policy ``name`` of :func:`policies` is held to (box, horizon, weights), as bench_controllers records it."""
+    from benchmarks.bench_controllers import DEFAULT_HORIZON, held_to_mpc, held_to_ppo
+
+    if name == "koopman-dmpc":  # random_test has no controller block: Koopman-DMPC's defaults
+        return held_to_mpc(DEFAULT_HORIZON, {}, v_ref_v)
+    if name.startswith("ppo-"):
+        return held_to_ppo(name.replace("-", "_"))
+    return {"box_v": None, "horizon": None, "weights": None, "input_v": 0.0}
+
+
 def evaluate(n_seeds: int) -> dict:
     from mg_envs.policy import rollout
 
@@ -89,50 +102,57 @@ def evaluate(n_seeds: int) -> dict:
                 for key, _, get in METRICS:
                     per_seed[key].append(get(traj, m))
             rows[name] = {"failed": failed, "per_seed": per_seed,
+                          "held_to": held_to(name, preset, float(np.mean(traj.v_ref_v))),
                           **{key: dict(zip(("mean", "ci95"), mean_ci95(v))) for key, v in per_seed.items()}}
             log(f"{preset} {name}: final {rows[name]['final_dev_pct']['mean']:.3f} %")
         out["presets"][preset] = rows
     return out
 
 
-def markdown(result: dict) -> str:
+def markdown(result: dict) -> list[str]:
+    """The ``rl-results`` block of docs/agents.md from a results dict of :func:`evaluate`."""
+    from benchmarks.docs_text import held_to_text
+
     n = len(result["seeds"])
     lines = [f"Scenario `{result['scenario']}`, seeds 0–{n - 1} (the same {n} episodes for every policy); "
-             f"mean ± half-width of the 95 % confidence interval (Student's t over the {n} seeds).", ""]
-    head = "| preset | policy | " + " | ".join(h for _, h, _ in METRICS) + " | failed |"
-    lines += [head, "|" + "---|" * (len(METRICS) + 3)]
+             f"mean ± half-width of the 95 % confidence interval (Student's t over the {n} seeds). *Held to*: what "
+             "each policy optimises or obeys; the episode cost is the same common cost for all (the env's default "
+             "weights), and only Koopman-DMPC is held to a voltage box, 0.95–1.05 V_ref, the band the last column "
+             "counts.", ""]
+    head = "| preset | policy | held to | " + " | ".join(h for _, h, _ in METRICS) + " | failed |"
+    lines += [head, "|" + "---|" * (len(METRICS) + 4)]
     for preset, rows in result["presets"].items():
         for name, row in rows.items():
             cells = [f"{row[key]['mean']:.3g} ± {row[key]['ci95']:.2g}" for key, _, _ in METRICS]
-            lines.append(f"| {preset} | {name} | " + " | ".join(cells) + f" | {row['failed']}/{n} |")
-    return "\n".join(lines)
+            lines.append(f"| {preset} | {name} | {held_to_text(row['held_to'])} | " + " | ".join(cells)
+                         + f" | {row['failed']}/{n} |")
+    return lines
 
 
-def training_markdown(path: Path) -> str:
-    """The training-throughput lines from ``bench_training.py``'s JSON (empty if it is absent)."""
-    if not path.is_file():
-        return ""
-    r = json.loads(path.read_text())
-    lines = [f"Training throughput (`{path.relative_to(ROOT)}`, `benchmarks/bench_training.py`; {r['nproc']} cores, "
-             f"torch on {r['torch_threads']} thread, load average {r['load_average_1_5_15'][0]} at the start), "
-             "agent-steps per second of PPO (collection + update) on the wall clock / on the process's CPU time:", ""]
-    lines += ["| configuration | envs | n_steps | minibatch | epochs | wall | CPU | update share |", "|---|---|---|---|---|---|---|---|"]
+def training_lines(r: dict) -> list[str]:
+    """The ``sb3-training`` block (docs/agents.md and docs/scale-out.md) from ``bench_training.py``'s JSON."""
+    s = r["shipped_shared"]
+    lo, hi = s["trial_range_agent_steps_per_s"]
+    lines = [f"SB3 PPO training with the shipped settings (`python -m agents.train`: {s['n_grids']} grids, "
+             f"{s['n_envs']} SB3 envs, n_steps {s['n_steps']}, minibatch {s['batch_size']}, {s['n_epochs']} epochs): "
+             f"**{s['trial_median_agent_steps_per_s']:,.0f} agent-steps/s**, the median of {len(s['trials'])} timed "
+             f"rollouts (collection + update each; range {lo:,.0f}–{hi:,.0f}), from `benchmarks/results_training.json` "
+             f"(`benchmarks/bench_training.py`, {r['generated']}; {r['nproc']} cores, torch on {r['torch_threads']} "
+             f"thread, load average {r['load_average_1_5_15'][0]:g} at the start, {r['load_average_end'][0]:g} at the "
+             "end).", ""]
+    if r.get("quick"):
+        lines += ["> **Quick run**: fewer grids and rollouts, a check that the benchmark runs, not a measurement.", ""]
+    lines += ["| configuration | envs | n_steps | minibatch | epochs | median of the rollouts (range), wall | "
+              "all rollouts: wall / CPU | update share |", "|---|---|---|---|---|---|---|---|"]
     for key in ("shipped_shared", "shipped_central", "previous_shared"):
         c = r[key]
+        lo, hi = c["trial_range_agent_steps_per_s"]
         lines.append(f"| {key.replace('_', ' ')} | {c['n_envs']} | {c['n_steps']} | {c['batch_size']} | {c['n_epochs']} | "
-                     f"{c['agent_steps_per_s']:,.0f} | {c['agent_steps_per_cpu_s']:,.0f} | {c['update_share']:.0%} |")
+                     f"{c['trial_median_agent_steps_per_s']:,.0f} ({lo:,.0f}–{hi:,.0f}) | "
+                     f"{c['agent_steps_per_s']:,.0f} / {c['agent_steps_per_cpu_s']:,.0f} | {c['update_share']:.0%} |")
     e = r["env_only"]
     lines += ["", f"The VecEnv alone (zero actions, {e['n_envs']} envs) steps {e['agent_steps_per_s']:,.0f} agent-steps/s."]
-    return "\n".join(lines)
-
-
-def update_docs(table: str, path: Path) -> None:
-    text = path.read_text()
-    if BEGIN not in text or END not in text:
-        raise ValueError(f"{path} has no {BEGIN} ... {END} block to replace")
-    head, rest = text.split(BEGIN, 1)
-    _, tail = rest.split(END, 1)
-    path.write_text(f"{head}{BEGIN}\n{table}\n{END}{tail}")
+    return lines
 
 
 def main(argv=None) -> int:
@@ -145,13 +165,11 @@ def main(argv=None) -> int:
         parser.error(f"--seeds {ns.seeds}: expected at least 1")
     result = evaluate(ns.seeds)
     Path(ns.out).write_text(json.dumps(result, indent=1) + "\n")
-    table = markdown(result)
-    training = training_markdown(ROOT / "benchmarks" / "results_training.json")
-    if training:
-        table = f"{table}\n\n{training}"
-    print(table)
+    print("\n".join(markdown(result)))
     if not ns.no_docs:
-        update_docs(table, ROOT / "docs" / "agents.md")
+        from benchmarks import update_docs
+
+        update_docs.main(["--only", "rl-results,sb3-training"])
     return 0
 
 

@@ -19,8 +19,13 @@ Times, all from ``time.perf_counter`` in this process, median and p99 in microse
   (``last_solver_time_s``; OSQP's ``info.solve_time`` for Koopman-DMPC).
 
 Closed loop (first episode; every episode of a controller is identical but for its timing):
-episode cost, RMS voltage deviation, settling time, solver failures and whether the run is
-*competent* (:func:`competence`). The speed-up is stated against the **fastest competent**
+episode cost (the env's common cost, the same weights for every controller, with its voltage,
+input and consensus terms), RMS voltage deviation, settling time, the time outside the MPCs'
+voltage box (``mg_envs.metrics.time_outside_box_s``: the scenario's controller box, else
+0.95-1.05 V_ref), solver failures and whether the run is *competent* (:func:`competence`).
+Each controller's ``held_to`` records what it is held to: the MPCs their box, horizon and cost
+weights (the controller block, else Koopman-DMPC's defaults), PPO its training reward (no box),
+consensus its gains, droop nothing. The speed-up is stated against the **fastest competent**
 NMPC, beside the paper's 0.5700 s / 0.2098 s. Episodes run round-robin over the controllers
 (repeat by repeat), so a change of the machine's load hits every controller alike; one short
 warm-up episode per controller first (numba, CasADi code generation, torch).
@@ -37,6 +42,7 @@ stdout is one JSON object; progress lines go to stderr.
 from __future__ import annotations
 
 import argparse
+import inspect
 import json
 import math
 import os
@@ -55,9 +61,11 @@ if str(ROOT) not in sys.path:
 from baselines.consensus import consensus_policy  # noqa: E402
 from baselines.droop import droop_policy  # noqa: E402
 from baselines.koopman import identify, load_bundle  # noqa: E402
-from baselines.koopman_dmpc import koopman_dmpc_policy  # noqa: E402
+from baselines.koopman_dmpc import BOX_FRAC_OF_V_REF, KoopmanMpcController, koopman_dmpc_policy  # noqa: E402
 from baselines.nmpc import nmpc_policy  # noqa: E402
+from mg_envs.metrics import BOX_TOL_V, episode_cost, time_outside_box_s  # noqa: E402
 from mg_envs.policy import rollout  # noqa: E402
+from mg_envs.reward import RewardWeights  # noqa: E402
 from mg_envs.scenarios import load_scenario  # noqa: E402
 
 PAPER_KOOPMAN_CYCLE_S, PAPER_NMPC_CYCLE_S = 0.2098, 0.5700
@@ -128,6 +136,38 @@ class Controller:
     kind: str  # "koopman", "nmpc", "other"
     make: Callable[[], Any] | None
     unavailable: str | None = None
+    held_to: dict | None = None  # what the controller is held to (see held_to_mpc and the others)
+
+
+def _signature_defaults(fn, names) -> dict:
+    params = inspect.signature(fn).parameters
+    return {n: params[n].default for n in names}
+
+
+def held_to_mpc(horizon: int, settings: dict, v_ref_v: float, input_term: str = "delta_u") -> dict:
+    """The box (V), horizon and cost weights an MPC runs with: the scenario's controller block,
+    else Koopman-DMPC's defaults (its signature and ``BOX_FRAC_OF_V_REF``), as both MPCs resolve them."""
+    d = _signature_defaults(KoopmanMpcController, ("q_weight", "r_weight", "s_weight"))
+    box = [float(settings.get("v_min_v", BOX_FRAC_OF_V_REF[0] * v_ref_v)),
+           float(settings.get("v_max_v", BOX_FRAC_OF_V_REF[1] * v_ref_v))]
+    return {"box_v": box, "box_from": "controller block" if "v_min_v" in settings else "default 0.95-1.05 V_ref",
+            "horizon": horizon, "weights": {"q": float(settings.get("q_weight", d["q_weight"])),
+                                            "r": float(settings.get("r_weight", d["r_weight"])),
+                                            "s": float(settings.get("s_weight", d["s_weight"])),
+                                            "input_term": input_term}}
+
+
+def held_to_ppo(checkpoint: str) -> dict:
+    """PPO is held to its training reward only (weights from the checkpoint's summary), no box.
+
+    ``checkpoint``: the stem of a shipped checkpoint, e.g. ``ppo_shared_paper``.
+    """
+    summary = json.loads((ROOT / "agents" / "checkpoints" / f"{checkpoint}.train.json").read_text())["train"]
+    w = RewardWeights.from_any({"r": summary["r_weight"]})
+    return {"box_v": None, "horizon": None,
+            "weights": {"q": w.q, "r": w.r, "s": w.s, "input_term": w.input_term},
+            "band_penalty_outside_frac": w.band_frac,
+            "trained_on": {"scenario": summary["scenario"], "control_period_s": 0.1, "gamma": summary["gamma"]}}
 
 
 def koopman_bundle(preset: str, control_period_s: float, quick: bool):
@@ -146,34 +186,49 @@ def checkpoint_policy(preset: str):
     return load_policy(path)
 
 
-def controllers(scenario: str, preset: str, quick: bool) -> list[Controller]:
+def controllers(scenario: str, preset: str, quick: bool, v_ref_v: float) -> list[Controller]:
     sc = load_scenario(scenario)
     block = dict(sc.controller)
     horizon = int(block.get("horizon", DEFAULT_HORIZON))
     settings = {k: float(block[k]) for k in MPC_SETTINGS if k in block}
+    mpc = held_to_mpc(horizon, settings, v_ref_v)
     bundle = koopman_bundle(preset, sc.control_period_s, quick)
     out = [Controller("koopman-dmpc (OSQP)", "koopman",
-                      lambda: koopman_dmpc_policy(bundle, horizon=horizon, **settings))]
+                      lambda: koopman_dmpc_policy(bundle, horizon=horizon, **settings), held_to=mpc)]
     for solver in NMPC_SOLVERS:
         make = (lambda s=solver: nmpc_policy(horizon=horizon, solver=s, **settings))
         try:
             make()
         except (ImportError, ValueError) as exc:  # the solver is not installed
-            out.append(Controller(f"nmpc-{solver}", "nmpc", None, f"{type(exc).__name__}: {exc}"))
+            out.append(Controller(f"nmpc-{solver}", "nmpc", None, f"{type(exc).__name__}: {exc}", held_to=mpc))
             continue
-        out.append(Controller(f"nmpc-{solver}", "nmpc", make))
-    out.append(Controller("consensus", "other", consensus_policy))
+        out.append(Controller(f"nmpc-{solver}", "nmpc", make, held_to=mpc))
+    gains = _signature_defaults(consensus_policy, ("k_v", "k_q"))
+    out.append(Controller("consensus", "other", consensus_policy,
+                          held_to={"box_v": None, "horizon": None, "weights": None, "gains_per_s": gains}))
     try:
         ppo = checkpoint_policy(preset)  # loaded once; every episode starts with its reset
-        out.append(Controller(f"ppo ({preset} checkpoint)", "other", lambda: ppo))
+        out.append(Controller(f"ppo ({preset} checkpoint)", "other", lambda: ppo, held_to=held_to_ppo(f"ppo_shared_{preset}")))
     except (ImportError, FileNotFoundError, ValueError) as exc:
         out.append(Controller(f"ppo ({preset} checkpoint)", "other", None, f"{type(exc).__name__}: {exc}"))
-    out.append(Controller("droop", "other", droop_policy))
+    out.append(Controller("droop", "other", droop_policy,
+                          held_to={"box_v": None, "horizon": None, "weights": None, "input_v": 0.0}))
     return out
 
 
+def cost_terms(traj) -> dict:
+    """The common episode cost split into its voltage, input and consensus terms (same weights)."""
+    w = RewardWeights.from_any(traj.weights)
+    only = {"voltage": {"r": 0.0, "s": 0.0}, "input": {"q": 0.0, "s": 0.0}, "consensus": {"q": 0.0, "r": 0.0}}
+    base = {"q": w.q, "r": w.r, "s": w.s, "input_term": w.input_term}
+    return {k: float(episode_cost(traj.v, traj.u, traj.lv, traj.v_ref_v, {**base, **z})) for k, z in only.items()}
+
+
 def run_case(scenario: str, preset: str, repeats: int, max_cycles: int | None, quick: bool) -> dict:
-    ctrls = controllers(scenario, preset, quick)
+    probe = rollout(droop_policy(), scenario=scenario, preset=preset, seed=0, max_cycles=1)
+    v_ref, weights = float(np.mean(probe.v_ref_v)), RewardWeights.from_any(probe.weights)
+    ctrls = controllers(scenario, preset, quick, v_ref)
+    box = next(c.held_to["box_v"] for c in ctrls if c.kind == "koopman")
     live = [c for c in ctrls if c.make is not None]
     policies = {c.name: c.make() for c in live}
     for c in live:  # warm-up, not timed
@@ -191,22 +246,28 @@ def run_case(scenario: str, preset: str, repeats: int, max_cycles: int | None, q
     rows = {}
     for c in ctrls:
         if c.make is None:
-            rows[c.name] = {"kind": c.kind, "available": False, "unavailable": c.unavailable}
+            rows[c.name] = {"kind": c.kind, "available": False, "unavailable": c.unavailable, "held_to": c.held_to}
             continue
         traj, n_fail = first[c.name]
         m = traj.metrics()
         n_solves = traj.actions.size if c.kind in ("koopman", "nmpc") else 0
         rows[c.name] = {
-            "kind": c.kind, "available": True, "policy": traj.policy,
+            "kind": c.kind, "available": True, "policy": traj.policy, "held_to": c.held_to,
             **{key: stats_us(np.concatenate(arrs)) for key, arrs in times[c.name].items()},
-            "episode_cost": m["episode_cost"], "v_rms_dev_pct": m["v_rms_dev_pct"],
+            "episode_cost": m["episode_cost"], "cost_terms": cost_terms(traj),
+            # the record's first sample is the initial state, before any input: not the controller's
+            "time_outside_box_s": time_outside_box_s(traj.t_s[1:], traj.v[1:], box[0], box[1]),
+            "episode_s": float(traj.t_s[-1] - traj.t_s[0]), "v_rms_dev_pct": m["v_rms_dev_pct"],
             "v_max_dev_pct": m["v_max_dev_pct"], "settling_time_max_s": m["settling_time_max_s"],
             "solver_failures_first_episode": n_fail,
             **competence(traj, preset, n_fail, n_solves),
         }
     sc = load_scenario(scenario)
+    w = weights
     return {"scenario": scenario, "preset": preset, "control_period_s": sc.control_period_s,
-            "horizon": int(dict(sc.controller).get("horizon", DEFAULT_HORIZON)),
+            "horizon": int(dict(sc.controller).get("horizon", DEFAULT_HORIZON)), "v_ref_v": v_ref,
+            "box_v": box, "box_tol_v": BOX_TOL_V,
+            "cost_weights": {"q": w.q, "r": w.r, "s": w.s, "input_term": w.input_term},
             "steps_per_episode": int(first[live[0].name][0].actions.shape[0]) if live else 0,
             "repeats": repeats, "controllers": rows, "speedup": speedup(rows)}
 

@@ -1,23 +1,24 @@
-"""Training throughput of the RLlib path (0, 1, 2 env runners) beside the SB3 path, as JSON.
+"""Training throughput of the RLlib path (0, 1, 2 env runners) and a learning check, as JSON.
 
     python benchmarks/bench_rllib.py --out benchmarks/results_rllib.json
-    python benchmarks/bench_rllib.py --quick           # a short check that it runs
-    python benchmarks/bench_rllib.py --table-from benchmarks/results_rllib.json --doc docs/scale-out.md
+    python benchmarks/bench_rllib.py --quick --out /tmp/results_rllib.json   # a short check that it runs
+    python benchmarks/bench_rllib.py --table-from benchmarks/results_rllib.json
 
-``--doc`` rewrites the block between ``<!-- generated:rllib-throughput -->`` and
-``<!-- /generated -->`` of that file with the table of the results (measured now, or read
-from ``--table-from`` without measuring).
+Run it with a Python that has the ``rllib`` extra (ray pins gymnasium 1.2.2, so that is usually
+a venv of its own). Throughput is agent-steps per second of PPO training, sampling and updates
+together: the agent-steps sampled after the first iteration divided by the wall time those later
+iterations took (the first one is warm-up; building the algorithm and starting the runners come
+before it). It uses the training settings that learn (R = 0.2, initial log-std -1.5) on the
+randomized training split. A learning check then trains the shared policy on ``--learn-steps``
+agent-steps with 2 env runners and evaluates it beside droop on load_step, line_switch and
+comm_change (paper preset, seed 0) with ``mg_envs.policy.rollout``.
 
-Throughput is agent-steps per second of PPO training, sampling and updates together: for
-RLlib, the agent-steps sampled after the first iteration divided by the wall time those later
-iterations took (the first one is warm-up; building the algorithm and starting the runners
-come before it); for SB3, ``agents.train``'s
-``train()`` on the same number of agent-steps, timed around the call (imports excluded), run in
-``--sb3-python`` (a Python with the ``rl`` extra; ray and SB3 usually live in different venvs
-because ray pins gymnasium 1.2.2). Both use the training settings that learn (R = 0.2,
-initial log-std -1.5) on the randomized training split. A learning check then trains the
-shared policy on ``--learn-steps`` agent-steps with 2 env runners and evaluates it beside droop
-on load_step, line_switch and comm_change (paper preset, seed 0) with ``mg_envs.policy.rollout``.
+Everything the results file holds is written here: the versions, the machine's CPU count, the
+load average at the start and at the end (``load_average_start``, ``load_average_end``) and the
+time. The SB3 path's throughput is not measured here: ``bench_training.py`` measures it
+(``benchmarks/results_training.json``), and :func:`table` puts its figure in the same table, so
+the docs quote one SB3 figure from one file. ``benchmarks/update_docs.py`` writes the table into
+docs/scale-out.md.
 """
 
 from __future__ import annotations
@@ -26,7 +27,6 @@ import argparse
 import json
 import os
 import platform
-import subprocess
 import sys
 import tempfile
 import time
@@ -34,16 +34,6 @@ from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
-SB3_SNIPPET = """
-import json, sys, time
-from agents.train import TrainArgs, train
-args = TrainArgs(timesteps=int(sys.argv[1]), seed=0, out=sys.argv[2])
-t0 = time.perf_counter()
-train(args)
-print(json.dumps({"wall_s": time.perf_counter() - t0, "agent_steps": args.timesteps, "n_grids": args.n_grids}))
-"""
-
-
 def bench_rllib(runners: int, iterations: int, train_batch: int, workdir: Path, envs_per_runner: int = 1) -> dict:
     """One RLlib run of ``iterations`` PPO updates with ``runners`` remote env runners."""
     from agents.rllib_train import META_FILE, RLlibTrainArgs, train
@@ -95,38 +85,27 @@ def learning_check(agent_steps: int, runners: int, workdir: Path) -> dict:
             "last_episode_return_mean": returns[-1] if returns else None, "eval_seed": 0, "scenarios": scenarios}
 
 
-def bench_sb3(python: str, agent_steps: int, workdir: Path) -> dict:
-    """``agents.train`` (PPO, the shared VecEnv) on ``agent_steps`` in a subprocess of ``python``."""
-    env = {**os.environ, "OPENBLAS_NUM_THREADS": "1", "PYTHONPATH": str(ROOT)}
-    proc = subprocess.run([python, "-c", SB3_SNIPPET, str(agent_steps), str(workdir / "sb3.zip")],
-                          capture_output=True, text=True, env=env, cwd=ROOT)
-    if proc.returncode != 0:
-        return {"error": " ".join(proc.stderr.strip().splitlines()[-1:]) or f"exit status {proc.returncode}",
-                "python": python}
-    row = json.loads(proc.stdout.strip().splitlines()[-1])
-    row["agent_steps_per_s"] = round(row["agent_steps"] / row["wall_s"], 1)
-    row["python"] = python
-    return row
-
-
-DOC_START, DOC_END = "<!-- generated:rllib-throughput -->", "<!-- /generated -->"
-
-
 def _num(x) -> str:
     return "n/a (no episode ended)" if x is None else f"{x:,.0f}"
 
 
-def table(result: dict) -> str:
-    """Markdown table of a result of this script: one row per RLlib run, then SB3."""
+def table(result: dict, training: dict | None = None) -> str:
+    """Markdown table of a result of this script: one row per RLlib run, then SB3 from ``training``.
+
+    ``training`` is ``bench_training.py``'s results (its ``shipped_shared`` configuration, the
+    settings of ``python -m agents.train``); None leaves the SB3 row out.
+    """
     lines = ["| trainer | env runners | envs per runner | agent-steps/s | first iteration (s) |",
              "|---|---|---|---|---|"]
     for row in result["rllib"]:
         lines.append(f"| RLlib PPO, shared policy | {row['num_env_runners']} | {row['envs_per_runner']} | "
                      f"{row['agent_steps_per_s']:,.0f} | {row['first_iteration_wall_s']:.1f} |")
-    sb3 = result.get("sb3") or {}
-    if "agent_steps_per_s" in sb3:
-        lines.append(f"| SB3 PPO (`python -m agents.train`) | - | {sb3['n_grids']} grids | "
-                     f"{sb3['agent_steps_per_s']:,.0f} | - |")
+    if training is not None:
+        sb3 = training["shipped_shared"]
+        lo, hi = sb3["trial_range_agent_steps_per_s"]
+        lines.append(f"| SB3 PPO (`python -m agents.train`, from `benchmarks/results_training.json`) | - | "
+                     f"{sb3['n_grids']} grids | {sb3['trial_median_agent_steps_per_s']:,.0f} (median of "
+                     f"{len(sb3['trials'])} rollouts, {lo:,.0f}–{hi:,.0f}) | - |")
     learn = result.get("learning")
     if learn:
         lines += ["", f"Learning check: the shared policy after {learn['agent_steps']:,} agent-steps "
@@ -141,17 +120,14 @@ def table(result: dict) -> str:
             lines.append(f"| {sc} | {row['rllib']['v_max_dev_pct']:.3f} | {row['droop']['v_max_dev_pct']:.3f} | "
                          f"{row['rllib']['episode_cost']:.3g} | {row['droop']['episode_cost']:.3g} |")
     lines.append("")
+    la0, la1 = result["load_average_start"], result["load_average_end"]
     lines.append(f"ray {result['ray']}, Python {result['python']}, {result['cpus']} CPUs, measured "
-                 f"{result['when']}{' (--quick)' if result['quick'] else ''}; {result['note']}.")
+                 f"{result['when']}{' (--quick)' if result['quick'] else ''}; load average (1 min) {la0[0]:g} at the "
+                 f"start, {la1[0]:g} at the end.")
+    if training is not None:
+        lines.append(f"The SB3 row: `bench_training.py`, {training['generated']}, load average "
+                     f"{training['load_average_1_5_15'][0]:g} at the start.")
     return "\n".join(lines)
-
-
-def write_doc(path: Path, result: dict) -> None:
-    text = path.read_text()
-    start, end = text.find(DOC_START), text.find(DOC_END)
-    if start < 0 or end < start:
-        raise SystemExit(f"--doc {path}: no {DOC_START} ... {DOC_END} block to rewrite")
-    path.write_text(text[:start] + DOC_START + "\n" + table(result) + "\n" + text[end:])
 
 
 def main(argv=None) -> int:
@@ -160,31 +136,28 @@ def main(argv=None) -> int:
     p.add_argument("--iterations", type=int, default=4, help="PPO iterations per RLlib run (default: 4)")
     p.add_argument("--train-batch", type=int, default=1024, help="env steps per PPO update (default: 1024)")
     p.add_argument("--envs-per-runner", type=int, default=8, help="envs each env runner steps (default: 8)")
-    p.add_argument("--sb3-steps", type=int, default=100_000, help="agent-steps of the SB3 run (default: 100000)")
-    p.add_argument("--sb3-python", default=str(ROOT / ".venv" / "bin" / "python"),
-                   help="Python with the rl extra for the SB3 row ('' skips it)")
     p.add_argument("--num-cpus", type=int, default=2, help="CPUs of the local Ray instance (default: 2)")
     p.add_argument("--quick", action="store_true", help="2 iterations of 256 env steps (a check, not a measurement)")
     p.add_argument("--learn-steps", type=int, default=200_000,
                    help="agent-steps of the learning check with 2 env runners (0 skips it; default: 200000)")
     p.add_argument("--out", default="", help="JSON file to write (default: print only)")
-    p.add_argument("--doc", default="", help="markdown file whose generated throughput block to rewrite")
     p.add_argument("--table-from", default="", help="results JSON to tabulate instead of measuring")
+    p.add_argument("--training", default=str(ROOT / "benchmarks" / "results_training.json"),
+                   help="bench_training.py's results, for the table's SB3 row ('' leaves it out)")
     ns = p.parse_args(argv)
     if ns.table_from:
         result = json.loads(Path(ns.table_from).read_text())
-        if ns.doc:
-            write_doc(Path(ns.doc), result)
-        print(table(result))
+        training = json.loads(Path(ns.training).read_text()) if ns.training and Path(ns.training).is_file() else None
+        print(table(result, training))
         return 0
     if ns.quick:
-        ns.iterations, ns.train_batch, ns.sb3_steps, ns.learn_steps = 2, 256, 5000, 0
+        ns.iterations, ns.train_batch, ns.learn_steps = 2, 256, 0
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
     import ray
 
     from agents.rllib_train import init_ray
 
-    rows = []
+    rows, load_start = [], [round(x, 2) for x in os.getloadavg()]
     with tempfile.TemporaryDirectory(prefix="mg_bench_rllib_") as tmp:
         workdir = Path(tmp)
         init_ray(num_cpus=ns.num_cpus, log_to_driver=False, _temp_dir=str(workdir / "ray"))
@@ -195,17 +168,14 @@ def main(argv=None) -> int:
             learning = learning_check(ns.learn_steps, 2, workdir) if ns.learn_steps else None
         finally:
             ray.shutdown()
-        sb3 = (bench_sb3(ns.sb3_python, ns.sb3_steps, workdir)
-               if ns.sb3_python else None)
     result = {"benchmark": "bench_rllib", "ray": ray.__version__, "python": platform.python_version(),
-              "cpus": os.cpu_count(), "quick": ns.quick, "note": "load average %.2f / %.2f / %.2f at the end" % os.getloadavg(),
-              "rllib": rows, "sb3": sb3, "learning": learning,
+              "cpus": os.cpu_count(), "quick": ns.quick, "load_average_start": load_start,
+              "load_average_end": [round(x, 2) for x in os.getloadavg()],
+              "rllib": rows, "learning": learning,
               "when": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime())}
     text = json.dumps(result, indent=1)
     if ns.out:
         Path(ns.out).write_text(text + "\n")
-    if ns.doc:
-        write_doc(Path(ns.doc), result)
     print(text)
     return 0
 

@@ -20,9 +20,13 @@ hold the cores, the CPU time does not. ``vector_auto_one_thread`` runs the vecto
 numba thread, so its ``agent_steps_per_cpu_s`` is the throughput of one fully used core (with
 two threads the CPU time also counts the threads' waiting for each other).
 
-Each is measured with the network the env picks (``network="auto"``) and, up to
-``DENSE_MAX`` inverters, with the dense Kron-reduced network forced (``network="dense"``), the
-simulator's only network before the sparse one, so the two columns of a row are comparable.
+Each is measured with the network the env picks (``network="auto"``: dense below
+``SPARSE_MIN_INVERTERS``, sparse from there on) and with the other network forced where both
+are affordable: the dense Kron-reduced network (``network="dense"``, the simulator's only
+network before the sparse one) from ``SPARSE_MIN_INVERTERS`` to ``DENSE_MAX`` inverters, the
+sparse one below ``SPARSE_MIN_INVERTERS`` (``*_sparse``, with ``vector_sparse_one_thread``),
+so the columns of a row are comparable. :func:`model_blocks` writes docs/model.md's blocks on
+the choice of network from these rows.
 The scenario has base load everywhere and a step load at every other load bus at 5 s (10 s
 episodes, T_s = 0.1 s). stdout is one JSON object; progress goes to stderr. Benchmarks print
 numbers, never assert.
@@ -48,6 +52,7 @@ if str(ROOT) not in sys.path:
 import gymnasium as gym  # noqa: E402
 
 import mg_envs  # noqa: E402
+from mg_envs.core import SPARSE_MIN_INVERTERS  # noqa: E402
 from mg_envs.microgrid_v0 import parallel_env  # noqa: E402
 from mg_envs.synthetic import synthetic_grid  # noqa: E402
 
@@ -127,7 +132,8 @@ def vector_trial(grid, network: str, seed: int, threads: int | None = None):
 
 def bench_size(n: int, quick: bool, seed: int) -> dict:
     grid = synthetic_grid(n, "ring", seed=seed)
-    networks = ["auto"] + (["dense"] if n <= DENSE_MAX and n >= 24 else [])
+    forced = "sparse" if n < SPARSE_MIN_INVERTERS else "dense" if n <= DENSE_MAX else None
+    networks = ["auto"] + ([forced] if forced else [])
     t_make = time.perf_counter()
     runners = {}
     for net in networks:
@@ -135,6 +141,8 @@ def bench_size(n: int, quick: bool, seed: int) -> dict:
         runners[f"vector_{net}"] = vector_trial(grid, net, seed)
     # one numba thread: its CPU time is what one core does, the figure that a busy machine moves least
     runners["vector_auto_one_thread"] = vector_trial(grid, "auto", seed, threads=1)
+    if forced == "sparse":  # the per-core comparison of the two networks where the env picks dense
+        runners["vector_sparse_one_thread"] = vector_trial(grid, "sparse", seed, threads=1)
     make_s = time.perf_counter() - t_make
     # about 0.3 s (quick) / 1 s (full) of stepping per trial at the starting-point speeds
     pz_steps = int(np.clip((0.3 if quick else 1.0) / (10e-6 * n), 20, 2000))
@@ -169,7 +177,7 @@ def bench_size(n: int, quick: bool, seed: int) -> dict:
 
 
 def run(sizes=SIZES, quick: bool = False, seed: int = 0) -> dict:
-    res = {"topology": "ring", "sizes": list(sizes), "agents_per_vector_step": AGENTS_PER_VECTOR_STEP,
+    res = {"topology": "ring", "quick": quick, "sizes": list(sizes), "agents_per_vector_step": AGENTS_PER_VECTOR_STEP,
            "load_start": [round(x, 2) for x in os.getloadavg()], "by_size": {}}
     for n in sizes:
         log(f"N = {n} inverters; load {os.getloadavg()[0]:.2f}")
@@ -201,6 +209,51 @@ def markdown_table(res: dict) -> str:
             f"{'' if pzd is None else format(pzd['step_median_us'], '.0f')} | "
             f"{'' if vecd is None else format(vecd['agent_steps_per_s'] / 1e6, '.3f') + ' M'} |")
     return "\n".join(lines)
+
+
+def _fmt(x: float) -> str:
+    return f"{x:.3g}"
+
+
+def model_blocks(res: dict) -> dict[str, list[str]]:
+    """docs/model.md's blocks on the dense and the sparse network, from a result of :func:`run`.
+
+    ``model-dense-cost``: the dense network's cost per agent-step of a PettingZoo step at the
+    sweep's sizes; ``model-dense-or-sparse``: both networks where the env picks dense (single env
+    and one core's vector env) and from which size on the sparse one is faster.
+    """
+    by = sorted(((int(n), row) for n, row in res["by_size"].items()), key=lambda kv: kv[0])
+    src = (f"`benchmarks/results_scale.json`: `bench_scale.py` on synthetic rings, "
+           f"{next(iter(res['by_size'].values()))['pettingzoo_auto']['trials']} trials per size"
+           f"{', a quick run' if res.get('quick') else ''}, load average {res['load_start'][0]:g} at the start")
+    dense = []
+    for n, row in by:
+        pz = row["pettingzoo_auto"] if row["pettingzoo_auto"]["network"] == "dense" else row.get("pettingzoo_dense")
+        if pz is not None:
+            dense.append((n, pz["step_median_us"] / n))
+    cost = ["Dense network, PettingZoo step per agent: " + ", ".join(f"{_fmt(us)} µs at {n}" for n, us in dense)
+            + f" inverters (from {src})."]
+    choose = []
+    small = [(n, row) for n, row in by if "pettingzoo_sparse" in row]
+    for n, row in small:
+        d, sp = row["pettingzoo_auto"], row["pettingzoo_sparse"]
+        vd, vs = row["vector_auto_one_thread"], row.get("vector_sparse_one_thread")
+        text = (f"At {n} inverters, where the env picks dense: a PettingZoo step takes {_fmt(d['cpu_per_step_us'])} µs "
+                f"of CPU time dense and {_fmt(sp['cpu_per_step_us'])} µs sparse")
+        if vs is not None:
+            text += (f"; the vector env on one core steps {_fmt(vs['agent_steps_per_cpu_s'] / 1e6)} M agent-steps per "
+                     f"CPU-second sparse against {_fmt(vd['agent_steps_per_cpu_s'] / 1e6)} M dense")
+        choose.append(text + ".")
+    faster = [n for n, row in by if row.get("pettingzoo_dense") is not None
+              and row["pettingzoo_auto"]["step_median_us"] < row["pettingzoo_dense"]["step_median_us"]]
+    slower = [n for n, row in by if row.get("pettingzoo_dense") is not None
+              and row["pettingzoo_auto"]["step_median_us"] >= row["pettingzoo_dense"]["step_median_us"]]
+    if faster or slower:
+        parts = ([f"faster at {', '.join(map(str, faster))}"] if faster else []) + \
+                ([f"slower at {', '.join(map(str, slower))}"] if slower else [])
+        choose.append(f"From {SPARSE_MIN_INVERTERS} inverters on, where the env picks sparse, the single env is "
+                      f"{' and '.join(parts)} inverters than on the dense network forced.")
+    return {"model-dense-cost": cost, "model-dense-or-sparse": choose + ["", f"From {src}."]}
 
 
 def main(argv=None) -> dict:

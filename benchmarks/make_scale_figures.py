@@ -94,35 +94,86 @@ def _f(x: float) -> str:
     return f"{x:.3g}" if x < 1e3 else f"{x:,.0f}"
 
 
+#: The two per-inverter times of the DMPC, in the order the docs give them, with their labels.
+PER_INVERTER = (("per_inverter_in_fleet_us", "in the closed loop of the fleet",
+                 "all N controllers taking turns on one core inside the simulation, what a simulator user waits on"),
+                ("per_inverter_us", "on its own hardware",
+                 "one inverter's controller alone on the core, fed its recorded observations, as on its own processor"))
+
+
+def flatness_lines(doc: dict, bold: bool = True, why: str = "the working-set line below shows why") -> list[str]:
+    """The DMPC's per-inverter time at the smallest and largest N, closed loop first, each judged."""
+    flat = doc.get("dmpc_flatness") or {}
+    out = []
+    for key, label, how in PER_INVERTER:
+        if key not in flat:
+            continue
+        f = flat[key]
+        verdict = "met" if f["within_target"] else "not met"
+        out.append(f"- Koopman-DMPC per inverter and step, **{label}** ({how}): {_f(f['median_small_us'])} µs at "
+                   f"N = {flat['n_small']}, {_f(f['median_large_us'])} µs at N = {flat['n_large']}, ratio "
+                   f"{f['ratio']:.2f} (largest over smallest median across all N {f['max_over_min']:.2f}); flatness "
+                   f"target ratio ≤ {1 + flat['target_frac']:.2f}: " + (f"**{verdict}**" if bold else verdict) + ".")
+    both = [flat[k]["within_target"] for k, _, _ in PER_INVERTER if k in flat]
+    if len(both) == 2:
+        if all(both):
+            out.append("- The target is met on both figures.")
+        elif not any(both):
+            out.append("- The target is met on neither figure.")
+        else:
+            passes = next(label for (k, label, _), ok in zip(PER_INVERTER, both) if ok)
+            fails = next(label for (k, label, _), ok in zip(PER_INVERTER, both) if not ok)
+            text = f"- The target is met {passes} and not {fails}"
+            if not both[0]:  # alone it is flat, in the fleet it is not
+                text += f": the computation per inverter does not grow with N, the time in the fleet does ({why})"
+            out.append(text + ".")
+    return out
+
+
 def markdown_table(doc: dict) -> list[str]:
-    """The per-size table: latency and per agent-step cost of every controller (medians, us)."""
+    """The scale section's block: the DMPC's two per-inverter times judged, then the per-size table."""
     names = [n for n in LABELS if any(n in r["controllers"] for r in doc["results"])]
-    head = ["N", "identification (s)"] + [f"{LABELS[n]}: latency / per agent-step (us)" for n in names]
-    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    lines = flatness_lines(doc)
+    head = ["N", "identification (s)"]
+    for n in names:
+        head.append(f"{LABELS[n]}: one solve / per agent-step (µs)" if n == "central-mpc"
+                    else f"{LABELS[n]}: per inverter in the fleet / on own hardware / per agent-step (µs)")
+    lines += ["", "| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in doc["results"]:
         cells = [str(r["n_inverters"]), f"{r['identification_s']:.2g}"]
         for n in names:
             c = r["controllers"].get(n)
-            cells.append("-" if c is None else f"{_f(c['latency_us']['median'])} / {_f(c['per_agent_step_us']['median'])}")
+            if c is None:
+                cells.append("-")
+            elif n == "central-mpc":
+                cells.append(f"{_f(c['latency_us']['median'])} / {_f(c['per_agent_step_us']['median'])}")
+            else:
+                fleet = c.get("per_inverter_in_fleet_us", {}).get("median")
+                cells.append(f"{'-' if fleet is None else _f(fleet)} / {_f(c['per_inverter_us']['median'])} / "
+                             f"{_f(c['per_agent_step_us']['median'])}")
         lines.append("| " + " | ".join(cells) + " |")
-    flat = doc.get("dmpc_flatness") or {}
-    for key, what in (("per_inverter_us", "alone"), ("per_inverter_in_fleet_us", "in the fleet")):
-        if key in flat:
-            f = flat[key]
-            lines += ["", f"Koopman-DMPC per inverter ({what}): {f['median_small_us']:.3g} us at N = {flat['n_small']}, "
-                          f"{f['median_large_us']:.3g} us at N = {flat['n_large']}, ratio {f['ratio']:.3f}, largest over "
-                          f"smallest median across all N {f['max_over_min']:.3f} (target <= {1 + flat['target_frac']:.2f}: "
-                          f"{'met' if f['within_target'] else 'not met'})."]
     ws = (doc.get("dmpc_working_set_us") or {}).get("median_us_by_k")
     if ws:
         lines += ["", f"Koopman-DMPC per inverter when k of the N = {doc['dmpc_working_set_us']['n_inverters']} "
                       "controllers take turns on the core (same computation, growing working set): "
-                      + ", ".join(f"k = {k}: {us:.3g} us" for k, us in ws.items()) + "."]
+                      + ", ".join(f"k = {k}: {_f(us)} µs" for k, us in ws.items()) + "."]
     load = doc.get("load_average_end")
     lines += ["", f"Run: {doc['trials']} trial(s), at least {doc['min_samples']} inverter-steps per controller, size and "
                   f"trial, {doc['duration_s']:g} s episodes; load average at the end {load}; "
                   f"{doc['machine'].get('cpu', '')}."]
+    if doc.get("quick"):
+        lines += ["", "> **Quick run**: a check that the benchmark runs, not a measurement."]
     return lines
+
+
+def headline(doc: dict) -> list[str]:
+    """The README's scale block: the DMPC's closed-loop time in the fleet first, then on its own hardware."""
+    return ([f"Koopman-DMPC on the synthetic {doc['topology']} grids from {min(doc['sizes'])} to {max(doc['sizes'])} "
+             f"inverters (`benchmarks/results_scale_controllers.json`; medians, load average at the end "
+             f"{(doc.get('load_average_end') or ['-'])[0]}):", ""]
+            + flatness_lines(doc, bold=False, why="N controllers share the caches of one core; "
+                             "[docs/performance.md](docs/performance.md#controllers-against-the-number-of-inverters"
+                             "-benchmarksbench_scale_controllerspy)"))
 
 
 def write_docs_table(doc: dict, docs: Path) -> bool:

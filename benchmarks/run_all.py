@@ -3,27 +3,29 @@
 
 Each step is a subprocess of the repository root with ``OPENBLAS_NUM_THREADS=1`` and
 ``PYTHONPATH`` = the repository root; its stdout and stderr go to a log file per step. The
-benchmarks write the committed results files (``benchmarks/results_*.json``); then the doc
-steps rewrite the blocks between ``<!-- generated:KEY -->`` and ``<!-- /generated -->`` (and
-docs/agents.md's results block, docs/figures/scale_cost.png) from those files; then
-``mg-eval reproduce --out docs/results --report docs/results.md``, which rewrites
-docs/results.md, then ``benchmarks/update_docs.py``, which puts the timing table back into it and
-writes README.md's blocks, and last the tests of the generated blocks check them
-(``tests/test_generated_docs.py`` and the table tests of bench_dmpc.py and bench_policies.py)::
+benchmarks write the committed results files (``benchmarks/results_*.json``; the baselines step
+also draws docs/baselines.md's figures); then the figure steps draw the figures that are drawn
+from results files (docs/figures/scale_cost.png, docs/figures/soak_memory.png); then
+``mg-eval reproduce --out docs/results --report docs/results.md`` rewrites docs/results.md;
+then ``benchmarks/update_docs.py`` writes every block between ``<!-- generated:KEY -->`` and
+``<!-- /generated -->`` of README.md and docs/ from the results files (``update_docs.py --list``
+names them); and last the tests check them (``tests/test_generated_docs.py``,
+``tests/test_hand_typed_figures.py`` and the table tests of bench_dmpc.py and bench_policies.py)::
 
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/run_all.py              # the full run
     PYTHONPATH=. python benchmarks/run_all.py --quick                             # every quick mode, to a temp folder
-    PYTHONPATH=. python benchmarks/run_all.py --only envs,docs-envs               # some steps (names: --list)
+    PYTHONPATH=. python benchmarks/run_all.py --only envs,update-docs             # some steps (names: --list)
     PYTHONPATH=. python benchmarks/run_all.py --skip rllib,soak --keep-going
 
 ``--quick`` runs each benchmark's quick mode with its results written to a temporary folder
 (``--quick-dir``), never to the committed files, and runs no doc step. A progress line per step
-goes to stderr with its wall time; the summary (step, seconds, exit code; a list of
-``{"step", "seconds", "exit_code"}``) is printed to stdout as JSON and written to ``--summary``.
-The run stops at the first failing step unless ``--keep-going``; the exit status is 1 if a step
-failed. ``rllib`` runs with ``.venv-gymnasium-1.2.2/bin/python`` (ray pins gymnasium 1.2.2) and
-is skipped, with a message, when that venv does not exist; ``soak`` is skipped when
-``benchmarks/bench_soak.py`` does not exist.
+goes to stderr with its command and wall time; the summary (which scripts ran, with their
+durations: a list of ``{"step", "command", "seconds", "exit_code"}``) is printed to stdout as
+JSON and written to ``--summary``. The run stops at the first failing step unless
+``--keep-going``; the exit status is 1 if a step failed. ``rllib`` runs with
+``.venv-gymnasium-1.2.2/bin/python`` (ray pins gymnasium 1.2.2) and is skipped, with a message,
+when that venv does not exist; ``soak`` is skipped when ``benchmarks/bench_soak.py`` does not
+exist.
 """
 
 from __future__ import annotations
@@ -84,24 +86,21 @@ STEPS = (
          (f"{B}/bench_rllib.py", "--quick", "--out", "{tmp}/results_rllib.json"), python=RLLIB_PYTHON),
     Step("soak", (f"{B}/bench_soak.py", "--out", _r("soak")),
          (f"{B}/bench_soak.py", "--quick", "--out", "{tmp}/results_soak.json"), needs=ROOT / B / "bench_soak.py"),
-    # agents_results.py evaluates the policies (results_agents.json) and writes docs/agents.md's
-    # results block with the training table of results_training.json, so it runs after "training"
-    Step("agents", (f"{B}/agents_results.py",),
+    # the results of docs/baselines.md; the full run also draws the page's figures
+    Step("baselines", (f"{B}/make_baseline_figures.py", "--out", _r("baselines")),
+         (f"{B}/make_baseline_figures.py", "--quick", "--no-figures", "--out", "{tmp}/results_baselines.json")),
+    Step("agents", (f"{B}/agents_results.py", "--no-docs"),
          (f"{B}/agents_results.py", "--seeds", "1", "--no-docs", "--out", "{tmp}/results_agents.json")),
-    # doc steps: read the results files, write the generated blocks
-    Step("docs-envs", (f"{B}/bench_envs.py", "--docs-from", _r("envs"), "--scale-from", _r("scale")), None, doc=True),
-    Step("docs-dmpc", (f"{B}/bench_dmpc.py", "--docs-from", _r("dmpc")), None, doc=True),
-    Step("docs-policies", (f"{B}/bench_policies.py", "--docs-from", _r("policies")), None, doc=True),
-    Step("docs-scale-controllers", (f"{B}/make_scale_figures.py",), None, doc=True),
-    Step("docs-soak", (f"{B}/bench_soak.py", "--docs-from", _r("soak")), None, doc=True,
+    # figure steps: draw the figures that are drawn from results files (and their page's block)
+    Step("figures-scale", (f"{B}/make_scale_figures.py",), None, doc=True),
+    Step("figures-soak", (f"{B}/bench_soak.py", "--docs-from", _r("soak")), None, doc=True,
          needs=ROOT / B / "bench_soak.py"),
-    Step("docs-rllib", (f"{B}/bench_rllib.py", "--table-from", _r("rllib"), "--doc", "docs/scale-out.md"), None,
-         doc=True),
-    # mg-eval reproduce rewrites docs/results.md; update_docs.py then restores its timing block
+    # mg-eval reproduce rewrites docs/results.md; update_docs.py then writes every generated block
     Step("reproduce", ("-m", "mg_envs.evaluation.cli", "reproduce", "--out", "docs/results", "--report",
                        "docs/results.md", "--quiet"), None, doc=True),
     Step("update-docs", (f"{B}/update_docs.py",), None, doc=True),
     Step("check-docs", ("-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_generated_docs.py",
+                        "tests/test_hand_typed_figures.py",
                         "tests/test_koopman_dmpc.py::test_the_docs_carry_the_timing_table_of_the_results_file",
                         "tests/test_agents.py::test_docs_agents_carries_the_inference_table_of_the_results_file"),
          None, doc=True),
@@ -125,8 +124,9 @@ def log(msg: str) -> None:
 
 def run_step(step: Step, quick: bool, tmp: Path, logs: Path) -> dict:
     """Run one step; its summary row (``exit_code`` None when skipped, with the ``skipped`` reason)."""
-    row = {"step": step.name, "seconds": 0.0, "exit_code": None}
     python = step.python or Path(sys.executable)
+    args = [a.replace("{tmp}", str(tmp)) for a in (step.quick if quick else step.args)]
+    row = {"step": step.name, "command": shlex.join([Path(python).name, *args]), "seconds": 0.0, "exit_code": None}
     if step.needs is not None and not step.needs.is_file():
         row["skipped"] = f"{step.needs.relative_to(ROOT)} does not exist"
     elif step.python is not None and not step.python.is_file():
@@ -134,7 +134,6 @@ def run_step(step: Step, quick: bool, tmp: Path, logs: Path) -> dict:
     if "skipped" in row:
         log(f"{step.name}: skipped, {row['skipped']}")
         return row
-    args = [a.replace("{tmp}", str(tmp)) for a in (step.quick if quick else step.args)]
     env = dict(os.environ, OPENBLAS_NUM_THREADS="1", PYTHONPATH=str(ROOT))
     out_path = logs / f"{step.name}.log"
     log(f"{step.name}: {python} {shlex.join(args)}  (log: {out_path})")
