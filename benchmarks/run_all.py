@@ -89,7 +89,7 @@ STEPS = (
     # the results of docs/baselines.md; the full run also draws the page's figures
     Step("baselines", (f"{B}/make_baseline_figures.py", "--out", _r("baselines")),
          (f"{B}/make_baseline_figures.py", "--quick", "--no-figures", "--out", "{tmp}/results_baselines.json")),
-    Step("agents", (f"{B}/agents_results.py", "--no-docs"),
+    Step("agents", (f"{B}/agents_results.py", "--no-docs", "--out", _r("agents")),
          (f"{B}/agents_results.py", "--seeds", "1", "--no-docs", "--out", "{tmp}/results_agents.json")),
     # figure steps: draw the figures that are drawn from results files (and their page's block)
     Step("figures-scale", (f"{B}/make_scale_figures.py",), None, doc=True),
