@@ -262,7 +262,7 @@ def nmpc(res: dict) -> list[str]:
         spread.setdefault((r["scenario"], r["preset"]), []).append(r["episode_cost"])
     if any(len(v) > 1 for v in spread.values()):
         lines.append("- The NMPC solvers' episode costs differ by at most "
-                     f"{max(max(v) - min(v) for v in spread.values()):.1e} V² within a case.")
+                     f"{_g(max(max(v) - min(v) for v in spread.values()), 2)} V² within a case.")
     sqp = {(r["scenario"], r["preset"]): r["solver_median_us"] for r in rows if r["policy"] == "nmpc"}
     hs = {(r["scenario"], r["preset"]): r["held_to"]["horizon"] for r in rows if r["policy"] == "nmpc"}
     others = [f"{r['policy']} {_g(r['solver_median_us'])} µs ({r['scenario']}, {r['preset']})"

@@ -34,6 +34,8 @@ from dataclasses import replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
 def bench_rllib(runners: int, iterations: int, train_batch: int, workdir: Path, envs_per_runner: int = 1) -> dict:
     """One RLlib run of ``iterations`` PPO updates with ``runners`` remote env runners."""
     from agents.rllib_train import META_FILE, RLlibTrainArgs, train
@@ -82,7 +84,18 @@ def learning_check(agent_steps: int, runners: int, workdir: Path) -> dict:
     return {"agent_steps": history[-1]["agent_steps"], "num_env_runners": runners, "preset": args.preset,
             "train_wall_s": history[-1]["wall_s"], "iterations": len(history),
             "first_episode_return_mean": returns[0] if returns else None,
-            "last_episode_return_mean": returns[-1] if returns else None, "eval_seed": 0, "scenarios": scenarios}
+            "last_episode_return_mean": returns[-1] if returns else None, "eval_seed": 0, "scenarios": scenarios,
+            "held_to": held_to(args)}
+
+
+def held_to(args) -> dict:
+    """What the RLlib policy is held to: its training reward (no box), as bench_controllers records PPO's."""
+    from mg_envs.reward import RewardWeights
+
+    w = RewardWeights.from_any({"r": args.r_weight})
+    return {"box_v": None, "horizon": None, "weights": {"q": w.q, "r": w.r, "s": w.s, "input_term": w.input_term},
+            "band_penalty_outside_frac": w.band_frac,
+            "trained_on": {"scenario": args.scenario, "control_period_s": 0.1, "gamma": args.gamma}}
 
 
 def _num(x) -> str:
@@ -95,6 +108,8 @@ def table(result: dict, training: dict | None = None) -> str:
     ``training`` is ``bench_training.py``'s results (its ``shipped_shared`` configuration, the
     settings of ``python -m agents.train``); None leaves the SB3 row out.
     """
+    from benchmarks.docs_text import held_to_text
+
     lines = ["| trainer | env runners | envs per runner | agent-steps/s | first iteration (s) |",
              "|---|---|---|---|---|"]
     for row in result["rllib"]:
@@ -114,6 +129,8 @@ def table(result: dict, training: dict | None = None) -> str:
                   f"{_num(learn['first_episode_return_mean'])} in the first iteration that ended an episode, "
                   f"{_num(learn['last_episode_return_mean'])} in the last), preset {learn['preset']}, "
                   f"seed {learn['eval_seed']}:", "",
+                  *([f"Held to: RLlib PPO, {held_to_text(learn['held_to'])}; droop, nothing. The episode cost is "
+                     "the common cost (the env's default weights) for both.", ""] if learn.get("held_to") else []),
                   "| scenario | worst \\|V − V_ref\\| (% V_ref): RLlib PPO | droop | episode cost (V²): RLlib PPO | droop |",
                   "|---|---|---|---|---|"]
         for sc, row in learn["scenarios"].items():

@@ -157,6 +157,9 @@ def markdown_table(doc: dict) -> list[str]:
         lines += ["", f"Koopman-DMPC per inverter when k of the N = {doc['dmpc_working_set_us']['n_inverters']} "
                       "controllers take turns on the core (same computation, growing working set): "
                       + ", ".join(f"k = {k}: {_f(us)} µs" for k, us in ws.items()) + "."]
+    lines += ["", f"Held to: Koopman-DMPC and the centralised MPC, Koopman-DMPC's default cost and box at "
+                  f"H_p = {doc['horizon']} (the centralised MPC the same cost summed over the inverters); consensus "
+                  "its gains; droop nothing. The table compares times, not closed-loop costs."]
     load = doc.get("load_average_end")
     lines += ["", f"Run: {doc['trials']} trial(s), at least {doc['min_samples']} inverter-steps per controller, size and "
                   f"trial, {doc['duration_s']:g} s episodes; load average at the end {load}; "

@@ -138,7 +138,7 @@ def timing_markdown(bench: dict) -> list[str]:
             competent = "yes" if r["competent"] else "no: " + "; ".join(r["reasons"])
             t = r["cost_terms"]
             cost = f"{_num(r['episode_cost'], '.4g')} = " + " + ".join(
-                _num(t[k], ".3g") for k in ("voltage", "input", "consensus"))
+                _num(t[k], ".0f" if abs(t[k]) >= 1000 else ".3g") for k in ("voltage", "input", "consensus"))
             lines.append(f"| {name} | {held_to_text(r['held_to'])} | {_pair(r['solver_per_inverter'])} | "
                          f"{_pair(r['cycle_per_inverter'])} | {_pair(r['fleet_act'])} | {cost} | "
                          f"{_num(r['v_rms_dev_pct'])} | {_num(r['time_outside_box_s'])} | "

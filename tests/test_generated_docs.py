@@ -177,7 +177,8 @@ def test_the_scale_section_leads_with_the_closed_loop_time_and_judges_both():
             ratio = f["median_large_us"] / f["median_small_us"]
             assert f"ratio {ratio:.2f}" in ln
             assert ln.rstrip(".*").endswith("not met") == (ratio > 1 + flat["target_frac"])
-    readme = (REPO / "README.md").read_text()
+    readme = re.search(r"<!-- generated:scale-headline -->.*?<!-- /generated -->", (REPO / "README.md").read_text(),
+                       re.S).group(0)
     assert readme.index("in the closed loop of the fleet") < readme.index("on its own hardware")
 
 
