@@ -22,13 +22,14 @@ such as ``3.7–4.5``) followed by a unit that only a measurement produces:
 **What is allowed** (each candidate needs one reason, named in a failure):
 
 * ``setting``: the number is assigned, bounded or a factor, not measured: ``T_s = 0.1 s``,
-  ``≤ 1.2``, ``±0.5 %``, ``< 1e-6``, ``23 × 4.35 ms``, ``at most 5 ms``, ``the 20 % target``, or
-  the clause names it a target, criterion, bound, tolerance, threshold or cap;
+  ``≤ 1.2``, ``±0.5 %``, ``< 1e-6``, ``23 × 4.35 ms``, ``min(5 ms, ...)``, ``at most 5 ms``,
+  ``the 20 % target``, or the clause names it a target, criterion, bound, tolerance, threshold
+  or cap;
 * ``period``: a time next to the words substep, sampling, period, reference, cap, interval,
   T_s, data or window is a setting of the model or the data (``sampled at 1 ms``, ``the 5 ms
   cap``), not a compute time;
-* ``paper``: the line quotes the paper (``paper's``, ``paper:``, ``the paper reports``; not the
-  paper *preset*);
+* ``paper``: the clause (up to a ``;``, a table cell's ``|`` or the sentence's end) quotes the
+  paper (``paper's``, ``paper:``, ``the paper reports``; not the paper *preset*);
 * ``code``: inside inline code (a literal, an option value);
 * ``ALLOWED``: an entry of the list below, an exact excerpt of one line of one file with its
   reason: a model constant or parameter, a scenario setting, a definition, a count of things
@@ -36,8 +37,8 @@ such as ``3.7–4.5``) followed by a unit that only a measurement produces:
   fails the test, so the list stays short and true.
 
 Voltages, eigenvalues, error norms and counts carry no unit of this list and are not scanned:
-they are properties of the model that the tests check (e.g. ``tests/test_scale.py``'s RK4 error
-table), not measurements of a machine or an experiment's outcome typed by hand.
+they are properties of the model, several of them checked by the tests (the RK4 error bounds by
+``tests/test_physics.py`` and ``tests/test_scale.py``), not measurements of a machine.
 """
 
 from __future__ import annotations
@@ -72,7 +73,7 @@ CANDIDATES = (
 )
 #: a table header cell whose column holds measured figures
 MEASURED_HEADER = re.compile(r"\((?:ns|µs|us|ms|%|MB|GB|V²|s)\b[^)]*\)|agent-steps/s|env-steps/s|\bµs\b")
-SETTING_BEFORE = re.compile(r"(?:[=≤≥<>±×]\s*(?:min|max)?\(?|\b(?:at most|at least|targets?|criterion|criteria|"
+SETTING_BEFORE = re.compile(r"(?:[=≤≥<>±×]\s*(?:min|max)?\(?|\b(?:min|max)\(|\b(?:at most|at least|targets?|criterion|criteria|"
                             r"bounds?|tolerances?|caps?|thresholds?)\b(?:[^.;]|\.\d){0,40})\s*$")
 #: a time that is a period of the model or the data, not a compute time (``1 ms sampling``, ``5 ms cap``)
 PERIOD = re.compile(r"\b(?:substeps?|sampl\w*|period|reference|cap|interval|T_s|data|windows?)\b")
@@ -128,6 +129,13 @@ def _table_columns(lines: list[str], k: int) -> list[bool] | None:
     return [bool(MEASURED_HEADER.search(cell)) for cell in _cells(lines[j])]
 
 
+def _clause(line: str, start: int, end: int) -> str:
+    """The clause of ``line`` around [start, end): between separators ``;``, ``|`` or a sentence's end."""
+    cuts = [m.end() for m in re.finditer(r"[;|]|\.\s", line[:start])]
+    after = re.search(r"[;|]|\.(?:\s|$)", line[end:])
+    return line[cuts[-1] if cuts else 0:end + (after.start() if after else len(line) - end)]
+
+
 def _cells(row: str) -> list[str]:
     return [c.strip() for c in re.split(r"(?<!\\)\|", row.strip().strip("|"))]
 
@@ -146,13 +154,15 @@ def candidates(path: str, text: str) -> list[Figure]:
                     continue  # assigned, bounded, a factor, a target, or the left-hand side of a definition
                 if kind == "compute time" and PERIOD.search(plain[max(0, m.start() - 40):m.end() + 25]):
                     continue  # a substep, sampling period or reference step: a setting of the model
+                if PAPER.search(_clause(plain, m.start(), m.end())):
+                    continue  # quoted as the paper's
                 found.append((kind, m.group(0).strip()))
         columns = _table_columns(lines, k)
         if columns:
             for measured, cell in zip(columns, _cells(plain)):
-                if measured and re.search(rf"{NUM}", cell) and not SETTING_BEFORE.search(cell):
+                if measured and re.search(rf"{NUM}", cell) and not SETTING_BEFORE.search(cell) and not PAPER.search(cell):
                     found.append(("table cell", cell))
-        if not found or PAPER.search(plain):
+        if not found:
             continue
         if any(f == path and excerpt in line for f, excerpt, _ in ALLOWED):
             continue
@@ -197,6 +207,7 @@ PLANTED = (
     ("a word ratio", "a 7–12 times smaller steady error", "ratio"),
     ("a figure beside the paper preset", "On the paper preset the lean cycle took 13.7 µs.", "compute time"),
     ("a figure in a shell comment", "```bash\npython benchmarks/bench_envs.py   # about 2-3 min\n```", "duration"),
+    ("ours beside the paper's", "The paper reports 0.2098 s per cycle; ours takes 34.1 µs.", "compute time"),
 )
 
 
