@@ -16,6 +16,11 @@ Per row and control step k (after the physics of step k):
   value it received from j;
 * a tripped inverter sends nothing, and its links leave the communication graph.
 
+The drop draw of a link and step is made once, here, and kept in :attr:`FaultRuntime.delivered`
+(with the graph and the link state: the links whose message arrived). The plans a distributed
+policy exchanges during the next control step travel the same links with the same mask and the
+same delay (:mod:`mg_envs.messages`): no second draw, no generator of their own.
+
 The observation is then built from these values: fields v_dev, p, q, omega from the own
 measurement; v_nbr_dev, consensus_err and q_share_err from the received neighbour values; a
 tripped inverter's observation is all zeros except ``degree = -1`` (a value no connected
@@ -52,7 +57,9 @@ class FaultRuntime:
             j: (V_j in V, n_j Q_j in V).
         tripped: (n_envs, n_inv) bool.
         link_up: (n_envs, n_inv, n_inv) bool, False for a lost link.
-        delivered: (n_envs, n_inv, n_inv) bool, the links whose message arrived at the last step.
+        delivered: (n_envs, n_inv, n_inv) bool, the links whose message arrived at the last step
+            (edge of the graph in force, link up, packet not dropped); the plans of the next
+            control step use the same mask (:mod:`mg_envs.messages`).
     """
 
     def __init__(self, core):
@@ -80,7 +87,6 @@ class FaultRuntime:
         self.std = np.zeros((nb, 4))
         self.meas_rng = [np.random.default_rng(0) for _ in range(nb)]
         self.chan_rng = [np.random.default_rng(0) for _ in range(nb)]
-        self.plan_rng = [np.random.default_rng(0) for _ in range(nb)]
         self._obs: np.ndarray | None = None
 
     # ------------------------------------------------------------------ configuration
@@ -133,8 +139,10 @@ class FaultRuntime:
             self.cdelay[r] = spec.comm_delay_steps
             self.mdelay[r] = spec.measurement_delay_steps
             self.std[r] = spec.noise.stds
+            # three seeds are drawn and the third is unused: drawing two would shift the row
+            # generator's stream, and with it every recorded fault trajectory
             seeds = c.rngs[r].integers(0, 2**63 - 1, size=3)
-            self.meas_rng[r], self.chan_rng[r], self.plan_rng[r] = (np.random.default_rng(int(s)) for s in seeds)
+            self.meas_rng[r], self.chan_rng[r] = (np.random.default_rng(int(s)) for s in seeds[:2])
             self.hist_true[:, r] = true[r]
             self.meas[r] = self._noisy(r, true[r])
             sent = self._sent(r)
@@ -247,40 +255,3 @@ def fault_status(core, r: int) -> dict:
     return {"tripped": [], "links_down": [], "packet_drop_prob": 0.0, "comm_delay_steps": 0,
             "measurement_delay_steps": 0, "noise_std": dict.fromkeys(("v", "p", "q", "omega"), 0.0),
             "spanning_tree": has_spanning_tree(core.adjacency[r])}
-
-
-class PlanChannel:
-    """The faulty channel of row ``r`` for the plans a :class:`mg_envs.policy.DistributedPolicy`
-    exchanges: the same lost links, drop probability and delay as the measurement messages.
-
-    ``exchange(plans, neighbours, round_index)`` is called once per exchange round of a control
-    step; it returns, for every inverter i, the plans it holds from its neighbours: the plan
-    sent ``comm_delay_steps`` steps earlier in the same round when the packet arrives, else the
-    last one received (None before anything arrived).
-    """
-
-    def __init__(self, core, r: int = 0):
-        self.core, self.r = core, r
-        self.history: dict[tuple[int, int], list] = {}
-        self.last: dict[tuple[int, int, int], object] = {}
-
-    def exchange(self, plans: list, neighbours: list[np.ndarray], round_index: int) -> list[list]:
-        f, r = self.core.faults, self.r
-        k = int(self.core.steps[r])
-        self.history[(k, round_index)] = list(plans)
-        for old in [key for key in self.history if key[0] < k - f.dc]:
-            del self.history[old]
-        src = self.history.get((max(0, k - int(f.cdelay[r])), round_index))
-        rng = f.plan_rng[r]
-        out = []
-        for i, js in enumerate(neighbours):
-            got = []
-            for j in np.asarray(js).tolist():
-                key = (i, j, round_index)
-                arrives = src is not None and bool(f.link_up[r, i, j]) and (
-                    k == 0 or f.drop[r] == 0 or rng.random() >= f.drop[r])
-                if arrives:
-                    self.last[key] = src[j]
-                got.append(self.last.get(key))
-            out.append(got)
-        return out

@@ -93,11 +93,20 @@ class Policy(Protocol):
     """The interface of every controller: baselines and trained agents alike.
 
     ``reset(context)`` is called once before each episode, then ``act(observations)`` once per
-    control step with the PettingZoo observation dict ({agent: (OBS_DIM,) float32}); it returns
-    {agent: (1,) action in [-1, 1]}. That is all a policy is given.
+    control step with the PettingZoo observation dict ({agent: (OBS_DIM,) float32, read-only});
+    it returns {agent: (1,) action in [-1, 1]}. That is all a policy is given, besides the
+    optional hooks below; nothing it is given leads to the env, its scenario or its generators.
 
-    A policy may also define ``set_communication_graph(adjacency)``: the message layer's
-    notification that the communication links changed (see :func:`rollout`).
+    Optional hooks (:func:`rollout` calls them when the policy defines them):
+
+    * ``needs_model = True``: the context carries the nominal network (:class:`NominalModel`);
+    * ``set_communication_graph(adjacency)``: the message layer's notification, after the fact,
+      that the communication links changed (a read-only (n_inv, n_inv) 0/1 copy);
+    * ``set_endpoints(endpoints)`` with ``exchange_rounds`` (int >= 0) and, when that is > 0,
+      ``refine(round_index) -> actions``: one :class:`mg_envs.messages.Endpoint` per inverter,
+      given after every ``reset``; after ``act`` the harness runs ``exchange_rounds`` rounds, each
+      moving the outboxes to the neighbours' inboxes through the env's channel and then calling
+      ``refine`` (:mod:`mg_envs.messages`).
     """
 
     name: str
@@ -108,54 +117,64 @@ class Policy(Protocol):
 
 
 class LocalController(Protocol):
-    """One inverter's controller: sees only its own observation vector."""
+    """One inverter's controller: sees only its own observation vector.
+
+    A controller that exchanges plans also has ``plan() -> array | None`` (what it sends its
+    neighbours) and ``refine(neighbour_plans: list[array]) -> float`` (re-solve on what arrived).
+    """
 
     def reset(self, context: PolicyContext, index: int) -> None: ...
 
     def act(self, observation: np.ndarray) -> float: ...
 
 
+def check_exchange_rounds(value, where: str) -> int:
+    """``value`` as a number of exchange rounds (an int >= 0), else ValueError naming ``where``."""
+    if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < 0:
+        raise ValueError(f"{where}: exchange_rounds={value!r}: expected an integer >= 0")
+    return int(value)
+
+
 class DistributedPolicy:
     """A policy made of one :class:`LocalController` per inverter.
 
     Each local controller gets only its own observation. With ``exchange_rounds > 0`` and local
-    controllers that offer ``plan()`` and ``refine(neighbour_plans)``, every step is followed by
-    that many rounds in which each controller receives the plans of its communication
-    neighbours and re-solves. The neighbours are the context's initial graph, then whatever
-    :meth:`set_communication_graph` last reported (:func:`rollout` delivers that notification
-    when the links change: the message layer knows its own links).
+    controllers that offer ``plan()`` and ``refine(neighbour_plans)``, the policy exchanges
+    plans through the endpoints the harness gives it (:meth:`set_endpoints`,
+    :mod:`mg_envs.messages`): ``act`` writes each controller's ``plan()`` into its endpoint's
+    outbox; the harness delivers them through the env's channel (communication graph, link
+    state, drop and delay, as the measurements); :meth:`refine` hands each controller the plans
+    in its inbox (neighbour order), takes the refined action and writes the next plan. The
+    controllers never call each other: a Jacobi step on what the channel delivered. Without
+    endpoints (``act`` called outside a harness) no plan is exchanged.
 
-    Measures, per step and inverter, the wall time of each local controller's own computation,
-    its exchange rounds included (``last_cycle_time_s``, (n_inv,) s), and collects, when the
-    controller reports one, its solver-only time (``last_solver_time_s``, (n_inv,) s, from the
-    local controller's attribute of that name; NaN where absent). Only a DistributedPolicy has
-    these per-inverter times: :func:`rollout` reads them from no other policy.
+    Measures, per step and inverter, the wall time of each local controller's own computation:
+    ``act``, every ``plan`` and every ``refine`` of the step (``last_cycle_time_s``, (n_inv,) s),
+    and collects, when the controller reports one, its solver-only time (``last_solver_time_s``,
+    (n_inv,) s, from the local controller's attribute of that name; NaN where absent). Only a
+    DistributedPolicy has these per-inverter times: :func:`rollout` reads them from no other
+    policy.
 
-    In a scenario with communication faults the plans pass through the env's faulty channel
-    (:class:`mg_envs.fault_channel.PlanChannel`, installed by :func:`rollout` through
-    :meth:`set_channel`): a lost, dropped or delayed link gives the last plan received.
+    ``neighbours`` lists each inverter's neighbours in the context's graph, then in whatever
+    :meth:`set_communication_graph` last reported (informational: the exchange goes by what
+    arrives).
     """
 
     def __init__(self, name: str, make_local: Callable[[], Any], exchange_rounds: int = 0):
-        if isinstance(exchange_rounds, bool) or not isinstance(exchange_rounds, int) or exchange_rounds < 0:
-            raise ValueError(f"exchange_rounds={exchange_rounds!r}: expected an integer >= 0")
         self.name = name
         self._make_local = make_local
-        self.exchange_rounds = exchange_rounds
+        self.exchange_rounds = check_exchange_rounds(exchange_rounds, name)
         self.locals: list[Any] = []
         self.agents: tuple[str, ...] = ()
         self.neighbours: list[np.ndarray] = []
+        self.endpoints: tuple = ()
         self.last_cycle_time_s = np.zeros(0)
         self.last_solver_time_s = np.zeros(0)
-        self.channel = None
-
-    def set_channel(self, channel) -> None:
-        """Exchange plans through ``channel`` (an object with ``exchange(plans, neighbours,
-        round_index)``), until the next :meth:`reset`."""
-        self.channel = channel
+        self._out = np.zeros(0)
+        self._off: list[bool] = []
 
     def reset(self, context: PolicyContext) -> None:
-        self.channel = None
+        self.endpoints = ()
         self.agents = context.agents
         self.locals = [self._make_local() for _ in context.agents]
         for i, ctrl in enumerate(self.locals):
@@ -164,37 +183,71 @@ class DistributedPolicy:
             raise TypeError(f"{self.name}: exchange_rounds={self.exchange_rounds} needs local controllers "
                             "with plan() and refine(neighbour_plans)")
         self.set_communication_graph(context.adjacency)
-        self.last_cycle_time_s = np.zeros(len(self.agents))
-        self.last_solver_time_s = np.full(len(self.agents), np.nan)
+        n = len(self.agents)
+        self.last_cycle_time_s = np.zeros(n)
+        self.last_solver_time_s = np.full(n, np.nan)
+        self._out = np.zeros(n)
+        self._off = [False] * n
+
+    def set_endpoints(self, endpoints) -> None:
+        """The inverters' message endpoints for this episode (one per inverter, agent order)."""
+        endpoints = tuple(endpoints)
+        if len(endpoints) != len(self.agents):
+            raise ValueError(f"{self.name}: got {len(endpoints)} endpoints for {len(self.agents)} inverters; "
+                             "expected one per inverter (call reset first)")
+        self.endpoints = endpoints
 
     def set_communication_graph(self, adjacency: np.ndarray) -> None:
-        """The links the controllers exchange plans over ((n_inv, n_inv) 0/1)."""
+        """The links in force ((n_inv, n_inv) 0/1), as the message layer reports them."""
         self.neighbours = [np.flatnonzero(row) for row in np.asarray(adjacency)]
 
-    def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
-        out = np.zeros(len(self.agents))
-        # a tripped inverter (degree field < 0, mg_envs.fault_channel) is off: its controller
-        # is not called and sends no plan
-        off = [float(observations[agent][_DEGREE]) < 0 for agent in self.agents]
-        for i, agent in enumerate(self.agents):
-            if off[i]:
-                self.last_cycle_time_s[i] = 0.0
-                continue
-            t0 = perf_counter()
-            out[i] = self.locals[i].act(observations[agent])
-            self.last_cycle_time_s[i] = perf_counter() - t0
-        for rnd in range(self.exchange_rounds):
-            plans = [None if off[i] else ctrl.plan() for i, ctrl in enumerate(self.locals)]
-            got = (None if self.channel is None else self.channel.exchange(plans, self.neighbours, rnd))
-            for i, ctrl in enumerate(self.locals):
-                if off[i]:
-                    continue
-                t0 = perf_counter()
-                out[i] = ctrl.refine([plans[j] for j in self.neighbours[i]] if got is None else got[i])
-                self.last_cycle_time_s[i] += perf_counter() - t0
+    def _send(self, i: int, ctrl) -> None:
+        if self.endpoints:
+            self.endpoints[i].outbox = ctrl.plan()
+
+    def _actions(self) -> dict[str, np.ndarray]:
         for i, ctrl in enumerate(self.locals):
             self.last_solver_time_s[i] = getattr(ctrl, "last_solver_time_s", np.nan)
+        out = self._out
         return {agent: np.array([out[i]], dtype=np.float32) for i, agent in enumerate(self.agents)}
+
+    def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
+        out = self._out
+        exchange = bool(self.exchange_rounds and self.endpoints)
+        # a tripped inverter (degree field < 0, mg_envs.fault_channel) is off: its controller
+        # is not called and sends no plan
+        self._off = off = [float(observations[agent][_DEGREE]) < 0 for agent in self.agents]
+        for i, agent in enumerate(self.agents):
+            if off[i]:
+                out[i] = 0.0
+                self.last_cycle_time_s[i] = 0.0
+                if exchange:
+                    self.endpoints[i].outbox = None
+                continue
+            ctrl = self.locals[i]
+            t0 = perf_counter()
+            out[i] = ctrl.act(observations[agent])
+            if exchange:
+                self._send(i, ctrl)
+            self.last_cycle_time_s[i] = perf_counter() - t0
+        return self._actions()
+
+    def refine(self, round_index: int) -> dict[str, np.ndarray]:
+        """Exchange round ``round_index``: each controller re-solves on the plans in its inbox."""
+        if not self.endpoints:
+            raise RuntimeError(f"{self.name}: refine() before set_endpoints(); the harness gives the "
+                               "endpoints after reset")
+        out, last = self._out, round_index >= self.exchange_rounds - 1
+        for i, ctrl in enumerate(self.locals):
+            if self._off[i]:
+                continue
+            inbox = self.endpoints[i].inbox
+            t0 = perf_counter()
+            out[i] = ctrl.refine([inbox[j] for j in sorted(inbox)])
+            if not last:
+                self._send(i, ctrl)
+            self.last_cycle_time_s[i] += perf_counter() - t0
+        return self._actions()
 
 
 def _frozen(value):
@@ -309,6 +362,30 @@ class Trajectory:
         )
 
 
+def _exchange_hooks(policy, n_agents: int):
+    """(rounds, endpoints) of a policy that exchanges messages, else (0, None)."""
+    if not callable(getattr(policy, "set_endpoints", None)):
+        return 0, None
+    name = getattr(policy, "name", type(policy).__name__)
+    rounds = check_exchange_rounds(getattr(policy, "exchange_rounds", 0), f"rollout: policy {name}")
+    if rounds and not callable(getattr(policy, "refine", None)):
+        raise TypeError(f"rollout: policy {name} has exchange_rounds={rounds} but no refine(round_index)")
+    from mg_envs.messages import Endpoint
+
+    endpoints = tuple(Endpoint(i) for i in range(n_agents))
+    policy.set_endpoints(endpoints)
+    return rounds, endpoints
+
+
+def _observation_copies(agents, values) -> dict[str, np.ndarray]:
+    out = {}
+    for agent, value in zip(agents, values):
+        copy = np.array(value, dtype=np.float32)
+        copy.flags.writeable = False
+        out[agent] = copy
+    return out
+
+
 def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = False,
             with_model: bool | None = None, **env_kwargs) -> Trajectory:
     """Run ``policy`` for one episode and return the :class:`Trajectory`.
@@ -322,24 +399,34 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         with_model: give the policy the nominal network model (default: the policy's
             ``needs_model`` attribute, False if absent).
 
-    What the policy is given: :func:`make_context` before the episode, the observation dict at
-    every step, and, if it defines ``set_communication_graph(adjacency)``, a notification when
-    the communication links change. An event at t_e takes effect at the start of the interval
-    [t_e, t_e + T_s), just after the sample at t_e, so the action for that interval is computed
-    on the old links. The notification (a read-only (n_inv, n_inv) 0/1 copy of the links now in
-    force, read from the env's state after the step, never from the scenario's schedule) comes
-    right after that step, before the next ``act``: the first one whose observation was measured
-    on the new links. A real message layer learns of a lost or new link the same way, one
-    exchange later. The policy never sees the scenario, its events or the env's infos.
+    What the policy is given, and nothing else: :func:`make_context` before the episode, a
+    read-only copy of the observation dict at every step, the notifications below and, for a
+    policy that exchanges messages, its endpoints. Nothing reachable from any of them leads to
+    the env, the simulator, the scenario or its schedule, the fault runtime or a random
+    generator; the policy holds no callable into the harness.
+
+    * ``set_communication_graph(adjacency)``, if defined: a notification when the communication
+      links change. An event at t_e takes effect at the start of the interval [t_e, t_e + T_s),
+      just after the sample at t_e, so the action for that interval is computed on the old
+      links. The notification (a read-only (n_inv, n_inv) 0/1 copy of the links now in force,
+      read from the env's state after the step, never from the scenario's schedule) comes right
+      after that step, before the next ``act``: the first one whose observation was measured on
+      the new links. A real message layer learns of a lost or new link the same way, one
+      exchange later.
+    * ``set_endpoints(endpoints)``, if defined: right after ``reset``, one
+      :class:`mg_envs.messages.Endpoint` per inverter; after each ``act``, ``exchange_rounds``
+      rounds of: deliver the outboxes through the env's channel (graph in force, link state,
+      the step's drop draws, delay: :mod:`mg_envs.messages`), then ``refine(round)``, whose
+      actions replace those of ``act``.
 
     Faults: the policy gets every inverter's observation under its own name (a tripped one's
     is flagged, :mod:`mg_envs.fault_channel`), and only the live agents' actions go to the
-    env, under their current PettingZoo names (``env.live_names()``). A policy with
-    ``set_channel`` exchanges its messages through the env's faulty channel. The signals are
-    recorded from the env's state.
+    env, under their current PettingZoo names (``env.live_names()``). The signals are recorded
+    from the env's state.
 
-    Timing (see :class:`Trajectory`): the wall time of every ``act`` call for the whole fleet,
-    for every policy; per-inverter cycle and solver times only from a :class:`DistributedPolicy`.
+    Timing (see :class:`Trajectory`): the wall time of ``act`` plus every ``refine`` of the step
+    for the whole fleet, for every policy (the delivery between them is the simulated network,
+    not timed); per-inverter cycle and solver times only from a :class:`DistributedPolicy`.
     """
     if env is None:
         from mg_envs.microgrid_v0 import parallel_env
@@ -355,10 +442,12 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         with_model = bool(getattr(policy, "needs_model", False))
     policy.reset(make_context(env, with_model=with_model))
     agents = tuple(core.agents)
-    if core.faults is not None and hasattr(policy, "set_channel"):
-        from mg_envs.fault_channel import PlanChannel
+    rounds, endpoints = _exchange_hooks(policy, len(agents))
+    channel = None
+    if rounds:
+        from mg_envs.messages import PlanChannel
 
-        policy.set_channel(PlanChannel(core, 0))
+        channel = PlanChannel(core, 0)
     names = getattr(env, "live_names", lambda: list(agents))
     n_steps = core.max_cycles
     rows = {k: [] for k in ("v", "p", "q", "omega", "u", "lv")}
@@ -384,13 +473,23 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         bar = tqdm(total=n_steps, desc=f"{policy.name} on {core.scenario.name}", leave=False)
     notify = getattr(policy, "set_communication_graph", None)
     graph = core.adjacency[0].copy()
+
     def view(obs):
-        return obs if core.faults is None else dict(zip(agents, core.observations()[0]))
+        if core.faults is None:
+            return _observation_copies(list(obs), obs.values())
+        return _observation_copies(agents, core.observations()[0])
 
     while env.agents:
+        seen = view(obs)
         t0 = perf_counter()
-        act = policy.act(view(obs))
-        fleet_t.append(perf_counter() - t0)
+        act = policy.act(seen)
+        elapsed = perf_counter() - t0
+        for rnd in range(rounds):
+            channel.deliver(endpoints, rnd)
+            t0 = perf_counter()
+            act = policy.refine(rnd)
+            elapsed += perf_counter() - t0
+        fleet_t.append(elapsed)
         current, live = names(), set(env.agents)
         obs, rew, term, trunc, infos = env.step(
             {name: act[a] for name, a in zip(current, agents) if name in live})

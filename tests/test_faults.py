@@ -245,7 +245,7 @@ class Counter:
         return np.array([float(self.k)])
 
     def refine(self, plans):
-        self.got.append([None if p is None else float(p[0]) for p in plans])
+        self.got.append([float(p[0]) for p in plans])
         return 0.0
 
 
@@ -253,14 +253,16 @@ def test_exchanged_plans_pass_through_the_delayed_and_lossy_channel():
     policy = DistributedPolicy("counter", Counter, exchange_rounds=1)
     rollout(policy, scenario=scenario(faults={"comm_delay_steps": 2}), seed=0)
     got = policy.locals[0].got  # inverter 1's neighbours are 2 and 4 on L1
-    assert got[0] == [1.0, 1.0] and got[1] == [1.0, 1.0]
-    assert all(g == [c - 1.0, c - 1.0] for c, g in enumerate(got[2:], start=2))  # sent 2 steps earlier
+    assert got[0] == [] and got[1] == []  # nothing sent 2 steps before the first steps
+    assert all(g == [c - 1.0, c - 1.0] for c, g in enumerate(got[2:], start=2))  # the plans of 2 steps earlier
     sc = scenario(events=[{"t_s": 2.0, "kind": "link", "edges": [[1, 2]], "status": "down"}])
     rollout(policy, scenario=sc, seed=0)
     got = policy.locals[0].got
-    # the exchange at t = 2 s (call 20, plan 21) still runs on the old links, as the actions do
-    assert [g[0] for g in got[20:]] == [21.0] * (len(got) - 20)  # then frozen at the last plan received
-    assert got[-1][1] == float(len(got))
+    assert got[:21] == [[float(c), float(c)] for c in range(1, 22)]  # fresh every step up to the sample at 2 s
+    # the link is down from the step that starts at t = 2 s: the observation after it (act 22)
+    # is the first measured without it, and so is the plan: frozen at the last one received
+    assert [g[0] for g in got[21:]] == [21.0] * (len(got) - 21)
+    assert [g[1] for g in got[21:]] == [float(c) for c in range(22, len(got) + 1)]
 
 
 # ---------------------------------------------------------------- random faults, validation
