@@ -259,7 +259,8 @@ def test_a_third_party_policy_is_listed_and_runs_by_name(fake_plugin, tmp_path, 
     assert isinstance(request, PolicyRequest)
     assert (request.name, request.preset, request.physics, request.horizon, request.grid) == (
         "hold-quarter", "paper", "phasor", 7, None)
-    assert request.control_period_s == 0.1 and request.scenario == "load_step" and request.seed == 0
+    assert request.control_period_s == 0.1
+    assert not hasattr(request, "scenario") and not hasattr(request, "seed")  # no twin env can be built from it
     with pytest.raises(TypeError):
         request.controller["horizon"] = 1  # read-only
     record = json.loads((tmp_path / "hold-quarter" / "load_step_paper_seed0.json").read_text())

@@ -101,8 +101,8 @@ class RunSpec:
         """The :class:`PolicyRequest` of this run for the policy registered as ``name``."""
         return PolicyRequest(name=name, preset=self.preset, physics=self.physics,
                              control_period_s=float(self.scenario.control_period_s), grid=self.grid,
-                             controller=self.scenario.controller, horizon=self.horizon,
-                             scenario=self.scenario.name, seed=self.seed, shared=shared, log=log)
+                             controller=self.scenario.controller or {}, horizon=self.horizon,
+                             shared=shared, log=log)
 
 
 @dataclass

@@ -40,9 +40,23 @@ def _silent(message: str) -> None:
     return None
 
 
+def _frozen(value):
+    """A read-only deep copy of a JSON-like value: mappings -> MappingProxyType, lists -> tuples."""
+    if isinstance(value, Mapping):
+        return MappingProxyType({str(k): _frozen(v) for k, v in value.items()})
+    if isinstance(value, (list, tuple)):
+        return tuple(_frozen(v) for v in value)
+    return value
+
+
 @dataclass(frozen=True)
 class PolicyRequest:
     """What a policy factory is given to build the policy of one run.
+
+    Static facts only, like :class:`mg_envs.policy.PolicyContext`: neither the scenario's name
+    nor the episode's seed (with them a factory could build a twin env and read the episode's
+    events), nor anything that leads to the env. Two runs of the same grid, preset, physics,
+    control period and controller block get equal requests.
 
     Attributes:
         name: the name the policy was asked for (the entry point's name).
@@ -51,9 +65,9 @@ class PolicyRequest:
         preset: the parameter preset's name (``paper``, ``stressed`` or the grid's own).
         physics: the plant model, ``"phasor"`` or ``"paper"``.
         control_period_s: the scenario's control period T_s (s).
-        controller: the scenario's ``controller`` block (horizon, weights, voltage box), read-only.
+        controller: the scenario's ``controller`` block (horizon, weights, voltage box), a
+            read-only copy (the controller also finds it in its ``PolicyContext``).
         horizon: ``--horizon`` (control steps), None when not given.
-        scenario: the scenario's name; seed: the episode's reset seed.
         shared: one dict per ``mg-eval`` command, shared by every run's request: a factory may keep
             expensive things there (fitted models, a loaded checkpoint) under keys of its own.
         log: prints a note for the user (silent under ``--quiet``).
@@ -66,13 +80,11 @@ class PolicyRequest:
     grid: str | None = None
     controller: Mapping[str, Any] = field(default_factory=dict, hash=False)
     horizon: int | None = None
-    scenario: str = ""
-    seed: int = 0
     shared: dict = field(default_factory=dict, compare=False, repr=False)
     log: Callable[[str], None] = field(default=_silent, compare=False, repr=False)
 
     def __post_init__(self) -> None:
-        object.__setattr__(self, "controller", MappingProxyType(dict(self.controller)))
+        object.__setattr__(self, "controller", _frozen(self.controller))
 
 
 @dataclass(frozen=True)
