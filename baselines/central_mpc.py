@@ -11,7 +11,7 @@ mean. The cost is the DMPC's summed over inverters::
     sum_i sum_k  Q (V_i,k - V_ref,i)^2 + R (u_i,k-1 - u_i,k-2)^2 + S ((L V_k)_i)^2 + slack terms
 
 with ``(L V)_i = d_i V_i - sum_j a_ij V_j = d_i (V_i - Vbar_i)``, the DMPC's consensus term. The
-voltage box 0.95..1.05 V_ref,i is soft (one slack per inverter and step), the inputs are
+voltage box (by default 0.95..1.05 V_ref,i) is soft (one slack per inverter and step), the inputs are
 bounded by +-u_max,i.
 
 Condensed over ``z = [u (N H), s (N H)]`` the Hessian is ``2 (Gamma^T (Q I + S Lh^T Lh) Gamma +
@@ -35,7 +35,8 @@ import osqp
 import scipy.sparse as sp
 
 from baselines.koopman import KoopmanBundle, load_bundle
-from baselines.koopman_dmpc import BOX_FRAC_OF_V_REF, scalar_lift
+from baselines.koopman_dmpc import scalar_lift
+from baselines.mpc_settings import MpcSettings, given_settings, resolve_settings
 from mg_envs.observation import OBS_FIELDS
 from mg_envs.policy import PolicyContext
 
@@ -65,13 +66,18 @@ class CentralKoopmanMpc:
     Args:
         bundle: a :class:`KoopmanBundle` with one model per inverter of the grid.
         horizon: H_p (steps).
-        q_weight, r_weight, s_weight: Q, R, S (paper: 1, 5, 0.2), as the DMPC's.
-        v_min_v, v_max_v: the soft voltage box (V); default 0.95 and 1.05 V_ref,i.
+        q_weight, r_weight, s_weight: Q, R, S, as the DMPC's.
+        v_min_v, v_max_v: the soft voltage box (V).
         slack_weight: quadratic slack penalty (1/V^2), as the DMPC's QP.
         eps_abs, eps_rel: OSQP tolerances (the DMPC's 1e-7).
         osqp_settings: further OSQP settings, e.g. ``{"max_iter": 20000}``.
 
+    ``horizon``, the weights and the box left at None are resolved at every ``reset`` as the
+    DMPC's are (:func:`baselines.mpc_settings.resolve_settings`: the argument, else the
+    scenario's controller block, else H_p = 3, Q = 1, R = 5, S = 0.2, box 0.95-1.05 V_ref,i).
+
     Attributes:
+        settings: (n_inv,) the :class:`~baselines.mpc_settings.MpcSettings` in force per inverter.
         n_failures: solver failures since ``reset`` (each one held the last inputs).
         last_step_time_s, last_solver_time_s: the last step's whole time and OSQP's solve time
             (s); every inverter waits for this one solve (``rollout`` also times ``act`` itself).
@@ -80,25 +86,21 @@ class CentralKoopmanMpc:
 
     needs_model = False
 
-    def __init__(self, bundle: KoopmanBundle, horizon: int = 3, *, q_weight: float = 1.0, r_weight: float = 5.0,
-                 s_weight: float = 0.2, v_min_v: float | None = None, v_max_v: float | None = None,
-                 slack_weight: float = 1e4, eps_abs: float = 1e-7, eps_rel: float = 1e-7,
-                 osqp_settings: dict[str, Any] | None = None):
-        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
-            raise ValueError(f"horizon={horizon!r}: expected an integer >= 1")
-        for name, value in (("q_weight", q_weight), ("r_weight", r_weight), ("s_weight", s_weight)):
-            if not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"{name}={value!r}: expected a finite weight >= 0")
+    def __init__(self, bundle: KoopmanBundle, horizon: int | None = None, *, q_weight: float | None = None,
+                 r_weight: float | None = None, s_weight: float | None = None, v_min_v: float | None = None,
+                 v_max_v: float | None = None, slack_weight: float = 1e4, eps_abs: float = 1e-7,
+                 eps_rel: float = 1e-7, osqp_settings: dict[str, Any] | None = None):
+        self.given = given_settings("central-mpc", horizon=horizon, q_weight=q_weight, r_weight=r_weight,
+                                    s_weight=s_weight, v_min_v=v_min_v, v_max_v=v_max_v)
         if not (np.isfinite(slack_weight) and slack_weight > 0):
             raise ValueError(f"slack_weight={slack_weight!r}: expected a positive weight")
         self.name = "central-mpc"
         self.bundle = bundle
-        self.horizon = int(horizon)
-        self.q, self.r, self.s = float(q_weight), float(r_weight), float(s_weight)
-        self.box = (v_min_v, v_max_v)
+        self.horizon = horizon
+        self.settings: tuple[MpcSettings, ...] = ()
         self.slack_weight = float(slack_weight)
-        self.settings = dict(verbose=False, warm_starting=True, polishing=False, eps_abs=eps_abs, eps_rel=eps_rel)
-        self.settings.update(osqp_settings or {})
+        self.osqp_settings = dict(verbose=False, warm_starting=True, polishing=False, eps_abs=eps_abs, eps_rel=eps_rel)
+        self.osqp_settings.update(osqp_settings or {})
         first = bundle.models[0].observables
         self._shared_lift = all(m.observables == first for m in bundle.models)
         self._lifts = None if self._shared_lift else [scalar_lift(m.observables) for m in bundle.models]
@@ -108,13 +110,17 @@ class CentralKoopmanMpc:
     # ------------------------------------------------------------------ set-up
     def reset(self, context: PolicyContext) -> None:
         t0 = time.perf_counter()
-        n, h = len(self.bundle.models), self.horizon
+        n = len(self.bundle.models)
         if context.n_agents != n:
             raise ValueError(f"{self.name}: the Koopman bundle has {n} models but the env has {context.n_agents} "
                              "inverters; fit models for this grid (python -m baselines.koopman --grid NAME)")
         if abs(context.control_period_s - self.bundle.control_period_s) > 1e-12:
             raise ValueError(f"{self.name}: the models were identified at T_s = {self.bundle.control_period_s} s "
                              f"but the scenario runs at {context.control_period_s} s; identify at this period")
+        self.settings = tuple(resolve_settings(context, i, self.given, self.name) for i in range(n))
+        first = self.settings[0]
+        h = self.horizon = first.horizon
+        self.q, self.r, self.s = first.q_weight, first.r_weight, first.s_weight
         self.agents = context.agents
         self.n = n
         self.v_ref = np.asarray(context.v_ref_v, dtype=float).copy()
@@ -128,8 +134,9 @@ class CentralKoopmanMpc:
         # one-step prediction of V_i for the disturbance estimate: (C A)_i psi_i + (C B)_i u_i
         self._ca = np.array([m.C_[0] @ m.A_ for m in self.bundle.models])  # (N, n_lift)
         self._cb = np.array([float(m.C_[0] @ m.B_[:, 0]) for m in self.bundle.models])
-        v_min = BOX_FRAC_OF_V_REF[0] * self.v_ref if self.box[0] is None else np.full(n, float(self.box[0]))
-        v_max = BOX_FRAC_OF_V_REF[1] * self.v_ref if self.box[1] is None else np.full(n, float(self.box[1]))
+        v_min = np.array([st.v_min_v for st in self.settings])
+        v_max = np.array([st.v_max_v for st in self.settings])
+        self._v_min_i, self._v_max_i = v_min, v_max
         self._v_min, self._v_max = np.repeat(v_min, h), np.repeat(v_max, h)
         self._v_ref_stack = np.repeat(self.v_ref, h)
         self._first = np.arange(n) * h  # index of u_i,0 in z
@@ -149,6 +156,7 @@ class CentralKoopmanMpc:
         n, h = self.n, self.horizon
         adj = sp.csr_matrix(adjacency)
         lap = sp.diags(np.asarray(adj.sum(axis=1)).ravel()) - adj
+        self._laplacian = lap.tocsr()
         lh = sp.kron(lap, sp.identity(h), format="csc")
         weight = self.q * sp.identity(n * h, format="csc") + self.s * (lh.T @ lh)
         diff = sp.identity(h, format="csc") - sp.eye(h, k=-1, format="csc")
@@ -156,6 +164,7 @@ class CentralKoopmanMpc:
         gt_w = (self._gamma.T @ weight).tocsc()
         p_uu = 2.0 * (gt_w @ self._gamma + self.r * e2)
         p = sp.block_diag([p_uu, 2.0 * self.slack_weight * sp.identity(n * h)], format="csc")
+        self._p_full = p
         self._grad_free = (2.0 * gt_w).tocsr()  # times the free response (V)
         self._grad_ref = 2.0 * self.q * (self._gamma.T @ self._v_ref_stack)
         eye, zero = sp.identity(n * h, format="csc"), sp.csc_matrix((n * h, n * h))
@@ -166,7 +175,28 @@ class CentralKoopmanMpc:
         self._l = np.concatenate([u_lo, np.zeros(n * h), np.full(n * h, -_INF), np.zeros(n * h)])
         self._u = np.concatenate([u_hi, np.full(n * h, _INF), np.zeros(n * h), np.full(n * h, _INF)])
         self._prob = osqp.OSQP()
-        self._prob.setup(sp.triu(p, format="csc"), self._q, a_con, self._l, self._u, **self.settings)
+        self._prob.setup(sp.triu(p, format="csc"), self._q, a_con, self._l, self._u, **self.osqp_settings)
+
+    def cost(self, v, u, u_prev) -> float:
+        """The objective this MPC minimises, at given trajectories of every inverter.
+
+        ``v``: (n_inv, H) voltages at steps 1..H (V); ``u``: (n_inv, H) inputs u_0..u_{H-1}
+        (V); ``u_prev``: (n_inv,) the inputs applied last (V). The consensus term is over the
+        graph in force; the slacks take their optimal values, each inverter's box violation.
+        It is the DMPC's cost summed over the inverters, each with the neighbours' mean of
+        these voltages as its V̄ (:meth:`baselines.koopman_dmpc.KoopmanMpcController.cost`).
+        """
+        n, h = self.n, self.horizon
+        v, u = np.asarray(v, dtype=float), np.asarray(u, dtype=float)
+        u_prev = np.asarray(u_prev, dtype=float).reshape(-1)
+        if v.shape != (n, h) or u.shape != (n, h) or u_prev.shape != (n,):
+            raise ValueError(f"expected v and u of shape ({n}, {h}) and u_prev of ({n},) but found "
+                             f"{v.shape}, {u.shape} and {u_prev.shape}")
+        e = u - np.concatenate([u_prev[:, None], u[:, :-1]], axis=1)
+        lv = self._laplacian @ v  # (L V_k)_i
+        slack = np.maximum(0.0, np.maximum(self._v_min_i[:, None] - v, v - self._v_max_i[:, None]))
+        return float(self.q * ((v - self.v_ref[:, None]) ** 2).sum() + self.r * (e**2).sum()
+                     + self.s * (lv**2).sum() + self.slack_weight * (slack**2).sum())
 
     # ------------------------------------------------------------------ step
     def _lift(self, v: np.ndarray, vbar: np.ndarray) -> np.ndarray:
@@ -212,7 +242,7 @@ class CentralKoopmanMpc:
 
 
 def central_mpc_policy(bundle: KoopmanBundle | str | None = None, *, preset: str | None = "paper",
-                       observables: str = "paper+const", grid: str | None = None, horizon: int = 3,
+                       observables: str = "paper+const", grid: str | None = None, horizon: int | None = None,
                        **kwargs) -> CentralKoopmanMpc:
     """The centralised MPC on ``bundle`` (a bundle, a bundle file, or None: the shipped models of
     ``grid`` and ``preset``, None: the grid's default); ``kwargs`` go to :class:`CentralKoopmanMpc`."""

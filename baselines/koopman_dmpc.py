@@ -36,6 +36,7 @@ import numpy as np
 
 from baselines.edmd import EDMDc
 from baselines.koopman import KoopmanBundle, load_bundle
+from baselines.mpc_settings import MpcSettings, given_settings, resolve_settings
 from baselines.observables import (
     Constant,
     Difference,
@@ -48,11 +49,15 @@ from baselines.observables import (
 from baselines.qp import CondensedMpcQp, QpResult
 from mg_envs.errors import did_you_mean
 from mg_envs.observation import OBS_DIM, OBS_FIELDS
-from mg_envs.policy import DistributedPolicy, PolicyContext
+from mg_envs.policy import DistributedPolicy, PolicyContext, check_exchange_rounds
 
 FORMULATIONS = ("offset_free", "paper")
-#: The default soft voltage box (v_min_v, v_max_v) as fractions of V_ref; baselines.nmpc uses it too.
-BOX_FRAC_OF_V_REF = (0.95, 1.05)
+#: Exchange rounds of the named policy ``koopman-dmpc-exchange``: one Jacobi round per step, the
+#: usual choice of distributed MPC run in real time (each round is one more message latency and
+#: one more QP per inverter within the control period). A second round re-solves on plans that
+#: moved by the first round's small correction only, and under faults it meets the same links:
+#: a link that dropped the step's first plan drops its second too.
+EXCHANGE_ROUNDS = 1
 
 _I_V, _I_VNBR, _I_DEG = OBS_FIELDS.index("v_dev"), OBS_FIELDS.index("v_nbr_dev"), OBS_FIELDS.index("degree")
 
@@ -96,9 +101,14 @@ class KoopmanMpcController:
     Args:
         model: this inverter's fitted :class:`EDMDc`.
         horizon: H_p (steps).
-        q_weight, r_weight, s_weight: Q, R, S of the cost (paper: 1, 5, 0.2).
+        q_weight, r_weight, s_weight: Q, R, S of the cost.
         formulation: ``"offset_free"`` or ``"paper"``.
-        v_min_v, v_max_v: the soft voltage box (V); default 0.95 and 1.05 V_ref.
+        v_min_v, v_max_v: the soft voltage box (V).
+
+    ``horizon``, the weights and the box left at None are resolved at every ``reset`` by
+    :func:`baselines.mpc_settings.resolve_settings`: the scenario's controller block (the
+    context's ``controller``), else the paper's H_p = 3, Q = 1, R = 5, S = 0.2, box 0.95-1.05
+    V_ref. A value given here wins over the block.
         disturbance_gain: filter gain of the disturbance estimate (1: take the last error).
         fast_path: solve with :meth:`~baselines.qp.CondensedMpcQp.solve_fast` on osqp's solver
             object (default). False: the deliberately plain path, the checked ``solve`` through
@@ -106,23 +116,26 @@ class KoopmanMpcController:
             OSQP's tolerance), slower; ``benchmarks/bench_dmpc.py`` times both.
 
     Attributes:
+        settings: the :class:`~baselines.mpc_settings.MpcSettings` in force (after ``reset``).
         n_failures: solver failures since ``reset`` (each one held the last input).
         last_solver_time_s: OSQP's own solve time of the last step (s).
     """
 
-    def __init__(self, model: EDMDc, horizon: int = 3, *, q_weight: float = 1.0, r_weight: float = 5.0,
-                 s_weight: float = 0.2, formulation: str = "offset_free", v_min_v: float | None = None,
-                 v_max_v: float | None = None, disturbance_gain: float = 1.0, fast_path: bool = True):
+    def __init__(self, model: EDMDc, horizon: int | None = None, *, q_weight: float | None = None,
+                 r_weight: float | None = None, s_weight: float | None = None, formulation: str = "offset_free",
+                 v_min_v: float | None = None, v_max_v: float | None = None, disturbance_gain: float = 1.0,
+                 fast_path: bool = True):
         if formulation not in FORMULATIONS:
             raise ValueError(f"formulation={formulation!r}{did_you_mean(formulation, FORMULATIONS)}; "
                              f"expected one of {FORMULATIONS}")
         if not 0 < disturbance_gain <= 1:
             raise ValueError(f"disturbance_gain={disturbance_gain!r}: expected a value in (0, 1]")
         self.model = model
+        self.given = given_settings("koopman-dmpc", horizon=horizon, q_weight=q_weight, r_weight=r_weight,
+                                    s_weight=s_weight, v_min_v=v_min_v, v_max_v=v_max_v)
         self.horizon = horizon
-        self.weights = (q_weight, r_weight, s_weight)
+        self.settings: MpcSettings | None = None
         self.formulation = formulation
-        self.box = (v_min_v, v_max_v)
         self.gain = float(disturbance_gain)
         if not isinstance(fast_path, bool):
             raise ValueError(f"fast_path={fast_path!r}: expected True or False")
@@ -142,13 +155,12 @@ class KoopmanMpcController:
         self._obs_v_ref = float(context.obs_spec.v_ref_v[index])
         self._scale_v, self._scale_vnbr = float(scales[_I_V]), float(scales[_I_VNBR])
         self._scale_degree = float(scales[_I_DEG])
-        v_min = BOX_FRAC_OF_V_REF[0] * self.v_ref if self.box[0] is None else float(self.box[0])
-        v_max = BOX_FRAC_OF_V_REF[1] * self.v_ref if self.box[1] is None else float(self.box[1])
-        q, r, s = self.weights
+        st = self.settings = resolve_settings(context, index, self.given, "koopman-dmpc")
+        self.horizon = st.horizon
         self.qp = CondensedMpcQp(
-            self.model.A_, self.model.B_, self.model.C_[:2], self.horizon, q_weight=q, r_weight=r,
-            s_weight=s, input_term="u" if self.formulation == "paper" else "delta_u",
-            u_min=-self.u_max, u_max=self.u_max, v_min=v_min, v_max=v_max, degree=self.degree,
+            self.model.A_, self.model.B_, self.model.C_[:2], st.horizon, q_weight=st.q_weight,
+            r_weight=st.r_weight, s_weight=st.s_weight, input_term="u" if self.formulation == "paper" else "delta_u",
+            u_min=-self.u_max, u_max=self.u_max, v_min=st.v_min_v, v_max=st.v_max_v, degree=self.degree,
             direct=self.fast_path,
         )
         # One-step prediction of [V_i, Vbar] from (psi, u): C (A psi + B u) = (C A) psi + (C B) u.
@@ -170,6 +182,15 @@ class KoopmanMpcController:
     def offset(self) -> np.ndarray:
         """The [V_i, Vbar] output-disturbance estimate (V) added to the predictions."""
         return np.array([self._off_v, self._off_n])
+
+    def cost(self, v, vbar, u, u_prev: float) -> float:
+        """The objective this controller minimises, at given trajectories over its horizon.
+
+        ``v``, ``vbar``: (H,) predicted V_i and neighbour mean V̄_i at steps 1..H (V); ``u``:
+        (H,) inputs u_0..u_{H-1} (V); ``u_prev``: the last applied input (V). The slacks take
+        their optimal values, the box violation (:meth:`baselines.qp.CondensedMpcQp.trajectory_cost`).
+        """
+        return self.qp.trajectory_cost(v, vbar, u, self.v_ref, u_prev)
 
     def act(self, observation) -> float:
         obs = observation.tolist() if isinstance(observation, np.ndarray) else list(observation)
@@ -253,8 +274,16 @@ class KoopmanMpcController:
         return self.u_v / self.u_max
 
 
+def policy_name(formulation: str, exchange_rounds: int) -> str:
+    """``koopman-dmpc``, ``koopman-dmpc-paper``, with ``-exchange`` (one round) or ``-exchange<k>``."""
+    name = "koopman-dmpc" if formulation == "offset_free" else "koopman-dmpc-paper"
+    if exchange_rounds:
+        name += "-exchange" if exchange_rounds == EXCHANGE_ROUNDS else f"-exchange{exchange_rounds}"
+    return name
+
+
 def koopman_dmpc_policy(bundle: KoopmanBundle | str | None = None, *, preset: str | None = "paper",
-                        observables: str = "paper+const", horizon: int = 3, formulation: str = "offset_free",
+                        observables: str = "paper+const", horizon: int | None = None, formulation: str = "offset_free",
                         exchange_rounds: int = 0, grid: str | None = None, **controller_kwargs) -> DistributedPolicy:
     """The Koopman-DMPC policy: one :class:`KoopmanMpcController` per inverter.
 
@@ -262,6 +291,9 @@ def koopman_dmpc_policy(bundle: KoopmanBundle | str | None = None, *, preset: st
     models of ``grid`` (default: the paper grid), ``preset`` (None: the grid's default) and
     ``observables``. ``controller_kwargs`` go to every controller
     (``q_weight``, ``r_weight``, ``s_weight``, ``v_min_v``, ``v_max_v``, ``disturbance_gain``).
+    ``horizon`` and the settings left out come from the scenario's controller block at each
+    reset, else the paper's (:mod:`baselines.mpc_settings`). ``exchange_rounds``: rounds of plan
+    exchange per step (:data:`EXCHANGE_ROUNDS` for the policy ``koopman-dmpc-exchange``).
     """
     if not isinstance(bundle, KoopmanBundle):
         bundle = load_bundle(preset if bundle is None else bundle, observables, grid=grid)
@@ -270,8 +302,8 @@ def koopman_dmpc_policy(bundle: KoopmanBundle | str | None = None, *, preset: st
     def make_controller(model: EDMDc) -> KoopmanMpcController:
         return KoopmanMpcController(model, horizon, formulation=formulation, **controller_kwargs)
 
-    name = "koopman-dmpc" if formulation == "offset_free" else "koopman-dmpc-paper"
-    return _BundlePolicy(name, make_controller, bundle, exchange_rounds)
+    rounds = check_exchange_rounds(exchange_rounds, "koopman_dmpc_policy")
+    return _BundlePolicy(policy_name(formulation, rounds), make_controller, bundle, rounds)
 
 
 class _BundlePolicy(DistributedPolicy):

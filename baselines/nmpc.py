@@ -9,10 +9,14 @@ the problem of :class:`baselines.qp.CondensedMpcQp` term for term. ``formulation
 (default, policy ``nmpc``) is ``koopman-dmpc``'s: e_k = u_{k-1} - u_{k-2} (u_{-1} the last applied
 input) and the output-disturbance estimate d = x_measured - x_predicted of [V_i, Vbar_i] one step
 earlier, added to every prediction. ``formulation="paper"`` (``nmpc-paper``, the pair of
-``koopman-dmpc-paper``) is e_k = u_{k-1} and plain predictions. Horizon, Q, R, S, the box, rho,
-rho_1 and the disturbance filter gain are read from Koopman-DMPC's own definitions
-(:class:`baselines.koopman_dmpc.KoopmanMpcController`, :class:`baselines.qp.CondensedMpcQp`,
-``BOX_FRAC_OF_V_REF``), never restated: the two controllers differ in the prediction model only.
+``koopman-dmpc-paper``) is e_k = u_{k-1} and plain predictions. Horizon, Q, R, S and the box are
+resolved by :func:`baselines.mpc_settings.resolve_settings`, the function Koopman-DMPC and the
+central MPC use too; rho, rho_1 and the disturbance filter gain are read from Koopman-DMPC's
+own definitions (:class:`baselines.koopman_dmpc.KoopmanMpcController`,
+:class:`baselines.qp.CondensedMpcQp`), never restated: the two controllers differ in the
+prediction model only. ``NmpcController.cost`` evaluates the objective the solver minimises
+(the same expression, :func:`baselines.nmpc_slsqp.objective`), so that it can be compared
+with Koopman-DMPC's at the same trajectories.
 
 **Prediction model.** The paper's voltage-only equation (angles held at zero,
 Q_i = -V_i sum_j B_ij V_j), :func:`mg_envs.physics.voltage_only_rate`, the function the
@@ -42,8 +46,9 @@ raises. ``last_solver_time_s`` is the solver's own time (CasADi's ``t_wall_total
 
 **Settings.** ``horizon``, ``q_weight``, ``r_weight``, ``s_weight``, ``v_min_v``, ``v_max_v``:
 an explicit argument wins; one left at None takes the context's ``controller`` block (e.g.
-``nmpc_compare``: H = 10, Q = R = 1, box 170-171 V), else Koopman-DMPC's default. Keys of the
-block that are not these settings belong to other controllers and are ignored.
+``nmpc_compare``: H = 10, Q = R = 1, box 170-171 V), else the MPC defaults
+(:mod:`baselines.mpc_settings`, the paper's). Keys of the block that are not these settings
+belong to other controllers and are ignored.
 """
 
 from __future__ import annotations
@@ -51,12 +56,13 @@ from __future__ import annotations
 import inspect
 import math
 import time
-from collections.abc import Mapping
 from dataclasses import dataclass
 
 import numpy as np
 
-from baselines.koopman_dmpc import BOX_FRAC_OF_V_REF, KoopmanMpcController
+from baselines.koopman_dmpc import KoopmanMpcController
+from baselines.mpc_settings import DEFAULTS as MPC_DEFAULTS
+from baselines.mpc_settings import MpcSettings, given_settings, resolve_settings
 from baselines.nmpc_casadi import CASADI_SOLVERS, QP_SOLVERS, CasadiNlp, casadi_available
 from baselines.nmpc_slsqp import INTEGRATORS, SlsqpNlp
 from mg_envs.errors import did_you_mean
@@ -65,8 +71,6 @@ from mg_envs.policy import DistributedPolicy, NominalModel, PolicyContext
 
 FORMULATIONS = ("offset-free", "paper")
 SOLVERS = ("auto", "sqp", "ipopt", "slsqp")
-#: The settings a scenario's ``controller`` block may carry (the same keys Koopman-DMPC reads).
-SETTINGS = ("horizon", "q_weight", "r_weight", "s_weight", "v_min_v", "v_max_v")
 
 
 def _defaults_of(cls, names) -> dict:
@@ -75,15 +79,17 @@ def _defaults_of(cls, names) -> dict:
 
 
 def _dmpc_defaults() -> dict:
-    """Koopman-DMPC's defaults, read from its constructors' signatures (one definition)."""
+    """The MPC defaults (:mod:`baselines.mpc_settings`) and Koopman-DMPC's disturbance filter
+    gain and slack weights, read from its constructors' signatures (one definition)."""
     from baselines.qp import CondensedMpcQp
 
-    out = _defaults_of(KoopmanMpcController, ("horizon", "q_weight", "r_weight", "s_weight", "disturbance_gain"))
+    out = dict(MPC_DEFAULTS)
+    out.update(_defaults_of(KoopmanMpcController, ("disturbance_gain",)))
     out.update(_defaults_of(CondensedMpcQp, ("slack_weight", "slack_linear_weight")))
     return out
 
 
-#: Koopman-DMPC's defaults: H_p, Q, R, S, disturbance filter gain, slack weights (rho, rho_1).
+#: H_p, Q, R, S (:data:`baselines.mpc_settings.DEFAULTS`), disturbance filter gain, slack weights (rho, rho_1).
 DEFAULTS = _dmpc_defaults()
 #: Iteration limits per solver when ``max_iter`` is None.
 MAX_ITER = {"sqp": 50, "ipopt": 200, "slsqp": 100}
@@ -135,21 +141,6 @@ def _is_real(x) -> bool:
     return isinstance(x, (int, float, np.integer, np.floating)) and not isinstance(x, bool) and math.isfinite(x)
 
 
-def check_settings(where: str, horizon=None, q_weight=None, r_weight=None, s_weight=None, v_min_v=None,
-                   v_max_v=None) -> None:
-    """Raise ValueError for a setting that is given (not None) and invalid."""
-    if horizon is not None and not (_is_int(horizon) and horizon >= 1):
-        raise ValueError(f"{where}: horizon={horizon!r}; expected an integer >= 1 (prediction steps H_p)")
-    for name, w in (("q_weight", q_weight), ("r_weight", r_weight), ("s_weight", s_weight)):
-        if w is not None and not (_is_real(w) and w >= 0):
-            raise ValueError(f"{where}: {name}={w!r}; expected a finite weight >= 0")
-    for name, x in (("v_min_v", v_min_v), ("v_max_v", v_max_v)):
-        if x is not None and not (_is_real(x) and x > 0):
-            raise ValueError(f"{where}: {name}={x!r}; expected a positive voltage (V) or None")
-    if v_min_v is not None and v_max_v is not None and not v_min_v < v_max_v:
-        raise ValueError(f"{where}: v_min_v={v_min_v!r} >= v_max_v={v_max_v!r}; expected v_min_v < v_max_v")
-
-
 def _choice(name: str, value, choices) -> None:
     if value not in choices:
         raise ValueError(f"nmpc: {name}={value!r}{did_you_mean(str(value), choices)}; expected one of {choices}")
@@ -181,6 +172,7 @@ class NmpcController:
             that a reset with the same problem does not rebuild (``NmpcPolicy`` passes one).
 
     Attributes:
+        settings: the :class:`~baselines.mpc_settings.MpcSettings` in force (after ``reset``).
         n_failures: failed solves since ``reset`` (each one held the last input).
         last_solver_time_s: the solver's own time of the last step (s).
     """
@@ -195,9 +187,8 @@ class NmpcController:
         _choice("formulation", formulation, FORMULATIONS)
         _choice("integrator", integrator, INTEGRATORS)
         _choice("qp_solver", qp_solver, QP_SOLVERS)
-        self.given = dict(horizon=horizon, q_weight=q_weight, r_weight=r_weight, s_weight=s_weight,
-                          v_min_v=v_min_v, v_max_v=v_max_v)
-        check_settings("nmpc", **self.given)
+        self.given = given_settings("nmpc", horizon=horizon, q_weight=q_weight, r_weight=r_weight,
+                                    s_weight=s_weight, v_min_v=v_min_v, v_max_v=v_max_v)
         gain = DEFAULTS["disturbance_gain"] if disturbance_gain is None else disturbance_gain
         if not (_is_real(gain) and 0 < gain <= 1):
             raise ValueError(f"nmpc: disturbance_gain={disturbance_gain!r}; expected a value in (0, 1]")
@@ -222,22 +213,10 @@ class NmpcController:
         self.n_failures = 0
         self.last_solver_time_s = np.nan
 
-    def settings(self, context: PolicyContext, index: int = 0) -> dict:
-        """The resolved settings: explicit argument, else the ``controller`` block, else Koopman-DMPC's."""
-        block: Mapping = context.controller or {}
-        out = {}
-        for key in SETTINGS:
-            value = self.given[key]
-            if value is None:
-                value = block.get(key)
-            if value is None:
-                value = DEFAULTS.get(key)
-            out[key] = value
-        check_settings("nmpc (settings from the scenario's controller block)", **out)
-        v_ref = float(context.v_ref_v[index])
-        for key, frac in (("v_min_v", BOX_FRAC_OF_V_REF[0]), ("v_max_v", BOX_FRAC_OF_V_REF[1])):
-            out[key] = frac * v_ref if out[key] is None else float(out[key])
-        return out
+    def resolve_settings(self, context: PolicyContext, index: int = 0) -> MpcSettings:
+        """The resolved settings (:func:`baselines.mpc_settings.resolve_settings`): explicit
+        argument, else the ``controller`` block, else the MPC defaults."""
+        return resolve_settings(context, index, self.given, "nmpc")
 
     def problem(self, context: PolicyContext, index: int) -> NmpcProblem:
         """This inverter's :class:`NmpcProblem` in ``context``."""
@@ -248,12 +227,12 @@ class NmpcController:
         if context.model.g.shape != (n, n):
             raise ValueError(f"nmpc: expected a nominal model of shape ({n}, {n}) for {n} inverters "
                              f"but found {context.model.g.shape}")
-        s = self.settings(context, index)
+        s = self.resolve_settings(context, index)
         return NmpcProblem(
             model=context.model, index=index, control_period_s=float(context.control_period_s),
-            horizon=int(s["horizon"]), q_weight=float(s["q_weight"]), r_weight=float(s["r_weight"]),
-            s_weight=float(s["s_weight"]), v_ref_v=float(context.v_ref_v[index]), v_min_v=s["v_min_v"],
-            v_max_v=s["v_max_v"], u_max_v=float(context.u_max_v[index]),
+            horizon=s.horizon, q_weight=s.q_weight, r_weight=s.r_weight, s_weight=s.s_weight,
+            v_ref_v=float(context.v_ref_v[index]), v_min_v=s.v_min_v, v_max_v=s.v_max_v,
+            u_max_v=float(context.u_max_v[index]),
             slack_weight=float(DEFAULTS["slack_weight"]), slack_linear_weight=float(DEFAULTS["slack_linear_weight"]),
             input_term="delta_u" if self.formulation == "offset-free" else "u", integrator=self.integrator,
             substeps=self.substeps,
@@ -273,6 +252,7 @@ class NmpcController:
     def reset(self, context: PolicyContext, index: int) -> None:
         self.index = index
         self.prob = self.problem(context, index)
+        self.settings = self.resolve_settings(context, index)
         self.nlp = self._build(self.prob)
         self.horizon = self.prob.horizon
         self.u_max = self.prob.u_max_v
@@ -294,6 +274,16 @@ class NmpcController:
     def offset(self) -> np.ndarray:
         """The [V_i, Vbar] output-disturbance estimate (V) added to the predictions."""
         return np.array([self._off_v, self._off_n])
+
+    def cost(self, v, vbar, u, u_prev: float) -> float:
+        """The objective this controller's solver minimises, at given trajectories over its horizon.
+
+        ``v``, ``vbar``: (H,) V_i and the neighbour mean at steps 1..H (V); ``u``: (H,) inputs
+        (V); ``u_prev``: the last applied input (V); the degree is the controller's current one;
+        the slacks take their optimal values, the box violation. Comparable term for term with
+        :meth:`baselines.koopman_dmpc.KoopmanMpcController.cost`.
+        """
+        return self.nlp.trajectory_cost(v, vbar, u, u_prev, self.degree)
 
     def measure(self, observation) -> tuple[float, float, float]:
         """(V_i (V), Vbar_i (V), degree) from this inverter's observation vector."""

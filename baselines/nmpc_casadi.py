@@ -22,6 +22,7 @@ import time
 
 import numpy as np
 
+from baselines.nmpc_slsqp import objective
 from mg_envs.physics import voltage_only_rate
 
 CASADI_SOLVERS = ("sqp", "ipopt")
@@ -111,13 +112,17 @@ class CasadiNlp:
             x = step(x, vbar, u[k])
             volts.append(x + d_v)
         v = ca.vertcat(*volts)
-        e = u - ca.vertcat(u_prev, u[:-1]) if problem.input_term == "delta_u" else u
-        q, r, sw = problem.q_weight, problem.r_weight, problem.s_weight
-        cost = (q * ca.sumsqr(v - problem.v_ref_v) + r * ca.sumsqr(e)
-                + sw * ca.sumsqr(degree * (v - vbar - d_n))
-                + problem.slack_weight * ca.sumsqr(s) + problem.slack_linear_weight * ca.sum1(s))
+        # the objective as a function of given trajectories; the NLP's is the same function at
+        # the model's predictions, with the neighbour mean Vbar_i + d_n held over the horizon
+        tv, tvbar, tu, ts = (ca.SX.sym(name, H) for name in ("v", "vbar", "u", "s"))
+        tprev, tdeg = ca.SX.sym("u_prev"), ca.SX.sym("degree")
+        te = tu - ca.vertcat(tprev, tu[:-1]) if problem.input_term == "delta_u" else tu
+        self._cost = ca.Function("cost", [tv, tvbar, tu, tprev, ts, tdeg],
+                                 [objective(problem, tv, tvbar, te, ts, tdeg, ca.sumsqr, ca.sum1)])
+        cost = self._cost(v, ca.repmat(vbar + d_n, H, 1), u, u_prev, s, degree)
         box = ca.vertcat(v + s - problem.v_min_v, problem.v_max_v + s - v)
         nlp = {"x": ca.vertcat(u, s), "p": p, "f": cost, "g": box}
+        self.nlp_objective = ca.Function("f", [nlp["x"], p], [cost])  # the f the solver is given
         common = {"print_time": False, "record_time": True, "error_on_fail": False}
         name = f"nmpc_{method}_{problem.index}"
         if method == "sqp":
@@ -169,6 +174,17 @@ class CasadiNlp:
         """After a failure: warm-start the next solve from holding ``u_v`` (V), multipliers zero."""
         self.reset()
         self._warm[0][: self.problem.horizon] = u_v
+
+    def trajectory_cost(self, v, vbar, u, u_prev: float, degree: float) -> float:
+        """The NLP's objective at given trajectories ((H,) each, V), the slacks at their optimum
+        (the box violation): the CasADi function the NLP's cost is built from."""
+        p = self.problem
+        v, vbar, u = (np.asarray(x, dtype=float).reshape(-1) for x in (v, vbar, u))
+        if not v.shape == vbar.shape == u.shape == (p.horizon,):
+            raise ValueError(f"expected v, vbar and u of shape ({p.horizon},) (the horizon) but found "
+                             f"{v.shape}, {vbar.shape} and {u.shape}")
+        slack = np.maximum(0.0, np.maximum(p.v_min_v - v, v - p.v_max_v))
+        return float(self._cost(v, vbar, u, float(u_prev), slack, float(degree)))
 
     def stats(self) -> dict:
         """CasADi's statistics of the last solve (iterations, return status, times)."""

@@ -28,6 +28,42 @@ INTEGRATORS = ("rk4", "euler")
 _STEP = 1e-20  # complex step: the derivative is exact to rounding for any step this small
 
 
+def objective(problem, v, vbar, e, slack, degree, sumsq, total):
+    """The NMPC's objective, for numpy arrays or CasADi symbols alike (both back ends use it).
+
+    ``Q sum (V_k - V_ref)^2 + R sum e_k^2 + S sum (d (V_k - Vbar_k))^2 + rho sum s_k^2 + rho_1 sum s_k``
+    with ``v``, ``vbar``, ``e``, ``slack`` over k = 1..H, ``degree`` d, the weights of
+    ``problem`` (:class:`baselines.nmpc.NmpcProblem`); ``sumsq`` and ``total`` are the sum of
+    squares and the sum of the array type at hand.
+    """
+    p = problem
+    return (p.q_weight * sumsq(v - p.v_ref_v) + p.r_weight * sumsq(e) + p.s_weight * sumsq(degree * (v - vbar))
+            + p.slack_weight * sumsq(slack) + p.slack_linear_weight * total(slack))
+
+
+def input_term(problem, u, u_prev):
+    """e_k (k = 1..H) of numpy inputs ``u``: u_{k-1} - u_{k-2} (u_{-1} = ``u_prev``) for
+    ``"delta_u"``, u_{k-1} for ``"u"``."""
+    u = np.asarray(u, dtype=float)
+    return u - np.concatenate([[float(u_prev)], u[:-1]]) if problem.input_term == "delta_u" else u
+
+
+def _sumsq(x) -> float:
+    return float((x**2).sum())
+
+
+def trajectory_cost(problem, v, vbar, u, u_prev: float, degree: float) -> float:
+    """:func:`objective` at given numpy trajectories (V; (H,) each), the slacks at their optimum,
+    the box violation max(0, v_min - V_k, V_k - v_max)."""
+    v, vbar, u = (np.asarray(x, dtype=float).reshape(-1) for x in (v, vbar, u))
+    h = problem.horizon
+    if not v.shape == vbar.shape == u.shape == (h,):
+        raise ValueError(f"expected v, vbar and u of shape ({h},) (the horizon) but found "
+                         f"{v.shape}, {vbar.shape} and {u.shape}")
+    slack = np.maximum(0.0, np.maximum(problem.v_min_v - v, v - problem.v_max_v))
+    return float(objective(problem, v, vbar, input_term(problem, u, u_prev), slack, degree, _sumsq, np.sum))
+
+
 def predict_voltages(model: NominalModel, v_v, u_v, control_period_s: float, *, integrator: str = "rk4",
                      substeps: int = 1, evolve=None) -> np.ndarray:
     """Voltages (V) predicted by the voltage-only nominal model, ``substeps`` integrator steps per period.
@@ -154,19 +190,21 @@ class SlsqpNlp:
         self.last_nfev += 1
         return v, jac
 
+    def trajectory_cost(self, v, vbar, u, u_prev: float, degree: float) -> float:
+        """The objective at given trajectories (:func:`trajectory_cost`)."""
+        return trajectory_cost(self.problem, v, vbar, u, u_prev, degree)
+
     def stage_cost(self, u_seq, params):
         """The cost without the slack terms (u in V), its gradient and Gauss-Newton Hessian diagonal in u."""
         p = self.problem
         v_own, vbar, degree, u_prev, d_v, d_n = params
         v, jac = self._rollout(u_seq, self._initial(v_own, vbar))
         v = v + d_v
-        e0 = np.zeros(p.horizon)
-        if p.input_term == "delta_u":
-            e0[0] = u_prev
-        e = self._E @ u_seq - e0
-        lv = degree * (v - vbar - d_n)
+        e = input_term(p, u_seq, u_prev)
+        vbar_k = np.full(p.horizon, vbar + d_n)  # the neighbour mean over the horizon
+        lv = degree * (v - vbar_k)
         q, r, s = p.q_weight, p.r_weight, p.s_weight
-        cost = q * ((v - p.v_ref_v) ** 2).sum() + r * (e**2).sum() + s * (lv**2).sum()
+        cost = objective(p, v, vbar_k, e, np.zeros(0), degree, _sumsq, np.sum)
         grad = jac.T @ (2.0 * (q * (v - p.v_ref_v) + s * degree * lv)) + 2.0 * r * (self._E.T @ e)
         hess_diag = 2.0 * (r * self._ete_diag + (q + s * degree**2) * (jac**2).sum(axis=0))
         return float(cost), grad, hess_diag

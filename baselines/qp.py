@@ -391,6 +391,31 @@ class CondensedMpcQp:
         grad, _ = self._linear_term(psi0, v_ref, u_prev, offset, offset_n, u_target)
         return -np.linalg.lstsq(self._p_uu, grad, rcond=None)[0]
 
+    def trajectory_cost(self, v, vbar, u, v_ref: float, u_prev: float = 0.0, u_target: float = 0.0) -> float:
+        """The objective of this QP at given trajectories, the slacks at their optimum.
+
+        ``v``, ``vbar``: (H,) V_k and Vbar_k for k = 1..H (V), taken as given (not predicted by
+        the model); ``u``: (H,) inputs u_0..u_{H-1} (V); ``v_ref``, ``u_prev``, ``u_target`` as
+        in :meth:`solve`. The slack of step k is the box violation max(0, v_min - V_k,
+        V_k - v_max), the least the constraints allow (the slack terms grow with s >= 0). At
+        the model's own predictions it is the QP's objective (1/2 z^T P z + q^T z) plus a
+        constant independent of z.
+        """
+        h = self.horizon
+        v, vbar, u = (np.asarray(x, dtype=float).reshape(-1) for x in (v, vbar, u))
+        if not v.shape == vbar.shape == u.shape == (h,):
+            raise ValueError(f"expected v, vbar and u of shape ({h},) (the horizon) but found "
+                             f"{v.shape}, {vbar.shape} and {u.shape}")
+        e = self._E @ u
+        if self.input_term == "delta_u":
+            e[0] -= float(u_prev)
+        elif self.input_term == "u_minus_target":
+            e -= float(u_target)
+        slack = np.maximum(0.0, np.maximum(self.v_min - v, v - self.v_max))
+        return float(self.q_weight * ((v - v_ref) ** 2).sum() + self.r_weight * (e**2).sum()
+                     + self.s_weight * ((self.degree * (v - vbar)) ** 2).sum()
+                     + self.slack_weight * (slack**2).sum() + self.slack_linear_weight * slack.sum())
+
     def predict_voltage(self, psi0: np.ndarray, u: np.ndarray, offset: float | np.ndarray = 0.0) -> np.ndarray:
         """Predicted ``V_k`` for ``k = 1..H`` (V) under inputs ``u`` ``(H,)``."""
         return self.phi_v @ np.asarray(psi0, dtype=float) + self.gamma_v @ np.asarray(u, dtype=float) + offset

@@ -61,39 +61,28 @@ def assert_meets_the_criteria(tr, policy, preset):
 
 
 # ----------------------------------------------------------------- like for like
-@pytest.mark.parametrize("scenario", ["load_step", "nmpc_compare"])
+# (the costs of matched pairs are compared value for value in tests/test_mpc_settings.py)
 @pytest.mark.parametrize("formulation, dmpc_formulation, input_term",
                          [("offset-free", "offset_free", "delta_u"), ("paper", "paper", "u")])
-def test_the_problem_is_koopman_dmpcs_term_for_term(scenario, formulation, dmpc_formulation, input_term):
-    """Same horizon, Q, R, S, box, slack weights and input term as the DMPC, from its own settings."""
-    _, _, _, ctx = env_and_context(scenario)
-    block = dict(ctx.controller)
-    kw = {k: block[k] for k in ("q_weight", "r_weight", "s_weight", "v_min_v", "v_max_v") if k in block}
-    models = load_bundle("paper").models  # only the QP's settings are compared, not the model
-    for i, model in enumerate(models):
-        # the DMPC as the CLI builds it: the block's settings, else the constructor's defaults
-        horizon = {"horizon": block["horizon"]} if "horizon" in block else {}
-        ctrl = KoopmanMpcController(model, formulation=dmpc_formulation, **horizon, **kw)
+def test_the_problem_has_koopman_dmpcs_input_bounds_slack_weights_and_input_term(formulation, dmpc_formulation,
+                                                                                 input_term):
+    _, _, _, ctx = env_and_context("nmpc_compare")
+    for i, model in enumerate(load_bundle("paper").models):  # only the QP's data are compared, not the model
+        ctrl = KoopmanMpcController(model, formulation=dmpc_formulation)
         ctrl.reset(ctx, i)
         qp = ctrl.qp
         p = NmpcController("slsqp", formulation).problem(ctx, i)
-        assert (p.horizon, p.q_weight, p.r_weight, p.s_weight) == (qp.horizon, qp.q_weight, qp.r_weight, qp.s_weight)
-        assert (p.v_min_v, p.v_max_v, p.u_max_v) == (qp.v_min, qp.v_max, qp.u_max) and -p.u_max_v == qp.u_min
+        assert p.u_max_v == qp.u_max and -p.u_max_v == qp.u_min
         assert (p.slack_weight, p.slack_linear_weight) == (qp.slack_weight, qp.slack_linear_weight)
         assert p.input_term == qp.input_term == input_term
         assert ctrl.gain == NmpcController("slsqp", formulation).gain
-    if scenario == "load_step":  # no controller block: the DMPC's defaults, H_p = 3, Q, R, S = 1, 5, 0.2
-        assert (p.horizon, p.q_weight, p.r_weight, p.s_weight) == (3, 1.0, 5.0, 0.2)
-        assert (p.v_min_v, p.v_max_v) == pytest.approx((0.95 * p.v_ref_v, 1.05 * p.v_ref_v))
-    else:
-        assert (p.horizon, p.q_weight, p.r_weight, p.v_min_v, p.v_max_v) == (10, 1.0, 1.0, 170.0, 171.0)
 
 
 def test_settings_precedence_explicit_then_controller_block_then_dmpc_default():
     _, _, _, ctx = env_and_context("nmpc_compare")
-    s = NmpcController("slsqp", horizon=3, v_min_v=165.0, r_weight=5.0).settings(ctx)
-    assert (s["horizon"], s["r_weight"], s["q_weight"], s["v_min_v"], s["v_max_v"]) == (3, 5.0, 1.0, 165.0, 171.0)
-    assert s["s_weight"] == DEFAULTS["s_weight"] == 0.2  # not in nmpc_compare's block
+    s = NmpcController("slsqp", horizon=3, v_min_v=165.0, r_weight=5.0).resolve_settings(ctx)
+    assert (s.horizon, s.r_weight, s.q_weight, s.v_min_v, s.v_max_v) == (3, 5.0, 1.0, 165.0, 171.0)
+    assert s.s_weight == DEFAULTS["s_weight"] == 0.2  # not in nmpc_compare's block
 
 
 # ----------------------------------------------------------------- the prediction model

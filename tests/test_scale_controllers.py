@@ -183,9 +183,9 @@ def test_the_central_mpc_rejects_a_bundle_of_another_grid():
 
 def test_the_central_mpc_rejects_bad_settings():
     bundle = load_bundle("paper", grid="small6")
-    with pytest.raises(ValueError, match=r"horizon=0: expected an integer >= 1"):
+    with pytest.raises(ValueError, match=r"central-mpc: horizon=0; expected an integer >= 1"):
         central_mpc_policy(bundle, horizon=0)
-    with pytest.raises(ValueError, match=r"s_weight=-1\.0: expected a finite weight >= 0"):
+    with pytest.raises(ValueError, match=r"central-mpc: s_weight=-1\.0; expected a finite weight >= 0"):
         central_mpc_policy(bundle, s_weight=-1.0)
 
 
