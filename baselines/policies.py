@@ -4,11 +4,14 @@ pyproject.toml registers each factory below under its name (``droop = "baselines
 ...); ``mg-eval`` calls it with a :class:`mg_envs.evaluation.PolicyRequest` per run. The
 controllers are imported inside the factories, so ``mg-eval list`` stays quick.
 
-Koopman-DMPC and the central MPC take the scenario's ``controller`` block (horizon, weights,
-voltage box) and the shipped models of the grid and preset; when those do not match the plant
-(another control period, or ``--physics paper``) models are fitted afresh, once per command
-(kept in ``request.shared``). On a grid without shipped models the error names the command that
-writes them.
+Koopman-DMPC, the central MPC and the NMPC are given ``--horizon`` only (None when not given):
+every other setting, and the horizon when it is None, each controller reads from the
+scenario's ``controller`` block in its ``PolicyContext`` at reset, by the function the Python
+API uses too (:func:`baselines.mpc_settings.resolve_settings`), so ``mg-eval`` and
+``koopman_dmpc_policy(...)`` run the same problem. The Koopman controllers use the shipped
+models of the grid and preset; when those do not match the plant (another control period, or
+``--physics paper``) models are fitted afresh, once per command (kept in ``request.shared``).
+On a grid without shipped models the error names the command that writes them.
 """
 
 from __future__ import annotations
@@ -18,10 +21,6 @@ from mg_envs.evaluation import EvaluationError, PolicyRequest, policy_factory
 #: NMPC names: (solver, formulation) of baselines.nmpc.nmpc_policy.
 NMPC_POLICIES = {"nmpc": ("auto", "offset-free"), "nmpc-paper": ("auto", "paper"), "nmpc-sqp": ("sqp", "offset-free"),
                  "nmpc-ipopt": ("ipopt", "offset-free"), "nmpc-slsqp": ("slsqp", "offset-free")}
-#: Settings of a scenario's ``controller`` block that Koopman-DMPC takes (besides ``horizon``).
-KOOPMAN_SETTINGS = ("q_weight", "r_weight", "s_weight", "v_min_v", "v_max_v")
-#: Koopman-DMPC's horizon when neither --horizon nor the scenario sets one (paper: H_p = 3).
-KOOPMAN_DEFAULT_HORIZON = 3
 #: Key of the fitted/loaded Koopman bundles in ``PolicyRequest.shared``.
 MODELS_KEY = "baselines.koopman_bundles"
 
@@ -63,12 +62,6 @@ def koopman_bundle(request: PolicyRequest):
     return bundle
 
 
-def _mpc_settings(request: PolicyRequest) -> tuple[int, dict]:
-    block = request.controller
-    horizon = request.horizon or int(block.get("horizon", KOOPMAN_DEFAULT_HORIZON))
-    return horizon, {k: float(block[k]) for k in KOOPMAN_SETTINGS if k in block}
-
-
 @policy_factory("Q-V droop only: the primary control with no secondary input (u = 0)")
 def droop(request: PolicyRequest):
     from baselines.droop import droop_policy
@@ -87,24 +80,30 @@ def consensus(request: PolicyRequest):
 def koopman_dmpc(request: PolicyRequest):
     from baselines.koopman_dmpc import koopman_dmpc_policy
 
-    horizon, settings = _mpc_settings(request)
-    return koopman_dmpc_policy(koopman_bundle(request), horizon=horizon, formulation="offset_free", **settings)
+    return koopman_dmpc_policy(koopman_bundle(request), horizon=request.horizon, formulation="offset_free")
+
+
+@policy_factory("Koopman-DMPC, offset-free, with one round of plan exchange among neighbours per step "
+                "(through the env's channel)", uses_horizon=True)
+def koopman_dmpc_exchange(request: PolicyRequest):
+    from baselines.koopman_dmpc import EXCHANGE_ROUNDS, koopman_dmpc_policy
+
+    return koopman_dmpc_policy(koopman_bundle(request), horizon=request.horizon, formulation="offset_free",
+                               exchange_rounds=EXCHANGE_ROUNDS)
 
 
 @policy_factory("Koopman-DMPC as the paper writes it (no offset-free correction)", uses_horizon=True)
 def koopman_dmpc_paper(request: PolicyRequest):
     from baselines.koopman_dmpc import koopman_dmpc_policy
 
-    horizon, settings = _mpc_settings(request)
-    return koopman_dmpc_policy(koopman_bundle(request), horizon=horizon, formulation="paper", **settings)
+    return koopman_dmpc_policy(koopman_bundle(request), horizon=request.horizon, formulation="paper")
 
 
 @policy_factory("centralised MPC: one QP over every inverter on the same Koopman models", uses_horizon=True)
 def central_mpc(request: PolicyRequest):
     from baselines.central_mpc import central_mpc_policy
 
-    horizon, settings = _mpc_settings(request)
-    return central_mpc_policy(koopman_bundle(request), horizon=horizon, **settings)
+    return central_mpc_policy(koopman_bundle(request), horizon=request.horizon)
 
 
 def _nmpc(name: str, description: str):
