@@ -1,11 +1,13 @@
 """A policy sees only what a real controller could know.
 
 A snooping policy searches everything it is handed (the context at reset, the observations at
-every act, the communication-graph notifications), recursively through attributes, mappings,
+every act, the communication-graph notifications, its message endpoints after every exchange
+round), recursively through attributes, mappings,
 sequences and arrays, for what the scenario holds about events that have not happened yet:
 scenario and event objects, event labels, event times, the buses and lines an event names, the
 load levels it switches to, and the network admittances of the realised configurations. The
-search is first shown to find each kind of leak when it is there.
+search is first shown to find each kind of leak when it is there. (tests/test_policy_boundary.py
+walks the same things, on every shipped scenario, for objects of the simulator's types.)
 """
 
 from __future__ import annotations
@@ -158,6 +160,7 @@ class Snoop:
 
     name = "snoop"
     needs_model = True
+    exchange_rounds = 1
 
     def __init__(self, markers: Markers):
         self.markers = markers
@@ -175,10 +178,20 @@ class Snoop:
         self.contexts.append(context)
         self.agents = context.agents
 
+    def set_endpoints(self, endpoints):
+        self._search("endpoints", endpoints)
+        self.endpoints = endpoints
+
     def act(self, observations):
         self._search(f"act {self.n_acts} observations", observations)
         self.observations.append({a: o.copy() for a, o in observations.items()})
         self.n_acts += 1
+        for e in self.endpoints:
+            e.outbox = np.array([1.0, -1.0])  # values that are no marker (TRIVIAL)
+        return {a: np.zeros(1, np.float32) for a in self.agents}
+
+    def refine(self, round_index):
+        self._search(f"act {self.n_acts - 1} endpoints after round {round_index}", self.endpoints)
         return {a: np.zeros(1, np.float32) for a in self.agents}
 
     def set_communication_graph(self, adjacency):
