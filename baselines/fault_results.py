@@ -1,9 +1,10 @@
 """Every controller on the fault scenarios: link loss, packet drop, delays, noise, a trip, a split graph.
 
-On the paper grid and both presets, droop, consensus, Koopman-DMPC, the NMPC (CasADi) and the
-shipped PPO checkpoints (shared actor and centralised critic, and the shared actor trained on
-the random training split of faults; loaded through the installed checkpoint loader, so this
-module never imports torch) run each scenario of
+On the paper grid and both presets, droop, consensus, Koopman-DMPC (without and with plan
+exchange: ``koopman-dmpc-exchange`` sends its plans through the same faulty channel as the
+measurements), the NMPC (CasADi) and the shipped PPO checkpoints (shared actor and centralised
+critic, and the shared actor trained on the random training split of faults; loaded through
+the installed checkpoint loader, so this module never imports torch) run each scenario of
 :data:`SCENARIOS` (the fault-free ``load_step`` first, as the reference: every fault scenario
 is that load step plus its fault) for :data:`SEEDS` seeds, and the random test split of faults
 (``faults/random_test``) for :data:`RANDOM_SEEDS` seeds.
@@ -31,28 +32,55 @@ RANDOM_SPLIT = "faults/random_test"
 PRESETS = ("paper", "stressed")
 #: ``ppo-shared-faults``: the shared-actor PPO trained on the random training split of faults
 #: (``faults/random_train``; ``python -m agents.train --scenario faults/random_train``).
-POLICIES = ("droop", "consensus", "koopman-dmpc", "nmpc", "ppo-shared", "ppo-central", "ppo-shared-faults")
+POLICIES = ("droop", "consensus", "koopman-dmpc", "koopman-dmpc-exchange", "nmpc", "ppo-shared", "ppo-central",
+            "ppo-shared-faults")
+#: The scenarios whose faults act on the channel the plans travel: what exchange buys or costs there.
+CHANNEL_FAULTS = ("load_step", "faults/packet_drop", "faults/comm_delay", "faults/link_loss", "faults/no_spanning_tree")
+#: Optional extras by the top-level module whose absence skips a policy (module -> extra).
+OPTIONAL_EXTRAS = {"torch": "rl", "stable_baselines3": "rl", "casadi": "nmpc", "ray": "rllib"}
 SEEDS = 3
 RANDOM_SEEDS = 10
 MARK, END = "<!-- fault-results -->", "<!-- /fault-results -->"
 
 
+def missing_extra(exc: BaseException) -> str | None:
+    """The optional module whose failed import caused ``exc`` (one of :data:`OPTIONAL_EXTRAS`), or None.
+
+    Follows the chain of causes and contexts: loaders re-raise a missing ``stable_baselines3`` as
+    an ImportError naming the extra, the registry as an EvaluationError.
+    """
+    seen = set()
+    while exc is not None and id(exc) not in seen:
+        seen.add(id(exc))
+        if isinstance(exc, ImportError) and exc.name and exc.name.split(".")[0] in OPTIONAL_EXTRAS:
+            return exc.name.split(".")[0]
+        exc = exc.__cause__ or exc.__context__
+    return None
+
+
 def _source(policy: str, preset: str):
-    """A PolicySource of the evaluation registry for ``policy`` on ``preset``, or (None, reason)."""
-    from mg_envs.evaluation.policies import resolve_policy
+    """``(PolicySource, None)`` for ``policy`` on ``preset``, or ``(None, reason)`` when an optional
+    extra it needs is missing. Any other failure propagates with its message."""
+    from mg_envs.evaluation.policies import RunSpec, resolve_policy
+    from mg_envs.scenarios import load_scenario
 
     # the shipped checkpoints are installed policies named with their training preset
     spec = f"{policy}-{preset}" if policy.startswith("ppo-") else policy
     try:
-        return resolve_policy(spec), None
-    except Exception as exc:  # noqa: BLE001 - a missing optional extra (torch, casadi) skips the policy
-        return None, f"{type(exc).__name__}: {str(exc).splitlines()[0]}"
+        src = resolve_policy(spec)
+        src.make(RunSpec(scenario=load_scenario(SCENARIOS[0]), preset=preset, seed=0))  # loads what it needs
+    except Exception as exc:
+        module = missing_extra(exc)
+        if module is None:
+            raise
+        return None, f"the {OPTIONAL_EXTRAS[module]} extra is not installed ({module} cannot be imported)"
+    return src, None
 
 
 def _stats(traj) -> dict:
     m = traj.metrics()
-    return {k: float(m[k]) for k in ("episode_cost", "v_rms_dev_pct", "v_max_dev_pct", "consensus_err_rms_v")} | {
-        "failed": traj.failure is not None}
+    return {k: float(m[k]) for k in ("episode_cost", "v_rms_dev_pct", "v_max_dev_pct", "consensus_err_rms_v",
+                                     "cycle_time_per_inverter_us_median")} | {"failed": traj.failure is not None}
 
 
 def _mean(rows: list[dict]) -> dict:
@@ -84,12 +112,7 @@ def run_faults(*, quick: bool = False, seed: int = 0, log: Callable[[str], None]
     for preset in PRESETS:
         numbers[preset] = {}
         for policy in POLICIES:
-            src, why = _source(policy, preset)
-            if src is not None:
-                try:  # a policy of a missing optional extra (torch for the PPO checkpoints) is skipped
-                    src.make(RunSpec(scenario=load_scenario(SCENARIOS[0]), preset=preset, seed=seed))
-                except ImportError as exc:
-                    src, why = None, f"ImportError: {str(exc).splitlines()[0]}"
+            src, why = _source(policy, preset)  # a policy of a missing optional extra is skipped
             if src is None:
                 numbers["skipped"][f"{policy}/{preset}"] = why
                 log(f"fault results: {policy} on {preset} skipped ({why})")
@@ -111,6 +134,27 @@ def run_faults(*, quick: bool = False, seed: int = 0, log: Callable[[str], None]
 
 def _cell(x: float) -> str:
     return "-" if x is None or not math.isfinite(x) else f"{x:.3g}"
+
+
+def exchange_table(table: dict) -> list[str]:
+    """Markdown lines: ``koopman-dmpc-exchange`` beside ``koopman-dmpc`` on :data:`CHANNEL_FAULTS`."""
+    plain, ex = "koopman-dmpc", "koopman-dmpc-exchange"
+    rows = [sc for sc in CHANNEL_FAULTS if sc in table and plain in table[sc] and ex in table[sc]]
+    if not rows:
+        return []
+    lines = ["What plan exchange buys or costs where the faults act on the channel the plans travel "
+             f"(`{ex}` against `{plain}`, means over seeds; a change below 0 is a lower cost with exchange; "
+             "the cycle is one inverter's controller per step, its exchange round included):", "",
+             "| scenario | cost, no exchange | cost, exchange | cost change (%) | RMS consensus error (V), "
+             "no exchange / exchange | cycle median (µs), no exchange / exchange |", "|---|---|---|---|---|---|"]
+    for sc in rows:
+        a, b = table[sc][plain], table[sc][ex]
+        change = 100.0 * (b["episode_cost"] - a["episode_cost"]) / a["episode_cost"]
+        lines.append(f"| {sc.replace('faults/', '')} | {_cell(a['episode_cost'])} | {_cell(b['episode_cost'])} | "
+                     f"{change:+.3g} | {_cell(a['consensus_err_rms_v'])} / {_cell(b['consensus_err_rms_v'])} | "
+                     f"{_cell(a['cycle_time_per_inverter_us_median'])} / "
+                     f"{_cell(b['cycle_time_per_inverter_us_median'])} |")
+    return lines
 
 
 def plot_costs(numbers: dict, preset: str, path: Path) -> None:
@@ -143,6 +187,8 @@ def fault_results_section(figures_dir: Path, signals_dir: Path, report_dir: Path
                           plots: bool = True) -> dict:
     """The report section "controllers under faults" as data: ``key``, ``title``, ``paper``,
     ``body`` (Markdown lines), ``figures`` (links relative to ``report_dir``), ``results``."""
+    from baselines.koopman_dmpc import EXCHANGE_ROUNDS
+
     figures_dir, signals_dir = Path(figures_dir), Path(signals_dir)
     numbers, trajs = run_faults(quick=quick, seed=seed, log=log)
 
@@ -155,8 +201,9 @@ def fault_results_section(figures_dir: Path, signals_dir: Path, report_dir: Path
         "1-2 and 3-5 lost from 4 to 8 s; 30 % packet drop on every link; neighbour values 2 control steps "
         "late; measurement noise of 0.5 V, 50 W, 50 var, 0.01 rad/s; measurements 2 steps old; inverter 2 "
         "tripped at 3 s and reconnected at 7 s; a communication graph without a spanning tree (links 1-2, "
-        "3-4 only). Every neighbour value a controller sees, and the plans Koopman-DMPC exchanges, pass "
-        "through the faulty channel. `random_test` is the random test split of faults (one or two faults of "
+        "3-4 only). Every neighbour value a controller sees, and the plans `koopman-dmpc-exchange` exchanges "
+        f"({EXCHANGE_ROUNDS} round per step), pass through the faulty channel: the same links, the same delay and the same drop "
+        "draw per link and step. `random_test` is the random test split of faults (one or two faults of "
         f"random kind, time and size per episode). Means over {n_seeds} seeds ({n_random} for the random "
         "split); cost is the episode cost of the env's reward. While inverter 2 is tripped its voltage is "
         "that of its bus, which no controller regulates then, and it stays in the deviations. "
@@ -183,7 +230,7 @@ def fault_results_section(figures_dir: Path, signals_dir: Path, report_dir: Path
             worst = max(row[p]["v_max_dev_pct"] for p in pols)
             body.append(f"| {sc.replace('faults/', '')} | " + " | ".join(_cell(row[p]["v_rms_dev_pct"]) for p in pols)
                         + f" | {_cell(worst)} |")
-        body.append("")
+        body += ["", *exchange_table(table), ""]
         if plots:
             fig = figures_dir / f"faults_cost_{preset}.png"
             plot_costs(numbers, preset, fig)

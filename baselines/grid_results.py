@@ -27,13 +27,13 @@ from mg_envs.evaluation.output import write_signals
 from baselines.consensus import consensus_policy
 from baselines.droop import droop_policy
 from baselines.koopman import PAPER_GRID, grid_identification_options, identify
-from baselines.koopman_dmpc import koopman_dmpc_policy
+from baselines.koopman_dmpc import EXCHANGE_ROUNDS, koopman_dmpc_policy
 from mg_envs.grid import load_grid, shipped_grids
 from mg_envs.presets import get_preset
 from mg_envs.scenarios import shipped_scenarios
 
 SCENARIOS = ("load_step", "line_switch", "comm_change")
-CONTROLLERS = ("koopman-dmpc", "central-mpc", "consensus", "droop")
+CONTROLLERS = ("koopman-dmpc", "koopman-dmpc-exchange", "central-mpc", "consensus", "droop")
 #: Steps of a quick run: the shipped events sit at t = 0 and 5 s.
 QUICK_CYCLES = 60
 
@@ -55,8 +55,9 @@ def grid_scenarios(grid) -> list:
 
 
 def _policies(bundle) -> dict[str, Callable[[], object]]:
-    return {"koopman-dmpc": lambda: koopman_dmpc_policy(bundle), "central-mpc": lambda: central_mpc_policy(bundle),
-            "consensus": consensus_policy, "droop": droop_policy}
+    return {"koopman-dmpc": lambda: koopman_dmpc_policy(bundle),
+            "koopman-dmpc-exchange": lambda: koopman_dmpc_policy(bundle, exchange_rounds=EXCHANGE_ROUNDS),
+            "central-mpc": lambda: central_mpc_policy(bundle), "consensus": consensus_policy, "droop": droop_policy}
 
 
 def _stats(traj) -> dict:
@@ -138,8 +139,9 @@ def grid_results_section(figures_dir: Path, signals_dir: Path, report_dir: Path,
     body = [
         "Every shipped grid on its default preset: the per-inverter Koopman models are fitted afresh in "
         "this run from the grid's identification data (the paper grid's as in section (a); every other "
-        "grid's with its own excitation, sampled at T_s = 0.1 s), then Koopman-DMPC (offset-free, H_p = 3, Q = 1, R = 5, S = 0.2), the centralised "
-        "MPC on the same models, consensus and droop run each scenario the grid ships (a grid without "
+        "grid's with its own excitation, sampled at T_s = 0.1 s), then Koopman-DMPC (offset-free, H_p = 3, Q = 1, R = 5, S = 0.2), "
+        f"the same with {EXCHANGE_ROUNDS} round of plan exchange per step (`koopman-dmpc-exchange`), the centralised "
+        "MPC on the same models and cost, consensus and droop run each scenario the grid ships (a grid without "
         "scenarios gets a generated load step: every third load bus switches its step load on at t = 5 s). "
         "Deviations are |V_i - V_ref,i| in % of V_ref; \"final\" is the worst inverter at the end of the "
         "episode, where droop keeps its steady offset and the integrating controllers remove it.", "",

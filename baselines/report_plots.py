@@ -155,7 +155,7 @@ def plot_mpc_comparison(trajs: Mapping[str, object], path, *, box_v: tuple[float
     """MPC signals of every inverter and inverter 1's voltage for two or more controllers."""
     fig, axes = subplots(2)
     ax_u, ax_v = axes[:, 0]
-    styles = ["-", "--", ":", "-."]
+    styles = ["-", "--", ":", "-.", (0, (5, 1, 1, 1, 1, 1))]
     first = next(iter(trajs.values()))
     for k, (label, tr) in enumerate(trajs.items()):
         ls = styles[k % len(styles)]

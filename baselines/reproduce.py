@@ -19,8 +19,8 @@ Items, in the paper's order (labels are the paper's figure and table labels):
     reactive powers per inverter, Koopman-DMPC with droop as reference (Figs. loadchange*,
     2linechange*, 3graphchange*), with metrics tables;
 (h) Koopman-DMPC vs NMPC on ``nmpc_compare`` in matched pairs, ``koopman-dmpc`` / ``nmpc`` and
-    ``koopman-dmpc-paper`` / ``nmpc-paper`` (Table algorithmcompa, Figs. mpcComparisonNL and
-    comparisonKNL);
+    ``koopman-dmpc-paper`` / ``nmpc-paper``, with ``koopman-dmpc-exchange`` beside them (Table
+    algorithmcompa, Figs. mpcComparisonNL and comparisonKNL);
 (i) the horizon sweep H_p = 2, 5, 10, 15, 20 (Fig. differenthorizon).
 
 It lives in ``baselines`` (it is about the baselines) and reaches ``mg-eval reproduce`` as the
@@ -49,7 +49,7 @@ from mg_envs.evaluation.output import write_json, write_signals
 from baselines.droop import droop_policy
 from baselines.identification import collect_identification_data
 from baselines.koopman import EXCITATION_V, identify
-from baselines.koopman_dmpc import koopman_dmpc_policy
+from baselines.koopman_dmpc import EXCHANGE_ROUNDS, koopman_dmpc_policy
 from baselines.nmpc import nmpc_policy
 from mg_envs.metrics import format_table
 
@@ -486,17 +486,16 @@ def section_nmpc(ctx: _Ctx, bundle, nmpc_dt: float) -> Section:
 
     s = ctx.settings
     sc = load_scenario("nmpc_compare")
-    block = dict(sc.controller)
-    horizon = int(block.get("horizon", 10))
-    kw = {k: float(block[k]) for k in ("q_weight", "r_weight", "s_weight", "v_min_v", "v_max_v") if k in block}
+    # every MPC reads the scenario's controller block itself (baselines.mpc_settings)
     makers = {
-        "koopman-dmpc": lambda: koopman_dmpc_policy(bundle, horizon=horizon, formulation="offset_free", **kw),
-        "koopman-dmpc-paper": lambda: koopman_dmpc_policy(bundle, horizon=horizon, formulation="paper", **kw),
-        # the NMPC reads the same scenario block itself
+        "koopman-dmpc": lambda: koopman_dmpc_policy(bundle, formulation="offset_free"),
+        "koopman-dmpc-paper": lambda: koopman_dmpc_policy(bundle, formulation="paper"),
+        "koopman-dmpc-exchange": lambda: koopman_dmpc_policy(bundle, formulation="offset_free",
+                                                             exchange_rounds=EXCHANGE_ROUNDS),
         "nmpc": lambda: nmpc_policy(),
         "nmpc-paper": lambda: nmpc_policy(formulation="paper"),
     }
-    trajs, notes, solvers = {}, [], {}
+    trajs, notes, solvers, held = {}, [], {}, {}
     for name, make in makers.items():
         try:
             policy = make()
@@ -506,6 +505,7 @@ def section_nmpc(ctx: _Ctx, bundle, nmpc_dt: float) -> Section:
             continue
         solvers[name] = "OSQP (condensed QP)" if name.startswith("koopman") else NMPC_SOLVER_NAMES.get(
             policy.solver, policy.solver)
+        held[name] = asdict(policy.locals[0].settings)  # what it was held to (inverter 1; the block's, for all)
     stats = {}
     for name, tr in trajs.items():
         m = tr.metrics()
@@ -527,7 +527,10 @@ def section_nmpc(ctx: _Ctx, bundle, nmpc_dt: float) -> Section:
             ratios[f"{nmpc}/{dmpc}"] = {what: stats[nmpc][what] / stats[dmpc][what]
                                        for what in ("cycle_median_s", "solver_median_s", "fleet_act_median_s")}
     first = next(iter(trajs.values()), None)
-    ctx.results["h_nmpc_compare"] = {"horizon": horizon, "settings": kw, "control_period_s": nmpc_dt,
+    block = dict(sc.controller)
+    horizon = next(iter(held.values()))["horizon"] if held else block.get("horizon")
+    kw = {k: v for k, v in block.items() if k != "horizon"}
+    ctx.results["h_nmpc_compare"] = {"horizon": horizon, "settings": kw, "held_to": held, "control_period_s": nmpc_dt,
                                      "steps": int(first.actions.shape[0]) if first is not None else 0,
                                      "pairs": [list(p) for p in NMPC_PAIRS], "stats": stats, "ratios": ratios,
                                      "notes": notes}
@@ -544,10 +547,13 @@ def section_nmpc(ctx: _Ctx, bundle, nmpc_dt: float) -> Section:
 
     rows = [
         row("sampling time (s)", 0.01, 0.01, lambda lab: nmpc_dt),
-        row("prediction horizon", 10, 10, lambda lab: horizon),
+        row("prediction horizon", 10, 10, lambda lab: held[lab]["horizon"]),
+        row("Q, R, S", "1, 1, -", "1, 1, -",
+            lambda lab: ", ".join(f"{held[lab][k]:g}" for k in ("q_weight", "r_weight", "s_weight"))),
         row("input term", "R u^2", "R u^2", lambda lab: "R u^2" if lab.endswith("-paper") else "R Δu + disturbance estimate"),
+        row("plan exchange rounds per step", "-", "-", lambda lab: EXCHANGE_ROUNDS if lab.endswith("-exchange") else 0),
         row("solver", "fmincon", "fmincon", lambda lab: stats[lab]["solver"]),
-        row("V box (V)", "[170, 171]", "[170, 171]", lambda lab: f"[{kw.get('v_min_v', '-')}, {kw.get('v_max_v', '-')}]"),
+        row("V box (V)", "[170, 171]", "[170, 171]", lambda lab: f"[{held[lab]['v_min_v']:g}, {held[lab]['v_max_v']:g}]"),
         row("time per cycle (s): median per controller", PAPER["koopman_cycle_s"], PAPER["nmpc_cycle_s"],
             lambda lab: stats[lab]["cycle_median_s"]),
         row("time per cycle (s): p99 per controller", "-", "-", lambda lab: stats[lab]["cycle_p99_s"]),
@@ -565,11 +571,15 @@ def section_nmpc(ctx: _Ctx, bundle, nmpc_dt: float) -> Section:
     body = [
         f"Ours: `nmpc_compare` ({first.t_s[-1] if first is not None else 0:g} s at T_s = {nmpc_dt:g} s) with the "
         f"scenario's controller block (H_p = {horizon}, {', '.join(f'{k} = {v:g}' for k, v in kw.items())}); "
-        f"Koopman models fitted afresh at {nmpc_dt:g} s. Matched pairs: each NMPC uses the cost, weights, "
-        "horizon, bounds and input term of the Koopman-DMPC it is compared with; only the prediction model "
-        "differs (`nmpc` against `koopman-dmpc`, `nmpc-paper` against `koopman-dmpc-paper`). Times per "
+        f"Koopman models fitted afresh at {nmpc_dt:g} s. Every controller reads the block itself, as it does "
+        "through the Python API and mg-eval (the rows above are the settings each one was held to). Matched "
+        "pairs: each NMPC uses the cost, weights, horizon, bounds and input term of the Koopman-DMPC it is "
+        "compared with; only the prediction model differs (`nmpc` against `koopman-dmpc`, `nmpc-paper` "
+        "against `koopman-dmpc-paper`). `koopman-dmpc-exchange` is `koopman-dmpc` with "
+        f"{EXCHANGE_ROUNDS} round of plan exchange per step: each inverter re-solves once on its "
+        "neighbours' predicted voltages; its times include that round (plan and re-solve). Times per "
         "local controller and step (each of the 5 inverters solves its own problem), and act() of the "
-        "whole fleet, on this machine; the timing benchmark `benchmarks/bench_controllers.py` times every "
+        "whole fleet with every exchange round, on this machine; the timing benchmark `benchmarks/bench_controllers.py` times every "
         "controller and NMPC solver in one process. The box lies above V_ref = "
         f"{float(first.v_ref_v[0]) if first is not None else math.nan:.2f} V, so the controllers ride its "
         "lower edge (expected).", "",
