@@ -572,7 +572,7 @@ def section_nmpc(ctx: _Ctx, bundle, nmpc_dt: float) -> Section:
         f"Ours: `nmpc_compare` ({first.t_s[-1] if first is not None else 0:g} s at T_s = {nmpc_dt:g} s) with the "
         f"scenario's controller block (H_p = {horizon}, {', '.join(f'{k} = {v:g}' for k, v in kw.items())}); "
         f"Koopman models fitted afresh at {nmpc_dt:g} s. Every controller reads the block itself, as it does "
-        "through the Python API and mg-eval (the rows above are the settings each one was held to). Matched "
+        "through the Python API and mg-eval (the table gives the settings each one was held to). Matched "
         "pairs: each NMPC uses the cost, weights, horizon, bounds and input term of the Koopman-DMPC it is "
         "compared with; only the prediction model differs (`nmpc` against `koopman-dmpc`, `nmpc-paper` "
         "against `koopman-dmpc-paper`). `koopman-dmpc-exchange` is `koopman-dmpc` with "

@@ -2,7 +2,9 @@
 
 A policy is told up front what a controller may know (:class:`PolicyContext`) and then maps the
 PettingZoo observation dict to an action dict. Distributed controllers are built from one
-:class:`LocalController` per inverter that sees only its own observation vector.
+:class:`LocalController` per inverter that sees only its own observation vector; those that
+exchange plans get one message endpoint per inverter, filled by :func:`rollout` through the
+env's channel (:mod:`mg_envs.messages`). Nothing a policy is handed leads to the env.
 """
 
 from __future__ import annotations

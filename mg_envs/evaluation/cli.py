@@ -462,8 +462,8 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--format", choices=("csv", "parquet"), default="csv",
                    help="per-step signals file format (parquet needs pyarrow; default: csv)")
     p.add_argument("--horizon", type=_horizon, default=None, metavar="H",
-                   help="prediction horizon H_p of MPC policies (default: the scenario's, else 3 for "
-                        "Koopman-DMPC and 10 for NMPC)")
+                   help="prediction horizon H_p of MPC policies (default: the scenario's controller block, "
+                        "else 3)")
     p.add_argument("--max-cycles", type=_positive_int, default=None, metavar="K",
                    help="stop each episode after K control steps (default: the scenario's duration)")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG figures")
