@@ -28,8 +28,9 @@ from baselines.koopman_dmpc import koopman_dmpc_policy
 from baselines.nmpc import nmpc_policy
 from baselines.observables import get_observables
 from mg_envs.metrics import q_sharing_error
+from mg_envs.messages import GraphChannel
 from mg_envs.microgrid_v0 import parallel_env
-from mg_envs.policy import make_context, rollout
+from mg_envs.policy import PolicyStepper, make_context, rollout
 from mg_envs.scenarios import load_scenario
 
 PRESETS = ("paper", "stressed")
@@ -361,6 +362,8 @@ def locality_check(rounds=(0, 1, 2), i: int = 0) -> str:
         fooled = koopman_dmpc_policy(horizon=3, exchange_rounds=r)
         honest.reset(context)
         fooled.reset(context)
+        # each policy's plans go over the graph, as rollout's channel sends them without faults
+        steps = [PolicyStepper(p, context.n_agents, GraphChannel(context.adjacency)).step for p in (honest, fooled)]
         agents = context.agents
         strangers = [j for j in range(len(agents)) if j != i and context.adjacency[i, j] == 0]
         rng = np.random.default_rng(0)
@@ -371,7 +374,7 @@ def locality_check(rounds=(0, 1, 2), i: int = 0) -> str:
                 fake = obs[agents[j]].copy()
                 fake[:8] += rng.uniform(-0.05, 0.05, 8).astype(np.float32)
                 forged[agents[j]] = fake
-            a_honest, a_fooled = honest.act(obs), fooled.act(forged)
+            (a_honest, _), (a_fooled, _) = steps[0](obs), steps[1](forged)
             d = abs(float(a_honest[agents[i]][0]) - float(a_fooled[agents[i]][0]))
             if d > 0 and first is None:
                 first = k

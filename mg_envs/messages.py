@@ -51,7 +51,7 @@ from __future__ import annotations
 
 import numpy as np
 
-__all__ = ["Endpoint", "PlanChannel"]
+__all__ = ["Endpoint", "GraphChannel", "PlanChannel"]
 
 
 class Endpoint:
@@ -91,29 +91,18 @@ def _as_plan(value, index: int):
     return plan
 
 
-class PlanChannel:
-    """The harness's side of the exchange for row ``r`` of a core: moves plans between endpoints.
+class _Channel:
+    """Delivery into endpoints, given per step the graph, the arrival mask and the delay."""
 
-    It reads the env's channel (graph in force, link state, the step's drop draws, the delay)
-    and writes the endpoints' inboxes; it is never handed to a policy.
-    """
-
-    def __init__(self, core, r: int = 0):
-        self._core, self._r = core, r
+    def __init__(self):
         self._sent: dict[tuple[int, int], tuple] = {}  # (step, round) -> each inverter's plan
         self._held: dict[tuple[int, int, int], tuple[np.ndarray, int]] = {}  # (i, j, round) -> (plan, sent at)
 
-    def deliver(self, endpoints, round_index: int) -> None:
-        """Send every endpoint's outbox for round ``round_index`` of this step; fill the inboxes."""
-        core, r = self._core, self._r
-        k = int(core.steps[r])
-        faults = core.faults
-        delay = 0 if faults is None else int(faults.cdelay[r])
+    def _deliver(self, endpoints, k: int, round_index: int, graph: np.ndarray, arrives: np.ndarray,
+                 delay: int) -> None:
         self._sent[(k, round_index)] = tuple(_as_plan(e.outbox, i) for i, e in enumerate(endpoints))
         for key in [key for key in self._sent if key[0] < k - delay]:
             del self._sent[key]
-        graph = core.adjacency[r] > 0
-        arrives = graph if faults is None else graph & faults.delivered[r]
         source = self._sent.get((k - delay, round_index))
         for i, endpoint in enumerate(endpoints):
             inbox, age = {}, {}
@@ -125,3 +114,41 @@ class PlanChannel:
                 if held is not None:
                     inbox[j], age[j] = held[0], k - held[1]
             endpoint.inbox, endpoint.age_steps = inbox, age
+
+
+class PlanChannel(_Channel):
+    """The harness's side of the exchange for row ``r`` of a core: moves plans between endpoints.
+
+    It reads the env's channel (graph in force, link state, the step's drop draws, the delay)
+    and writes the endpoints' inboxes; it is never handed to a policy.
+    """
+
+    def __init__(self, core, r: int = 0):
+        super().__init__()
+        self._core, self._r = core, r
+
+    def deliver(self, endpoints, round_index: int) -> None:
+        """Send every endpoint's outbox for round ``round_index`` of this step; fill the inboxes."""
+        core, r = self._core, self._r
+        faults = core.faults
+        graph = core.adjacency[r] > 0
+        arrives = graph if faults is None else graph & faults.delivered[r]
+        delay = 0 if faults is None else int(faults.cdelay[r])
+        self._deliver(endpoints, int(core.steps[r]), round_index, graph, arrives, delay)
+
+
+class GraphChannel(_Channel):
+    """Delivery without an env, for a loop of your own: every plan reaches the neighbours in
+    ``adjacency`` ((n_inv, n_inv) 0/1, an attribute you may replace when the links change) in its
+    own round, no delay, no drop. A round-0 delivery starts a new step."""
+
+    def __init__(self, adjacency):
+        super().__init__()
+        self.adjacency = np.asarray(adjacency)
+        self._k = -1
+
+    def deliver(self, endpoints, round_index: int) -> None:
+        if round_index == 0:
+            self._k += 1
+        graph = np.asarray(self.adjacency) > 0
+        self._deliver(endpoints, self._k, round_index, graph, graph, 0)

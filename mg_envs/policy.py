@@ -148,7 +148,8 @@ class DistributedPolicy:
     state, drop and delay, as the measurements); :meth:`refine` hands each controller the plans
     in its inbox (neighbour order), takes the refined action and writes the next plan. The
     controllers never call each other: a Jacobi step on what the channel delivered. Without
-    endpoints (``act`` called outside a harness) no plan is exchanged.
+    endpoints (``act`` called outside a harness) no plan is exchanged; a loop of your own drives
+    the rounds with :class:`PolicyStepper` and a :class:`mg_envs.messages.GraphChannel`.
 
     Measures, per step and inverter, the wall time of each local controller's own computation:
     ``act``, every ``plan`` and every ``refine`` of the step (``last_cycle_time_s``, (n_inv,) s),
@@ -364,19 +365,50 @@ class Trajectory:
         )
 
 
-def _exchange_hooks(policy, n_agents: int):
-    """(rounds, endpoints) of a policy that exchanges messages, else (0, None)."""
-    if not callable(getattr(policy, "set_endpoints", None)):
-        return 0, None
-    name = getattr(policy, "name", type(policy).__name__)
-    rounds = check_exchange_rounds(getattr(policy, "exchange_rounds", 0), f"rollout: policy {name}")
-    if rounds and not callable(getattr(policy, "refine", None)):
-        raise TypeError(f"rollout: policy {name} has exchange_rounds={rounds} but no refine(round_index)")
-    from mg_envs.messages import Endpoint
+class PolicyStepper:
+    """The harness's side of one episode of a policy: ``step(observations)`` runs one control step.
 
-    endpoints = tuple(Endpoint(i) for i in range(n_agents))
-    policy.set_endpoints(endpoints)
-    return rounds, endpoints
+    For a policy without ``set_endpoints`` a step is ``act``. For one with it, the stepper makes
+    one :class:`mg_envs.messages.Endpoint` per inverter, hands them over with
+    ``set_endpoints`` (create the stepper right after ``reset``), and a step is ``act`` followed
+    by ``exchange_rounds`` rounds of ``channel.deliver(endpoints, round)`` and ``refine(round)``.
+    ``channel`` is the delivery: :class:`mg_envs.messages.PlanChannel` of an env (what
+    :func:`rollout` uses), or :class:`mg_envs.messages.GraphChannel` for a loop of your own.
+
+    Attributes:
+        rounds: the policy's ``exchange_rounds`` (0 without endpoints).
+        endpoints: the endpoints, or None.
+    """
+
+    def __init__(self, policy, n_agents: int, channel=None):
+        self.policy, self.channel = policy, channel
+        self.rounds, self.endpoints = 0, None
+        if not callable(getattr(policy, "set_endpoints", None)):
+            return
+        name = getattr(policy, "name", type(policy).__name__)
+        rounds = check_exchange_rounds(getattr(policy, "exchange_rounds", 0), f"policy {name}")
+        if rounds and not callable(getattr(policy, "refine", None)):
+            raise TypeError(f"policy {name} has exchange_rounds={rounds} but no refine(round_index)")
+        if rounds and channel is None:
+            raise ValueError(f"policy {name} exchanges messages (exchange_rounds={rounds}): give a channel")
+        from mg_envs.messages import Endpoint
+
+        self.endpoints = tuple(Endpoint(i) for i in range(n_agents))
+        policy.set_endpoints(self.endpoints)
+        self.rounds = rounds
+
+    def step(self, observations) -> tuple[dict, float]:
+        """(actions, wall time in the policy's own calls (s)) of one control step."""
+        policy = self.policy
+        t0 = perf_counter()
+        actions = policy.act(observations)
+        elapsed = perf_counter() - t0
+        for rnd in range(self.rounds):
+            self.channel.deliver(self.endpoints, rnd)
+            t0 = perf_counter()
+            actions = policy.refine(rnd)
+            elapsed += perf_counter() - t0
+        return actions, elapsed
 
 
 def _observation_copies(agents, values) -> dict[str, np.ndarray]:
@@ -444,12 +476,9 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         with_model = bool(getattr(policy, "needs_model", False))
     policy.reset(make_context(env, with_model=with_model))
     agents = tuple(core.agents)
-    rounds, endpoints = _exchange_hooks(policy, len(agents))
-    channel = None
-    if rounds:
-        from mg_envs.messages import PlanChannel
+    from mg_envs.messages import PlanChannel
 
-        channel = PlanChannel(core, 0)
+    stepper = PolicyStepper(policy, len(agents), PlanChannel(core, 0))
     names = getattr(env, "live_names", lambda: list(agents))
     n_steps = core.max_cycles
     rows = {k: [] for k in ("v", "p", "q", "omega", "u", "lv")}
@@ -482,15 +511,7 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         return _observation_copies(agents, core.observations()[0])
 
     while env.agents:
-        seen = view(obs)
-        t0 = perf_counter()
-        act = policy.act(seen)
-        elapsed = perf_counter() - t0
-        for rnd in range(rounds):
-            channel.deliver(endpoints, rnd)
-            t0 = perf_counter()
-            act = policy.refine(rnd)
-            elapsed += perf_counter() - t0
+        act, elapsed = stepper.step(view(obs))
         fleet_t.append(elapsed)
         current, live = names(), set(env.agents)
         obs, rew, term, trunc, infos = env.step(

@@ -158,7 +158,7 @@ def test_a_policy_with_endpoints_is_checked_and_an_outbox_must_hold_numbers():
 
     with pytest.raises(TypeError, match=r"inverter 1's outbox holds a dict: expected a plan"):
         rollout(Bad(rounds=1), scenario="load_step", max_cycles=2)
-    with pytest.raises(ValueError, match=r"rollout: policy stamps: exchange_rounds=-2: expected an integer >= 0"):
+    with pytest.raises(ValueError, match=r"policy stamps: exchange_rounds=-2: expected an integer >= 0"):
         rollout(Stamps(rounds=-2), scenario="load_step", max_cycles=2)
 
     class NoRefine:
@@ -176,6 +176,35 @@ def test_a_policy_with_endpoints_is_checked_and_an_outbox_must_hold_numbers():
 
     with pytest.raises(TypeError, match=r"policy no-refine has exchange_rounds=1 but no refine\(round_index\)"):
         rollout(NoRefine(), scenario="load_step", max_cycles=2)
+
+
+def test_a_loop_of_your_own_exchanges_over_a_given_graph():
+    """PolicyStepper with a GraphChannel: the same actions as rollout's on a fault-free scenario."""
+    from mg_envs.messages import GraphChannel
+    from mg_envs.policy import PolicyStepper, make_context
+
+    traj = rollout(koopman_dmpc_policy(preset="paper", exchange_rounds=2), scenario="load_step", seed=0,
+                   max_cycles=20)
+    env = parallel_env(scenario="load_step")
+    obs, _ = env.reset(seed=0)
+    context = make_context(env)
+    policy = koopman_dmpc_policy(preset="paper", exchange_rounds=2)
+    policy.reset(context)
+    stepper = PolicyStepper(policy, context.n_agents, GraphChannel(context.adjacency))
+    assert stepper.rounds == 2 and len(stepper.endpoints) == 5
+    actions = []
+    for _ in range(20):
+        act, elapsed = stepper.step(obs)
+        assert elapsed > 0
+        actions.append([float(act[a][0]) for a in context.agents])
+        obs, *_ = env.step(act)
+    np.testing.assert_array_equal(np.array(actions), traj.actions)
+    plain = koopman_dmpc_policy(preset="paper")
+    plain.reset(context)
+    with pytest.raises(ValueError, match=r"policy koopman-dmpc-exchange2 exchanges messages \(exchange_rounds=2\): "
+                                         "give a channel"):
+        PolicyStepper(koopman_dmpc_policy(preset="paper", exchange_rounds=2), 5)
+    assert PolicyStepper(plain, 5).rounds == 0  # rounds 0: no channel needed
 
 
 def _final_dev_pct(traj):
