@@ -9,8 +9,9 @@ containers, mappings and ``MappingProxyType``, ``functools.partial``, numpy obje
 array bases, weak references, generator frames) and reports every object of a forbidden type:
 the simulator core, the envs, scenarios and their parts, the compiled schedule and network
 configurations, grids, presets, the fault runtime, the harness's plan channel, the CLI's run
-state and every random generator. The walker is first shown to find a planted leak along
-each route; then a spy policy that defines every optional hook runs every shipped scenario,
+state and every random generator. Modules, classes and functions' globals are not followed: a
+policy may import any module anyway, and the walk is about what the harness hands over. The
+walker is first shown to find a planted leak along each route; then a spy policy that defines every optional hook runs every shipped scenario,
 faults included (listed from the package's data folder, so a new file is covered), through
 the registered-policy path of ``mg-eval``.
 """
