@@ -54,8 +54,9 @@ from baselines.koopman_dmpc import koopman_dmpc_policy  # noqa: E402
 from baselines.nmpc import nmpc_policy  # noqa: E402
 from baselines.observables import get_observables  # noqa: E402
 from mg_envs.metrics import q_sharing_error  # noqa: E402
+from mg_envs.messages import GraphChannel  # noqa: E402
 from mg_envs.microgrid_v0 import parallel_env  # noqa: E402
-from mg_envs.policy import make_context, rollout  # noqa: E402
+from mg_envs.policy import PolicyStepper, make_context, rollout  # noqa: E402
 from mg_envs.scenarios import load_scenario  # noqa: E402
 from benchmarks.bench_controllers import held_to_mpc, machine_info  # noqa: E402
 
@@ -388,6 +389,8 @@ def locality_data(rounds=(0, 1, 2), i: int = 0) -> dict:
         fooled = koopman_dmpc_policy(horizon=3, exchange_rounds=r)
         honest.reset(context)
         fooled.reset(context)
+        # each policy's plans go over the graph, as rollout's channel sends them without faults
+        steps = [PolicyStepper(p, context.n_agents, GraphChannel(context.adjacency)).step for p in (honest, fooled)]
         agents = context.agents
         strangers = [j for j in range(len(agents)) if j != i and context.adjacency[i, j] == 0]
         rng = np.random.default_rng(0)
@@ -398,7 +401,7 @@ def locality_data(rounds=(0, 1, 2), i: int = 0) -> dict:
                 fake = obs[agents[j]].copy()
                 fake[:8] += rng.uniform(-0.05, 0.05, 8).astype(np.float32)
                 forged[agents[j]] = fake
-            a_honest, a_fooled = honest.act(obs), fooled.act(forged)
+            (a_honest, _), (a_fooled, _) = steps[0](obs), steps[1](forged)
             d = abs(float(a_honest[agents[i]][0]) - float(a_fooled[agents[i]][0]))
             if d > 0 and first is None:
                 first = k
