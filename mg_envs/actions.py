@@ -138,17 +138,35 @@ def _joint_array(actions: Any, agents: Sequence[str], shape: tuple[int, ...]) ->
 
 
 def check_seed(seed: Any, where: str = "reset(seed=...)") -> int | None:
-    """``seed`` as None or an int >= 0 (what Gymnasium and PettingZoo accept), else ValueError."""
+    """``seed`` as None or a Python int >= 0, else ValueError naming it.
+
+    The one seed rule of every face: None, an ``int`` or a numpy integer scalar (``np.int64(5)``)
+    or 0-d integer array (``np.array(5)``), >= 0. Booleans, floats (even ``5.0``), strings, numpy
+    datetimes and timedeltas (numpy counts them as integers) and sequences are refused; a vector
+    env takes a sequence of such seeds, one per row (:class:`mg_envs.vector_env.MicrogridVectorEnv`).
+    """
     if seed is None:
         return None
-    if isinstance(seed, (bool, np.bool_)) or not isinstance(seed, Integral) or seed < 0:
-        raise ValueError(f"{where}: seed={_show(seed)}; expected None or an integer >= 0")
+    if isinstance(seed, np.ndarray) and seed.ndim == 0 and seed.dtype.kind in "iu":
+        seed = seed[()]
+    if (isinstance(seed, (bool, np.bool_, np.timedelta64, np.datetime64)) or not isinstance(seed, Integral)
+            or seed < 0):
+        raise ValueError(f"{where}: seed={_show(seed)}; expected None or an integer >= 0 (a Python int, "
+                         "a numpy integer or a 0-d integer array)")
     return int(seed)
 
 
 def check_entropy(seed: Any, where: str = "reset(seed=...)") -> int | tuple[int, ...] | None:
-    """``seed`` as None, an int >= 0 or a non-empty sequence of them (the entropy of a
-    :class:`numpy.random.SeedSequence`, as the data collectors seed their rows), else ValueError."""
-    if isinstance(seed, (list, tuple, np.ndarray)) and len(seed) > 0:
-        return tuple(check_seed(s, f"{where} [{k}]") for k, s in enumerate(seed))
+    """``seed`` as None, an int >= 0 (:func:`check_seed`) or a non-empty sequence of ints >= 0 (the
+    entropy of a :class:`numpy.random.SeedSequence`, as the data collectors seed their rows), else
+    ValueError. ``None`` inside a sequence is refused: it is not entropy."""
+    if isinstance(seed, (list, tuple)) or (isinstance(seed, np.ndarray) and seed.ndim == 1):
+        if len(seed) == 0:
+            raise ValueError(f"{where}: seed=[]; expected None, an integer >= 0 or a non-empty list of them")
+        out = []
+        for k, s in enumerate(seed):
+            if s is None:
+                raise ValueError(f"{where} [{k}]: seed=None inside a sequence; expected an integer >= 0")
+            out.append(check_seed(s, f"{where} [{k}]"))
+        return tuple(out)
     return check_seed(seed, where)

@@ -38,7 +38,7 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
 from mg_envs._faces import RENDER_MODES, check_keywords, check_render_mode, row_info
-from mg_envs.actions import joint_actions
+from mg_envs.actions import check_seed, joint_actions
 from mg_envs.core import MicrogridCore
 from mg_envs.fault_channel import fault_status
 from mg_envs.observation import OBS_CLIP, OBS_DIM
@@ -98,6 +98,7 @@ class MicrogridEnv(gym.Env):
         self._last_events: list[str] = []
 
     def reset(self, *, seed=None, options=None):
+        seed = check_seed(seed)  # the faces' one rule: numpy integers too, which Gymnasium refuses
         super().reset(seed=seed)
         labels = self.core.reset_row(0, seed)
         self._history = [(0.0, self.core.v[0].copy())]

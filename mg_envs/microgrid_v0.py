@@ -72,7 +72,7 @@ from mg_envs._faces import (  # noqa: F401 - INFO_KEYS: the per-agent info keys 
     INFO_KEYS, RENDER_MODES, agent_action_space, agent_infos, agent_observation_space, check_keywords,
     check_render_mode, state_space,
 )
-from mg_envs.actions import F32, F64, agent_action
+from mg_envs.actions import F32, F64, agent_action, check_seed
 from mg_envs.core import MicrogridCore
 from mg_envs.errors import ActionError, did_you_mean
 from mg_envs.fault_channel import fault_status
@@ -144,7 +144,7 @@ class raw_env(ParallelEnv):
         return fault_status(self.core, 0)
 
     def reset(self, seed=None, options=None):
-        labels = self.core.reset_row(0, seed)
+        labels = self.core.reset_row(0, check_seed(seed))
         self._life = [0] * self.core.n_inv
         self.agents = self._live()
         self._history = [(0.0, self.core.v[0].copy())]

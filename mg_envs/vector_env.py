@@ -96,7 +96,7 @@ class MicrogridVectorEnv(VectorEnv):
         # every seed is checked before any row is re-seeded or redrawn (all rows reset, or none)
         if seed is None:
             seeds = [None] * self.num_envs
-        elif isinstance(seed, (list, tuple, np.ndarray)):
+        elif isinstance(seed, (list, tuple)) or (isinstance(seed, np.ndarray) and seed.ndim > 0):
             seeds = [check_seed(s, f"reset(seed=[...]) for row {r}") for r, s in enumerate(seed)]
             if len(seeds) != self.num_envs:
                 raise ValueError(f"expected {self.num_envs} seeds (one per row) but found {len(seeds)}")
