@@ -4,8 +4,10 @@ An action is a real number (a Python ``int`` or ``float``, or a numpy integer or
 Everything else is refused with :class:`mg_envs.errors.ActionError` naming the agent (and the
 row of a vector env) and what was expected: strings such as ``"0.5"`` (numpy would parse them),
 booleans (``True`` is not the input 1.0), complex numbers (numpy would drop the imaginary part
-with a warning), datetimes, ``None`` and other objects. Non-finite values and wrong shapes are
-refused by the same helpers, so a step either runs with valid numbers or changes nothing.
+with a warning), datetimes and timedeltas (numpy counts ``np.timedelta64`` as an integer),
+``None`` and other objects. Non-finite values, numbers beyond the float64 range (``2**2000``, a
+``longdouble`` of 1e4000) and wrong shapes are refused by the same helpers, so a step either runs
+with valid numbers or changes nothing.
 """
 
 from __future__ import annotations
@@ -52,23 +54,42 @@ def agent_action(value: Any, agent: str) -> float:
     return x
 
 
+#: numpy scalars that count as integers (``np.timedelta64`` subclasses ``np.signedinteger``) or
+#: as numbers but are not real numbers
+NOT_REAL = (bool, np.bool_, np.timedelta64, np.datetime64)
+
+
+def is_real_scalar(x: Any) -> bool:
+    """Whether ``x`` is one real number an action may be: a Python or numpy int or float."""
+    return isinstance(x, (float, Integral, np.floating)) and not isinstance(x, NOT_REAL)
+
+
+def as_float(x: Any, where: str) -> float:
+    """The real scalar ``x`` (:func:`is_real_scalar`) as a float, or ActionError naming ``where``
+    (``agent 'inverter_2'``) and the value when it lies beyond the float64 range."""
+    try:
+        y = float(x)
+    except OverflowError:
+        y = math.inf
+    if math.isinf(y) and not (isinstance(x, (float, np.floating)) and np.isinf(x)):
+        raise ActionError(f"action for {where} is {_show(x)}, beyond the float64 range; {EXPECTED}")
+    return y
+
+
 def _scalar(value: Any, agent: str) -> float:
-    if isinstance(value, (bool, np.bool_)):
-        raise ActionError(f"action for agent {agent!r} is {value!r} (a bool); {EXPECTED}")
-    if isinstance(value, (float, np.floating)):
-        return float(value)
-    if isinstance(value, Integral):
-        try:
-            return float(value)
-        except OverflowError:
-            raise ActionError(f"action for agent {agent!r} is {_show(value)}; {EXPECTED}") from None
+    if isinstance(value, NOT_REAL):
+        raise ActionError(f"action for agent {agent!r} is {_show(value)} ({_kind_name(value)}); {EXPECTED}")
+    if is_real_scalar(value):
+        return as_float(value, f"agent {agent!r}")
     arr = value if isinstance(value, np.ndarray) else _as_array(value, agent)
+    if arr.dtype.kind == "O" and arr.size == 1 and is_real_scalar(arr.reshape(1)[0]):
+        arr = np.array(as_float(arr.reshape(1)[0], f"agent {agent!r}")).reshape(arr.shape)  # [2**70]
     if arr.dtype.kind not in REAL_KINDS:
         kind = _kind_name(arr if isinstance(value, (np.ndarray, list, tuple)) else value)
         raise ActionError(f"action for agent {agent!r} is {_show(value)} ({kind}); {EXPECTED}")
     if arr.shape not in ((1,), ()):
         raise ActionError(f"action for agent {agent!r} has shape {arr.shape}; expected shape (1,)")
-    return float(arr.reshape(1)[0])
+    return as_float(arr.reshape(1)[0], f"agent {agent!r}")
 
 
 def _as_array(value: Any, agent: str) -> np.ndarray:
@@ -96,6 +117,11 @@ def joint_actions(actions: Any, agents: Sequence[str], shape: tuple[int, ...], c
         what = "(num_envs, n_inverters)" if len(shape) == 2 else "(one per inverter)"
         raise ActionError(f"expected {'actions' if len(shape) == 2 else 'an action'} of shape {shape} {what} "
                           f"but found {arr.shape}")
+    if arr.dtype.kind == "f" and arr.dtype.itemsize > 8:  # longdouble: beyond float64 is not inf
+        wide = np.isfinite(arr) & (np.abs(arr) > np.finfo(np.float64).max)
+        if wide.any():
+            index = np.argwhere(wide)[0]
+            as_float(arr[tuple(index)], _where(index, agents, len(shape)))
     arr = np.asarray(arr, dtype=np.float64)
     if not check_finite:
         return arr
@@ -128,13 +154,16 @@ def _joint_array(actions: Any, agents: Sequence[str], shape: tuple[int, ...]) ->
     if arr.shape != shape:
         raise ActionError(f"actions={_show(actions)}: expected a real array of shape {shape} but found shape "
                           f"{arr.shape} ({_kind_name(arr if isinstance(actions, (np.ndarray, list, tuple)) else actions)})")
+    out = np.empty(arr.shape, dtype=np.float64)
     for index in np.ndindex(arr.shape):
         x = arr[index]
-        zero_d = isinstance(x, np.ndarray) and x.ndim == 0 and x.dtype.kind in REAL_KINDS
-        if isinstance(x, (bool, np.bool_)) or not (zero_d or isinstance(x, (float, Integral, np.floating))):
+        if isinstance(x, np.ndarray) and x.ndim == 0 and x.dtype.kind in REAL_KINDS:
+            x = x[()]
+        if not is_real_scalar(x):
             raise ActionError(f"action for {_where(index, agents, len(shape))} is {_show(x)} "
                               f"({_kind_name(x)}); {EXPECTED}")
-    return arr.astype(np.float64)
+        out[index] = as_float(x, _where(index, agents, len(shape)))
+    return out
 
 
 def check_seed(seed: Any, where: str = "reset(seed=...)") -> int | None:

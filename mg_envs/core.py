@@ -419,7 +419,8 @@ class MicrogridCore:
         ``clipped`` (n_envs, n_inv) flags actions that were outside [-1, 1]. State, observation
         and info arrays are updated in place.
         """
-        if type(actions) is not np.ndarray or actions.dtype.kind not in REAL_KINDS:  # "0.5", True, objects
+        if type(actions) is not np.ndarray or actions.dtype.kind not in REAL_KINDS or actions.dtype.itemsize > 8:
+            # "0.5", True, objects, longdouble beyond float64
             actions = joint_actions(actions, self.agents, (self.n_envs, self.n_inv), check_finite=False)
         actions = np.asarray(actions, dtype=np.float64)
         self.check_actions(actions)

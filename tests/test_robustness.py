@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import datetime
 import json
+import math
 import re
 from pathlib import Path
 
@@ -119,17 +120,23 @@ ANY_VALUE = st.one_of(
     st.text(max_size=4), st.complex_numbers(max_magnitude=10), st.none(),
     st.lists(st.floats(-3, 3), max_size=3), st.just(np.array([np.nan], np.float32)),
     st.floats(-5, 5).map(lambda x: np.array([x], np.float32)), st.floats(-5, 5).map(np.float64),
+    # numpy counts timedelta64 as an integer; ints and longdoubles beyond the float64 range
+    st.integers(-3, 3).map(np.timedelta64), st.integers(1000, 3000).map(lambda k: 2**k),
+    st.sampled_from([np.longdouble("1e4000"), np.array([np.longdouble("-1e400")]), np.datetime64(1, "s")]),
 )
 
 
 def is_real(x) -> bool:
     """Whether ``x`` is a real number (or a list/array of them): what an env may accept as actions."""
-    if isinstance(x, (bool, np.bool_)):
+    if isinstance(x, (bool, np.bool_, np.timedelta64, np.datetime64)):
         return False
     if isinstance(x, (int, float, np.integer, np.floating)):
-        return True
+        try:
+            return math.isfinite(float(x))  # and within the float64 range
+        except OverflowError:
+            return False
     if isinstance(x, np.ndarray):
-        return x.dtype.kind in "iuf"
+        return x.dtype.kind in "iuf" and all(is_real(y) for y in x.reshape(-1).tolist())
     return isinstance(x, list) and all(is_real(y) for y in x)
 
 

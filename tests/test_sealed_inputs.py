@@ -12,6 +12,7 @@ import pytest
 
 import mg_envs  # noqa: F401 - registers the env ids
 from mg_envs import microgrid_v0
+from mg_envs.errors import ActionError
 from mg_envs.gym_env import MicrogridEnv
 from mg_envs.vector_env import MicrogridVectorEnv
 
@@ -105,3 +106,53 @@ def test_core_entropy_seeds_refuse_none_inside_by_name():
     a = core.observations().copy()
     core.reset_row(0, (1, 2))
     assert np.array_equal(core.observations(), a)
+
+
+# --------------------------------------------------------------------------- actions
+NOT_REAL_ACTIONS = [  # (value, the message's text of it alone, the message's text of a list or array of it)
+    (np.timedelta64(1), r"np.timedelta64\(1\) \(a timedelta64\)", "timedelta64"),
+    (np.datetime64(1, "s"), r"np.datetime64\('1970-01-01T00:00:01'\) \(a datetime64\)", "datetime64"),
+    (2**2000, r"11481306952742545\d+\.\.\., beyond the float64 range", "beyond the float64 range"),
+    (-(2**1100), r"-135829852904938\d+\.\.\., beyond the float64 range", "beyond the float64 range"),
+    (np.longdouble("1e4000"), r"np.longdouble\('1e\+4000'\), beyond the float64 range", "beyond the float64 range"),
+]
+
+
+@pytest.mark.parametrize("bad,shown,kind", NOT_REAL_ACTIONS, ids=lambda v: type(v).__name__)
+def test_a_non_real_or_too_large_action_is_an_action_error_on_every_face(bad, shown, kind):
+    expected = r"; expected a finite number in \[-1, 1\]"
+    par = microgrid_v0.parallel_env()
+    par.reset(seed=0)
+    for value, pattern in ((bad, shown), ([bad], ".*" + kind), (np.array([bad]), ".*" + kind)):
+        acts = {a: np.zeros(1, np.float32) for a in par.agents}
+        acts["inverter_2"] = value
+        with pytest.raises(ActionError, match=r"action for agent 'inverter_2' is " + pattern):
+            par.step(acts)
+    aec = microgrid_v0.env()
+    aec.reset(seed=0)
+    with pytest.raises(ActionError, match=r"action for agent 'inverter_1' is " + shown + expected):
+        aec.step(bad)
+    gym_env = MicrogridEnv()
+    gym_env.reset(seed=0)
+    joint = [0.0, 0.0, bad, 0.0, 0.0]
+    with pytest.raises(ActionError, match=r"action for agent 'inverter_3' is " + shown + expected):
+        gym_env.step(joint)
+    vec = MicrogridVectorEnv(2)
+    vec.reset(seed=0)
+    with pytest.raises(ActionError, match=r"action for row 1, agent 'inverter_3' is " + shown + expected):
+        vec.step([[0.0] * 5, joint])
+    # nothing moved: the next valid step is the first one of every face
+    assert par.core.steps.tolist() == gym_env.core.steps.tolist() == [0] and vec.core.steps.tolist() == [0, 0]
+    assert aec.unwrapped.core.steps.tolist() == [0] and aec.agent_selection == "inverter_1"
+
+
+def test_large_real_actions_within_the_float64_range_are_clipped_to_one():
+    ref = MicrogridEnv()
+    ref.reset(seed=0)
+    expected = ref.step(np.array([1, -1, 1, -1, 1], np.float32))[0]
+    for joint in ([2**70, -(2**70), 10**300, -(2**1000), np.longdouble("1e300")],
+                  np.array([2**70, -(2**70), 10**300, -(2**1000), 3], dtype=object)):
+        env = MicrogridEnv()
+        env.reset(seed=0)
+        obs, _, _, _, info = env.step(joint)
+        assert np.array_equal(obs, expected) and info["clipped"].all()
