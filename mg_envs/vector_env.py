@@ -4,7 +4,8 @@ Every row is an independent microgrid with the Gymnasium face's spaces; all rows
 by one call of the RK4 kernel. Autoreset is per row in Gymnasium's ``NEXT_STEP`` mode: the step
 after a row ends resets that row (its action is ignored, reward 0, not done). ``reset(seed=s)``
 seeds row r with ``s + r``, so row r of the vector env follows exactly the trajectory of a single
-env reset with seed ``s + r``.
+env reset with seed ``s + r``. ``reset(options={"reset_mask": mask})`` resets only the rows where
+the bool (num_envs,) ``mask`` is True, as Gymnasium's sync vector env (see :meth:`reset`).
 
 Infos, on every reset and step: ``v`` (V), ``p`` (W), ``q`` (var), ``omega`` (rad/s), ``u`` (V),
 ``clipped`` (bool), ``clip_count`` (int) as (num_envs, N) arrays; ``t`` (s), ``event_fired``,
@@ -93,6 +94,13 @@ class MicrogridVectorEnv(VectorEnv):
         return tuple(list(d) for d in self.core.dropped)
 
     def reset(self, *, seed=None, options=None):
+        """Reset every row, or with ``options={"reset_mask": mask}`` only the rows where ``mask``
+        (bool, (num_envs,), at least one True) is True, as Gymnasium's sync vector env: the other
+        rows keep their state and return their current observation, and the infos hold the reset
+        rows only, each key with its ``_key`` mask (the other rows' entries are zero). ``seed`` is
+        None, an integer (row r gets ``seed + r``) or one seed (or None) per row; a masked reset
+        uses the seeds of the reset rows."""
+        mask = self._reset_mask(options)
         # every seed is checked before any row is re-seeded or redrawn (all rows reset, or none)
         if seed is None:
             seeds = [None] * self.num_envs
@@ -102,9 +110,43 @@ class MicrogridVectorEnv(VectorEnv):
                 raise ValueError(f"expected {self.num_envs} seeds (one per row) but found {len(seeds)}")
         else:
             seeds = [check_seed(seed) + r for r in range(self.num_envs)]
-        labels = self.core.reset_rows(np.arange(self.num_envs), seeds)
+        rows = np.arange(self.num_envs) if mask is None else np.flatnonzero(mask)
+        labels = self.core.reset_rows(rows, [seeds[r] for r in rows.tolist()])
         self._started = True
-        return self._obs(), self._info(labels, np.zeros((self.num_envs, self.core.n_inv), bool))
+        if mask is None:
+            return self._obs(), self._info(labels, np.zeros((self.num_envs, self.core.n_inv), bool))
+        kept = {r: labels for r, labels in self._events.items() if not mask[r]}
+        info = self._info(labels, np.zeros((self.num_envs, self.core.n_inv), bool))
+        self._events.update(kept)
+        for key in list(info):
+            info[key][~mask] = 0
+            info[f"_{key}"] = mask.copy()
+        return self._obs(), info
+
+    def _reset_mask(self, options) -> np.ndarray | None:
+        """The ``reset_mask`` of ``options`` (None: reset every row), checked as Gymnasium checks it."""
+        if options is None:
+            return None
+        if not isinstance(options, dict):
+            raise TypeError(f"reset(options={options!r}): expected None or a dict such as "
+                            "{'reset_mask': np.array([True, False, ...])}")
+        if "reset_mask" not in options:
+            return None
+        mask = options["reset_mask"]
+        where = "reset(options={'reset_mask': ...})"
+        if not isinstance(mask, np.ndarray):
+            raise TypeError(f"{where}: reset_mask={mask!r} is a {type(mask).__name__}; expected a numpy bool "
+                            f"array of shape ({self.num_envs},)")
+        if mask.shape != (self.num_envs,):
+            raise ValueError(f"{where}: reset_mask has shape {mask.shape}; expected ({self.num_envs},) (one flag per row)")
+        if mask.dtype != np.bool_:
+            raise TypeError(f"{where}: reset_mask has dtype {mask.dtype}; expected dtype=np.bool_")
+        if not mask.any():
+            raise ValueError(f"{where}: reset_mask={mask.tolist()} resets no row; expected at least one True")
+        if not self._started and not mask.all():
+            raise ValueError(f"{where}: rows {np.flatnonzero(~mask).tolist()} have never been reset; the first "
+                             "reset must reset every row (call reset() without a mask)")
+        return mask.copy()
 
     def step(self, actions):
         if not self._started:

@@ -156,3 +156,82 @@ def test_large_real_actions_within_the_float64_range_are_clipped_to_one():
         env.reset(seed=0)
         obs, _, _, _, info = env.step(joint)
         assert np.array_equal(obs, expected) and info["clipped"].all()
+
+
+# --------------------------------------------------------------------------- reset_mask
+def _pair(n=3, scenario="random_train"):
+    import gymnasium as gym
+
+    native = MicrogridVectorEnv(n, scenario=scenario)
+    sync = gym.make_vec("mg_envs/Microgrid-v0", num_envs=n, vectorization_mode="sync", scenario=scenario)
+    return native, sync
+
+
+@pytest.mark.parametrize("scenario", ["random_train", "faults/random_train"])
+def test_reset_mask_resets_only_the_masked_rows_as_gymnasiums_sync_vector_env(scenario):
+    native, sync = _pair(scenario=scenario)
+    actions = np.random.default_rng(1).uniform(-1, 1, (9, 3, 5)).astype(np.float32)
+    for env in (native, sync):
+        env.reset(seed=10)
+    for a in actions[:4]:
+        obs_n, *_ = native.step(a)
+        obs_s, *_ = sync.step(a)
+    assert np.array_equal(obs_n, obs_s)
+    last, t_before = obs_n.copy(), native.core.steps.copy()
+    mask = np.array([False, True, False])
+    obs_n, info_n = native.reset(seed=20, options={"reset_mask": mask})
+    obs_s, info_s = sync.reset(seed=20, options={"reset_mask": mask.copy()})
+    assert np.array_equal(obs_n, obs_s)
+    assert np.array_equal(obs_n[[0, 2]], last[[0, 2]]) and not np.array_equal(obs_n[1], last[1])
+    assert native.core.steps.tolist() == [t_before[0], 0, t_before[2]]
+    for key in ("v", "p", "q", "omega", "u", "t", "clipped", "clip_count", "event_fired", "failed", "n_dropped_buses"):
+        assert np.array_equal(info_n[key], info_s[key]), key
+        assert info_n[f"_{key}"].tolist() == [False, True, False], key
+    assert np.all(info_n["v"][[0, 2]] == 0) and np.all(info_n["v"][1] > 0)
+    # the reset row is the single env reset with that row's seed, 20 + 1; the others went on
+    single = MicrogridEnv(scenario=scenario)
+    assert np.array_equal(obs_n[1], single.reset(seed=21)[0])
+    for a in actions[4:]:
+        obs_n, rew_n, term_n, trunc_n, _ = native.step(a)
+        obs_s, rew_s, term_s, trunc_s, _ = sync.step(a)
+        assert np.array_equal(obs_n, obs_s) and np.array_equal(rew_n, rew_s)
+        assert np.array_equal(term_n, term_s) and np.array_equal(trunc_n, trunc_s)
+
+
+def test_rows_outside_the_mask_keep_their_trajectory():
+    env = MicrogridVectorEnv(2, scenario="load_step")
+    ref = MicrogridVectorEnv(2, scenario="load_step")
+    for e in (env, ref):
+        e.reset(seed=0)
+        for _ in range(3):
+            e.step(np.full((2, 5), 0.2))
+    obs, _ = env.reset(options={"reset_mask": np.array([False, True])})
+    ref_obs = ref.core.observations().reshape(2, -1)
+    assert np.array_equal(obs[0], ref_obs[0]) and env.core.steps.tolist() == [3, 0]
+    for _ in range(60):  # through the load step at t = 5 s
+        a, *_ = env.step(np.full((2, 5), 0.2))
+        b, *_ = ref.step(np.full((2, 5), 0.2))
+        assert np.array_equal(a[0], b[0])
+    assert env.core.steps.tolist() == [63, 60]
+
+
+def test_a_bad_reset_mask_is_refused_by_name_and_changes_nothing():
+    env = MicrogridVectorEnv(3)
+    with pytest.raises(ValueError, match=r"rows \[0, 2\] have never been reset; the first reset must reset every row"):
+        env.reset(options={"reset_mask": np.array([False, True, False])})
+    env.reset(seed=0)
+    env.step(np.zeros((3, 5)))
+    where = r"reset\(options=\{'reset_mask': \.\.\.\}\): "
+    for mask, error, message in (
+        ([True, False, True], TypeError, r"reset_mask=\[True, False, True\] is a list; expected a numpy bool array of shape \(3,\)"),
+        (np.array([True, False]), ValueError, r"reset_mask has shape \(2,\); expected \(3,\) \(one flag per row\)"),
+        (np.ones((3, 1), bool), ValueError, r"reset_mask has shape \(3, 1\); expected \(3,\)"),
+        (np.array([1, 0, 1]), TypeError, r"reset_mask has dtype int64; expected dtype=np.bool_"),
+        (np.array([1.0, 0.0, 1.0]), TypeError, r"reset_mask has dtype float64; expected dtype=np.bool_"),
+        (np.zeros(3, bool), ValueError, r"reset_mask=\[False, False, False\] resets no row; expected at least one True"),
+    ):
+        with pytest.raises(error, match=where + message):
+            env.reset(options={"reset_mask": mask})
+        assert env.core.steps.tolist() == [1, 1, 1]
+    with pytest.raises(TypeError, match=r"reset\(options=\[1\]\): expected None or a dict"):
+        env.reset(options=[1])
