@@ -28,7 +28,7 @@ F64 = np.dtype(np.float64)
 EXPECTED = "expected a finite number in [-1, 1]"
 
 
-def _show(value: Any) -> str:
+def show_value(value: Any) -> str:
     text = repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
 
@@ -72,13 +72,13 @@ def as_float(x: Any, where: str) -> float:
     except OverflowError:
         y = math.inf
     if math.isinf(y) and not (isinstance(x, (float, np.floating)) and np.isinf(x)):
-        raise ActionError(f"action for {where} is {_show(x)}, beyond the float64 range; {EXPECTED}")
+        raise ActionError(f"action for {where} is {show_value(x)}, beyond the float64 range; {EXPECTED}")
     return y
 
 
 def _scalar(value: Any, agent: str) -> float:
     if isinstance(value, NOT_REAL):
-        raise ActionError(f"action for agent {agent!r} is {_show(value)} ({_kind_name(value)}); {EXPECTED}")
+        raise ActionError(f"action for agent {agent!r} is {show_value(value)} ({_kind_name(value)}); {EXPECTED}")
     if is_real_scalar(value):
         return as_float(value, f"agent {agent!r}")
     arr = value if isinstance(value, np.ndarray) else _as_array(value, agent)
@@ -86,7 +86,7 @@ def _scalar(value: Any, agent: str) -> float:
         arr = np.array(as_float(arr.reshape(1)[0], f"agent {agent!r}")).reshape(arr.shape)  # [2**70]
     if arr.dtype.kind not in REAL_KINDS:
         kind = _kind_name(arr if isinstance(value, (np.ndarray, list, tuple)) else value)
-        raise ActionError(f"action for agent {agent!r} is {_show(value)} ({kind}); {EXPECTED}")
+        raise ActionError(f"action for agent {agent!r} is {show_value(value)} ({kind}); {EXPECTED}")
     if arr.shape not in ((1,), ()):
         raise ActionError(f"action for agent {agent!r} has shape {arr.shape}; expected shape (1,)")
     return as_float(arr.reshape(1)[0], f"agent {agent!r}")
@@ -95,11 +95,11 @@ def _scalar(value: Any, agent: str) -> float:
 def _as_array(value: Any, agent: str) -> np.ndarray:
     """``value`` as an array without conversion (so that strings stay strings), or ActionError."""
     if isinstance(value, (str, bytes, complex)) or value is None:
-        raise ActionError(f"action for agent {agent!r} is {_show(value)} ({_kind_name(value)}); {EXPECTED}")
+        raise ActionError(f"action for agent {agent!r} is {show_value(value)} ({_kind_name(value)}); {EXPECTED}")
     try:
         return np.asarray(value)
     except (TypeError, ValueError):
-        raise ActionError(f"action for agent {agent!r} is {_show(value)} ({_kind_name(value)}); {EXPECTED}") from None
+        raise ActionError(f"action for agent {agent!r} is {show_value(value)} ({_kind_name(value)}); {EXPECTED}") from None
 
 
 def joint_actions(actions: Any, agents: Sequence[str], shape: tuple[int, ...], check_finite: bool = True) -> np.ndarray:
@@ -140,11 +140,11 @@ def _where(index, agents: Sequence[str], ndim: int) -> str:
 
 def _joint_array(actions: Any, agents: Sequence[str], shape: tuple[int, ...]) -> np.ndarray:
     if isinstance(actions, (str, bytes, bool, np.bool_, complex)) or actions is None:
-        raise ActionError(f"actions={_show(actions)} ({_kind_name(actions)}): expected a real array of shape {shape}")
+        raise ActionError(f"actions={show_value(actions)} ({_kind_name(actions)}): expected a real array of shape {shape}")
     try:
         arr = np.asarray(actions)
     except (TypeError, ValueError):
-        raise ActionError(f"actions={_show(actions)}: expected a real array of shape {shape}") from None
+        raise ActionError(f"actions={show_value(actions)}: expected a real array of shape {shape}") from None
     if arr.dtype.kind in REAL_KINDS and not isinstance(actions, (list, tuple)):
         return arr
     if arr.shape == shape and isinstance(actions, (list, tuple)):  # numpy makes [0.0, True] floats
@@ -152,7 +152,7 @@ def _joint_array(actions: Any, agents: Sequence[str], shape: tuple[int, ...]) ->
     elif arr.dtype.kind in REAL_KINDS:
         return arr
     if arr.shape != shape:
-        raise ActionError(f"actions={_show(actions)}: expected a real array of shape {shape} but found shape "
+        raise ActionError(f"actions={show_value(actions)}: expected a real array of shape {shape} but found shape "
                           f"{arr.shape} ({_kind_name(arr if isinstance(actions, (np.ndarray, list, tuple)) else actions)})")
     out = np.empty(arr.shape, dtype=np.float64)
     for index in np.ndindex(arr.shape):
@@ -160,7 +160,7 @@ def _joint_array(actions: Any, agents: Sequence[str], shape: tuple[int, ...]) ->
         if isinstance(x, np.ndarray) and x.ndim == 0 and x.dtype.kind in REAL_KINDS:
             x = x[()]
         if not is_real_scalar(x):
-            raise ActionError(f"action for {_where(index, agents, len(shape))} is {_show(x)} "
+            raise ActionError(f"action for {_where(index, agents, len(shape))} is {show_value(x)} "
                               f"({_kind_name(x)}); {EXPECTED}")
         out[index] = as_float(x, _where(index, agents, len(shape)))
     return out
@@ -180,7 +180,7 @@ def check_seed(seed: Any, where: str = "reset(seed=...)") -> int | None:
         seed = seed[()]
     if (isinstance(seed, (bool, np.bool_, np.timedelta64, np.datetime64)) or not isinstance(seed, Integral)
             or seed < 0):
-        raise ValueError(f"{where}: seed={_show(seed)}; expected None or an integer >= 0 (a Python int, "
+        raise ValueError(f"{where}: seed={show_value(seed)}; expected None or an integer >= 0 (a Python int, "
                          "a numpy integer or a 0-d integer array)")
     return int(seed)
 

@@ -72,7 +72,7 @@ from mg_envs._faces import (  # noqa: F401 - INFO_KEYS: the per-agent info keys 
     INFO_KEYS, RENDER_MODES, agent_action_space, agent_infos, agent_observation_space, check_keywords,
     check_render_mode, state_space,
 )
-from mg_envs.actions import F32, F64, agent_action, check_seed
+from mg_envs.actions import F32, F64, agent_action, check_seed, show_value
 from mg_envs.core import MicrogridCore
 from mg_envs.errors import ActionError, did_you_mean
 from mg_envs.fault_channel import fault_status
@@ -284,11 +284,21 @@ class CheckedAecWrapper(parallel_to_aec_wrapper):
     agent, so a NaN given by the first agent would raise only then, and at every later step of
     that cycle. Here ``env.step(action)`` refuses it at once, naming the agent, and stores
     nothing: the same agent may then give a valid action and the cycle goes on.
+
+    A terminated or truncated agent (a tripped inverter, or every agent at the end) steps with
+    ``None``, PettingZoo's convention. Any other action for it is an :class:`ActionError` that
+    changes nothing (PettingZoo's conversion would delete the agent's slot and then fail at every
+    later step); the agent then steps with ``None`` and the cycle goes on.
     """
 
     def step(self, action):
         agent = self.agent_selection
-        if not (self.terminations.get(agent) or self.truncations.get(agent)):
+        if self.terminations.get(agent) or self.truncations.get(agent):
+            if action is not None:
+                ended = "terminated" if self.terminations.get(agent) else "truncated"
+                raise ActionError(f"action for agent {agent!r} is {show_value(action)}, but the agent is {ended}; "
+                                  "expected None (a terminated or truncated agent steps with None)")
+        else:
             agent_action(action, agent)
         super().step(action)
 

@@ -235,3 +235,64 @@ def test_a_bad_reset_mask_is_refused_by_name_and_changes_nothing():
         assert env.core.steps.tolist() == [1, 1, 1]
     with pytest.raises(TypeError, match=r"reset\(options=\[1\]\): expected None or a dict"):
         env.reset(options=[1])
+
+
+# --------------------------------------------------------------------------- the AEC form after a trip
+def _aec_episode(actions_for_dead):
+    """faults/trip through the AEC form, each live agent acting 0.1; a dead agent's step is first
+    given ``actions_for_dead`` (refused), then None. Returns (voltages per step, refusals)."""
+    from mg_envs.errors import ActionError
+
+    env = microgrid_v0.env(scenario="faults/trip")
+    env.reset(seed=0)
+    refused = []
+    voltages = []
+    for agent in env.agent_iter(5000):
+        _, _, term, trunc, _ = env.last()
+        if term or trunc:
+            if actions_for_dead is not None:
+                with pytest.raises(ActionError, match=rf"action for agent '{agent}' is .*, but the agent is "
+                                   r"(terminated|truncated); expected None \(a terminated or truncated agent"):
+                    env.step(actions_for_dead)
+                refused.append(agent)
+                assert env.agent_selection == agent
+            env.step(None)
+        else:
+            before = int(env.unwrapped.core.steps[0])
+            env.step(np.array([0.1], np.float32))
+            if int(env.unwrapped.core.steps[0]) > before:
+                voltages.append(env.unwrapped.core.v[0].copy())
+    return np.array(voltages), refused
+
+
+def test_the_aec_form_survives_an_action_for_a_tripped_agent():
+    clean, none_refused = _aec_episode(None)
+    for bad in (np.array([0.1], np.float32), 0.0, np.array([np.nan])):
+        voltages, refused = _aec_episode(bad)
+        assert "inverter_2" in refused  # the tripped inverter, refused and then stepped with None
+        assert np.array_equal(voltages, clean)  # the whole episode ran, identically
+    assert none_refused == [] and clean.shape == (100, 5)
+    # the same episode through the parallel env: the AEC form ran the same steps
+    par = microgrid_v0.parallel_env(scenario="faults/trip")
+    par.reset(seed=0)
+    for k in range(100):
+        par.step({a: np.array([0.1], np.float32) for a in par.agents})
+        assert np.array_equal(par.core.v[0], clean[k])
+
+
+def test_pettingzoos_api_test_passes_on_the_aec_form_with_a_trip_after_a_refused_dead_action():
+    from pettingzoo.test import api_test
+
+    from mg_envs.errors import ActionError
+
+    env = microgrid_v0.env(scenario="faults/trip")
+    env.reset(seed=0)
+    for agent in env.agent_iter(5000):
+        _, _, term, trunc, _ = env.last()
+        if term or trunc:
+            with pytest.raises(ActionError):
+                env.step(np.zeros(1, np.float32))
+            env.step(None)
+        else:
+            env.step(np.zeros(1, np.float32))
+    api_test(env, num_cycles=120)  # resets the env that went through the refusals
