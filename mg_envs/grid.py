@@ -15,12 +15,15 @@ presets are for a 120 V grid. Synthetic grids are made by name: ``"synthetic_fee
 
 from __future__ import annotations
 
+import re
 from collections import deque
+from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
+from mg_envs import validate as check
 from mg_envs.errors import GridError, did_you_mean
 
 if TYPE_CHECKING:  # pragma: no cover
@@ -33,6 +36,69 @@ MIN_L_MH, MAX_L_MH = 1e-6, 1e6
 MAX_R_OHM = 1e6
 #: Nominal frequencies a grid may have (Hz).
 MIN_F0_HZ, MAX_F0_HZ = 1.0, 1000.0
+#: A grid's name is an identifier, never a path: letters, digits, ``_``, ``-`` and ``.``, starting
+#: with a letter or digit (so neither ``..`` nor ``/tmp/x`` nor a hidden file), at most
+#: :data:`MAX_NAME_LENGTH` characters (scenario folders are looked up by it).
+MAX_NAME_LENGTH = 100
+GRID_NAME = re.compile(r"[A-Za-z0-9][A-Za-z0-9_.-]*")
+
+
+def check_grid_name(name: Any, where: str = "grid") -> str:
+    """``name`` if it is a valid grid name (:data:`GRID_NAME`), else GridError naming it."""
+    if not isinstance(name, str):
+        raise GridError(f"{where} name={check.show(name)}; expected a string")
+    if not (len(name) <= MAX_NAME_LENGTH and GRID_NAME.fullmatch(name)):
+        raise GridError(
+            f"{where} name {check.show(name)} is not an identifier; expected 1-{MAX_NAME_LENGTH} letters, digits, "
+            "'_', '-' or '.', starting with a letter or digit (a grid's name is never a path: pass a path to a "
+            "grid file as the grid itself)"
+        )
+    return name
+
+
+class FrozenMapping(Mapping):
+    """A read-only mapping: the dict fields of a frozen :class:`Grid` (communication graphs,
+    presets), so that a grid shared by many envs (the shipped grids are cached) cannot be changed
+    through one of them. Equal to a dict with the same items; pickles and copies as a value."""
+
+    __slots__ = ("_items",)
+
+    def __init__(self, items: Mapping = ()) -> None:
+        object.__setattr__(self, "_items", dict(items))
+
+    def __getitem__(self, key):
+        return self._items[key]
+
+    def __iter__(self) -> Iterator:
+        return iter(self._items)
+
+    def __len__(self) -> int:
+        return len(self._items)
+
+    def __setattr__(self, key, value):
+        raise AttributeError(f"a grid's {type(self).__name__} is read-only")
+
+    def __reduce__(self):
+        return type(self), (self._items,)
+
+    def __repr__(self) -> str:
+        return repr(self._items)
+
+
+def bus_number(value: Any, where: str, n_buses: int | None = None) -> int:
+    """``value`` as an int bus number (a whole float or numpy integer too), else GridError; the
+    range 1..n_buses is checked by :class:`Grid`, whose messages name the line or list."""
+    try:
+        return check.integer(value, where, GridError, minimum=-check.MAX_COUNT)
+    except GridError:
+        expected = f"in 1..{n_buses}" if n_buses is not None else "(buses are numbered from 1)"
+        raise GridError(f"{where}={check.show(value)}; expected an integer bus number {expected}") from None
+
+
+def _sequence(value: Any, where: str) -> tuple:
+    if not isinstance(value, (list, tuple)):
+        raise GridError(f"{where}={check.show(value)}; expected a list")
+    return tuple(value)
 
 
 @dataclass(frozen=True)
@@ -54,6 +120,21 @@ class Line:
     l_mh: float
     r_ohm: float = 0.0
     normally_open: bool = False
+
+    def __post_init__(self) -> None:
+        # the types, as the grid file's reader checks them (the ranges are checked by Grid, which
+        # knows the buses); numpy scalars become Python numbers, whole floats integers
+        if not (isinstance(self.name, str) and self.name):
+            raise GridError(f"line name={check.show(self.name)}; expected a non-empty string")
+        where = f"line {self.name!r}: "
+        set_ = object.__setattr__
+        for key in ("from_bus", "to_bus"):
+            set_(self, key, bus_number(getattr(self, key), where + key))
+        for key in ("l_mh", "r_ohm"):
+            set_(self, key, check.number(getattr(self, key), where + key, GridError))
+        if not isinstance(self.normally_open, (bool, np.bool_)):
+            raise GridError(f"{where}normally_open={check.show(self.normally_open)}; expected true or false")
+        set_(self, "normally_open", bool(self.normally_open))
 
 
 @dataclass(frozen=True)
@@ -97,6 +178,7 @@ class Grid:
     switchable_lines: tuple[str, ...] | None = None
 
     def __post_init__(self) -> None:
+        self._normalise()
         where = f"grid {self.name!r}"
         if self.n_buses < 1:
             raise GridError(f"{where}: n_buses must be >= 1, got {self.n_buses}")
@@ -178,6 +260,56 @@ class Grid:
             preset.check_loads(self.n_buses, f"{where}: presets.{pname}")
         for name in self.switchable_lines or ():
             self.line_index(name)
+
+    def _normalise(self) -> None:
+        """Check every field's type (the messages of the grid file's reader) and store it in its
+        immutable canonical form: tuples of Python ints and floats, read-only mappings."""
+        from mg_envs.presets import Preset
+
+        name = check_grid_name(self.name)
+        where = f"grid {name!r}: "
+        set_ = object.__setattr__
+        set_(self, "n_buses", check.integer(self.n_buses, where + "n_buses", GridError, minimum=-check.MAX_COUNT))
+        lines = _sequence(self.lines, where + "lines")
+        for k, ln in enumerate(lines):
+            if not isinstance(ln, Line):
+                raise GridError(f"{where}lines[{k}]={check.show(ln)}; expected a Line")
+        set_(self, "lines", lines)
+        for key in ("inverter_buses", "load_buses"):
+            buses = _sequence(getattr(self, key), where + key)
+            set_(self, key, tuple(bus_number(b, f"{where}{key}[{k}]", self.n_buses) for k, b in enumerate(buses)))
+        if not isinstance(self.comm_graphs, Mapping):
+            raise GridError(f"{where}comm_graphs={check.show(self.comm_graphs)}; expected a mapping of named edge "
+                            "lists like {'electrical': ((1, 2), (2, 3))}")
+        graphs = {}
+        for gname, edges in self.comm_graphs.items():
+            loc = f"{where}comm_graphs.{gname}"
+            if not isinstance(gname, str):
+                raise GridError(f"{where}comm_graphs has the key {check.show(gname)}; expected graph names (strings)")
+            pairs = []
+            for k, e in enumerate(_sequence(edges, loc)):
+                if not (isinstance(e, (list, tuple)) and len(e) == 2):
+                    raise GridError(f"{loc}[{k}]={check.show(e)}; expected an [inverter, inverter] pair")
+                pairs.append(tuple(check.integer(x, f"{loc}[{k}][{j}]", GridError, minimum=-check.MAX_COUNT)
+                                   for j, x in enumerate(e)))  # the range is checked with the inverters
+            graphs[gname] = tuple(pairs)
+        set_(self, "comm_graphs", FrozenMapping(graphs))
+        for key in ("default_comm_graph", "description", "source"):
+            check.string(getattr(self, key), where + key, GridError)
+        set_(self, "f0_hz", check.number(self.f0_hz, where + "f0_hz", GridError))
+        if self.v_base_v is not None:
+            set_(self, "v_base_v", check.number(self.v_base_v, where + "v_base_v", GridError))
+        set_(self, "bus_names", check.strings(self.bus_names, where + "bus_names", GridError))
+        if not isinstance(self.presets, Mapping):
+            raise GridError(f"{where}presets={check.show(self.presets)}; expected a mapping of named presets")
+        for pname, preset in self.presets.items():
+            if not (isinstance(pname, str) and isinstance(preset, Preset)):
+                raise GridError(f"{where}presets.{pname}={check.show(preset)}; expected a Preset under a string name")
+        set_(self, "presets", FrozenMapping(self.presets))
+        if self.default_preset is not None:
+            check.string(self.default_preset, where + "default_preset", GridError)
+        if self.switchable_lines is not None:
+            set_(self, "switchable_lines", check.strings(self.switchable_lines, where + "switchable_lines", GridError))
 
     @property
     def n_inverters(self) -> int:
@@ -295,6 +427,6 @@ def to_pandapower(grid: Grid, **kwargs):
 
 
 __all__ = [
-    "GRID_FORMAT_VERSION", "Grid", "Line", "adjacency_from_edges", "electrical_neighbours",
+    "GRID_FORMAT_VERSION", "GRID_NAME", "MAX_NAME_LENGTH", "FrozenMapping", "Grid", "Line", "check_grid_name", "adjacency_from_edges", "electrical_neighbours",
     "from_pandapower", "grid_from_dict", "grid_to_dict", "load_grid", "shipped_grids", "to_pandapower",
 ]

@@ -26,7 +26,7 @@ from typing import Any
 
 from mg_envs import validate as check
 from mg_envs.errors import GridError, PresetError, did_you_mean, reject_unknown_keys
-from mg_envs.grid import GRID_FORMAT_VERSION, Grid, Line
+from mg_envs.grid import GRID_FORMAT_VERSION, Grid, Line, bus_number
 from mg_envs.presets import Preset, preset_from_dict, preset_to_dict
 
 _GRID_KEYS = {
@@ -76,8 +76,8 @@ def _line(ln, where: str) -> Line:
         raise GridError(f"{where}.normally_open={is_open!r}; expected true or false")
     return Line(
         name=_str(ln["name"], f"{where}.name"),
-        from_bus=_int(ln["from_bus"], f"{where}.from_bus"),
-        to_bus=_int(ln["to_bus"], f"{where}.to_bus"),
+        from_bus=bus_number(ln["from_bus"], f"{where}.from_bus"),
+        to_bus=bus_number(ln["to_bus"], f"{where}.to_bus"),
         l_mh=l_mh, r_ohm=r, normally_open=is_open,
     )
 
@@ -129,12 +129,15 @@ def _grid_from_dict(data: dict[str, Any], source: str) -> Grid:
         presets[str(pname)] = preset_from_dict(pdata, name=str(pname), where=f"presets.{pname}")
     switchable = data.get("switchable_lines")
     v_base = data.get("v_base_v")
+    n_buses = _int(data["n_buses"], "n_buses")
     return Grid(
         name=_str(data["name"], "name"),
-        n_buses=_int(data["n_buses"], "n_buses"),
+        n_buses=n_buses,
         lines=tuple(lines),
-        inverter_buses=tuple(_int(b, f"inverter_buses[{k}]") for k, b in enumerate(_list(data["inverter_buses"], "inverter_buses"))),
-        load_buses=tuple(_int(b, f"load_buses[{k}]") for k, b in enumerate(_list(data.get("load_buses", []), "load_buses"))),
+        inverter_buses=tuple(bus_number(b, f"inverter_buses[{k}]", n_buses)
+                             for k, b in enumerate(_list(data["inverter_buses"], "inverter_buses"))),
+        load_buses=tuple(bus_number(b, f"load_buses[{k}]", n_buses)
+                         for k, b in enumerate(_list(data.get("load_buses", []), "load_buses"))),
         comm_graphs=graphs,
         default_comm_graph=_str(data.get("default_comm_graph", next(iter(graphs))), "default_comm_graph"),
         f0_hz=_num(data.get("f0_hz", 60.0), "f0_hz"),

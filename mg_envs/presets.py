@@ -63,9 +63,12 @@ class Preset:
             bounds = {"minimum": low, "maximum": high, "unit": unit, "positive": f.name == "u_max_frac"}
             value = getattr(self, f.name)
             if f.name == "u_max_frac":
-                check.number(value, f"{where}: u_max_frac", PresetError, **bounds)
+                value = check.number(value, f"{where}: u_max_frac", PresetError, **bounds)
             else:
-                check.numbers(value, f"{where}: {f.name}", PresetError, **bounds)
+                value = check.numbers(value, f"{where}: {f.name}", PresetError, **bounds)
+            # a float or a tuple of floats, never a caller's list or array: a preset (and the
+            # grids that carry presets, shared between envs) cannot be changed after it is made
+            object.__setattr__(self, f.name, value)
 
     def per_inverter(self, n_inverters: int) -> "InverterParams":
         """Broadcast the inverter parameters to arrays of shape (n_inverters,)."""

@@ -43,9 +43,13 @@ MAX_EVENTS = 10_000
 MAX_WINDOWS = 10_000
 
 
-def _show(value: Any) -> str:
+def show(value: Any) -> str:
+    """``repr(value)``, cut to 80 characters (a value in an error message)."""
     text = repr(value)
     return text if len(text) <= 80 else text[:77] + "..."
+
+
+_show = show
 
 
 def number(value: Any, where: str, error: type[Exception] = ValueError, *, minimum: float | None = None,

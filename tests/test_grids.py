@@ -232,3 +232,123 @@ def test_unknown_grid_names_the_choices():
     with pytest.raises(GridError, match=r"synthetic grid feeder 2 seed 0: n_inverters=2: expected an integer >= 3"):
         load_grid("synthetic_feeder_2")
     assert isinstance(load_grid("small6"), Grid)
+
+
+# --------------------------------------------------------------------------- grids built in Python
+def _two_bus(**changes):
+    fields = dict(name="two", n_buses=2, lines=(Line("a", 1, 2, 1.0),), inverter_buses=(1, 2), load_buses=(2,),
+                  comm_graphs={"pair": ((1, 2),)}, default_comm_graph="pair")
+    fields.update(changes)
+    return Grid(**fields)
+
+
+def test_a_grid_built_in_python_is_checked_as_a_grid_file_is():
+    grid = _two_bus(lines=[Line("a", np.int64(1), 2.0, np.float32(1.0))], inverter_buses=[np.int32(1), 2],
+                    comm_graphs={"pair": [[np.int64(2), 1]]})
+    # the canonical immutable form: tuples of Python ints and floats
+    assert grid.inverter_buses == (1, 2) and type(grid.inverter_buses[0]) is int
+    assert type(grid.lines[0].from_bus) is int and grid.lines[0].to_bus == 2 and type(grid.lines[0].l_mh) is float
+    assert grid.comm_graphs["pair"] == ((2, 1),) and type(grid.comm_graphs["pair"][0][0]) is int
+    assert grid == grid_from_dict(grid_to_dict(grid))
+    bad = [
+        (lambda: Line("a", 1.5, 2, 1.0), r"line 'a': from_bus=1\.5; expected an integer bus number"),
+        (lambda: Line("a", True, 2, 1.0), r"line 'a': from_bus=True; expected an integer bus number"),
+        (lambda: Line("a", 1, "2", 1.0), r"line 'a': to_bus='2'; expected an integer bus number"),
+        (lambda: Line("a", 1, 2, "1.0"), r"line 'a': l_mh='1\.0'; expected a finite number"),
+        (lambda: Line("a", 1, 2, 1.0, r_ohm=True), r"line 'a': r_ohm=True; expected a finite number"),
+        (lambda: Line("a", 1, 2, 1.0, r_ohm=float("nan")), r"line 'a': r_ohm=nan; expected a finite number"),
+        (lambda: Line("a", 1, 2, 1.0, normally_open="no"), r"line 'a': normally_open='no'; expected true or false"),
+        (lambda: Line(3, 1, 2, 1.0), r"line name=3; expected a non-empty string"),
+        (lambda: _two_bus(n_buses="2"), r"grid 'two': n_buses='2'; expected an integer"),
+        (lambda: _two_bus(n_buses=2.5), r"grid 'two': n_buses=2\.5; expected an integer"),
+        (lambda: _two_bus(inverter_buses=(1, 1.5)), r"grid 'two': inverter_buses\[1\]=1\.5; expected an integer bus number in 1\.\.2"),
+        (lambda: _two_bus(inverter_buses=(True, 2)), r"inverter_buses\[0\]=True; expected an integer bus number in 1\.\.2"),
+        (lambda: _two_bus(inverter_buses=(1, 3)), r"grid 'two': inverter_buses: bus 3 is outside 1\.\.2"),
+        (lambda: _two_bus(load_buses="2"), r"grid 'two': load_buses='2'; expected a list"),
+        (lambda: _two_bus(lines=(("a", 1, 2, 1.0),)), r"grid 'two': lines\[0\]=\('a', 1, 2, 1\.0\); expected a Line"),
+        (lambda: _two_bus(comm_graphs={"pair": ((1, 2.5),)}), r"comm_graphs\.pair\[0\]\[1\]=2\.5; expected an integer"),
+        (lambda: _two_bus(comm_graphs={"pair": ((1, 2, 3),)}), r"comm_graphs\.pair\[0\]=\(1, 2, 3\); expected an \[inverter, inverter\] pair"),
+        (lambda: _two_bus(comm_graphs=[(1, 2)]), r"comm_graphs=\[\(1, 2\)\]; expected a mapping of named edge lists"),
+        (lambda: _two_bus(f0_hz="60"), r"grid 'two': f0_hz='60'; expected a finite number"),
+        (lambda: _two_bus(f0_hz=0.0), r"f0_hz=0\.0; expected a frequency in \[1, 1000\] Hz"),
+        (lambda: _two_bus(v_base_v=True), r"grid 'two': v_base_v=True; expected a finite number"),
+        (lambda: _two_bus(bus_names=("a", 2)), r"grid 'two': bus_names\[1\]=2; expected a string"),
+        (lambda: _two_bus(presets={"p": {"v_ref_v": 1.0}}), r"presets\.p=\{'v_ref_v': 1\.0\}; expected a Preset"),
+        (lambda: _two_bus(description=None), r"grid 'two': description=None; expected a string"),
+        (lambda: _two_bus(switchable_lines="a"), r"grid 'two': switchable_lines='a'; expected a list"),
+    ]
+    for make, pattern in bad:
+        with pytest.raises(GridError, match=pattern):
+            make()
+
+
+@pytest.mark.parametrize("name", ["/tmp/x", "../ieee14_paper", "..", ".", ".hidden", "a/b", "a\\b", "", "a b", "x" * 101,
+                                  "é", "name\x00", "C:", 7, None])
+def test_a_grid_name_is_an_identifier_never_a_path(name):
+    with pytest.raises(GridError, match=r"grid name[ =].*(is not an identifier; expected 1-100 letters, digits, '_', '-' "
+                                        r"or '\.', starting with a letter or digit|expected a string)"):
+        _two_bus(name=name)
+    data = grid_to_dict(_two_bus())
+    data["name"] = name
+    with pytest.raises(GridError, match=r"<dict>: (grid )?name"):
+        grid_from_dict(data)
+
+
+def test_grid_names_that_are_identifiers_are_accepted():
+    for name in ("a", "ieee14_paper", "synthetic_feeder_100_seed3", "my-grid.v2", "X" * 100, "9bus"):
+        assert _two_bus(name=name).name == name
+    for name in ("ieee14_paper", "small6", "cigre_lv", "ieee33", "cigre_mv", "synthetic_meshed_20_seed4"):
+        assert load_grid(name).name.startswith(name.split("_seed")[0])
+
+
+# --------------------------------------------------------------------------- shipped grids are immutable
+@pytest.mark.parametrize("name", [None, "small6", "cigre_mv", "synthetic_ring_12"])
+def test_a_shipped_grid_cannot_be_changed_through_one_env(name):
+    import copy
+    import dataclasses
+    import pickle
+
+    def trajectory():
+        env = MicrogridEnv(grid=name, scenario="random_train", max_cycles=60)
+        obs, _ = env.reset(seed=0)
+        out = [obs]
+        for _ in range(60):
+            out.append(env.step(np.full(env.core.n_inv, 0.2, np.float32))[0])
+        return env, np.array(out)
+
+    env, before = trajectory()
+    grid = env.core.grid
+    assert grid is load_grid(name)  # shared: the cache hands out one object, so it must not change
+    attempts = [
+        lambda: grid.comm_graphs.__setitem__("x", ((1, 2),)),
+        lambda: grid.comm_graphs.pop(grid.default_comm_graph),
+        lambda: setattr(grid.comm_graphs, "_items", {}),
+        lambda: grid.presets.clear() if grid.presets else grid.comm_graphs.clear(),
+        lambda: setattr(grid, "n_buses", 3),
+        lambda: setattr(grid.lines[0], "l_mh", 1e3),
+        lambda: grid.lines.__setitem__(0, None),
+        lambda: grid.inverter_buses.__setitem__(0, 2),
+    ]
+    if grid.presets:
+        preset = next(iter(grid.presets.values()))
+        attempts += [lambda: setattr(preset, "v_ref_v", 1.0), lambda: preset.base_load_p_w.__setitem__(0, 1e9)]
+    for attempt in attempts:
+        with pytest.raises((TypeError, AttributeError, dataclasses.FrozenInstanceError)):
+            attempt()
+    # the env's own arrays are its own: changing them leaves the next env alone
+    env.core.v_ref[:] = 1.0
+    env.core.adjacency[:] = 0.0
+    env.core.compiled[0].initial.load_p_w[:] = 1e9
+    assert np.array_equal(trajectory()[1], before)
+    assert pickle.loads(pickle.dumps(grid)) == grid == copy.deepcopy(grid)
+
+
+def test_a_preset_keeps_no_reference_to_the_callers_array():
+    from mg_envs.presets import Preset
+
+    ratings = np.array([1e4, 2e4])
+    loads = [1e3, 2e3, 3e3]
+    preset = Preset(name="p", p_ref_w=ratings, base_load_p_w=loads)
+    ratings[:] = 0.0
+    loads[0] = 0.0
+    assert preset.p_ref_w == (1e4, 2e4) and preset.base_load_p_w == (1e3, 2e3, 3e3)
