@@ -9,8 +9,12 @@ Conventions of the conversion (the grid model is a series R-L network at one vol
 
 - every impedance is referred to the voltage level of the inverter buses (``v_base``), so the
   grid's voltages are line-to-line rms volts of that level and its powers are three-phase;
-- buses joined by closed bus-bus switches are one bus; a line that is out of service or has an
-  open line switch becomes a normally open line (a tie switch scenarios may close);
+- buses joined by closed bus-bus switches are one bus (a closed switch between two voltage levels
+  is an error); a line or transformer whose ends are one bus is bypassed and left out; a line that
+  is out of service or has an open line switch becomes a normally open line (a tie switch
+  scenarios may close); an element at an out-of-service bus is out of service, as in pandapower;
+  a bus that no line, transformer or inverter touches (e.g. behind an open bus-bus switch) is
+  isolated, as pandapower's power flow finds it, and is left out with its loads;
 - a two-winding transformer becomes a series impedance (vk, vkr on its rating, referred to its
   low-voltage side); magnetising branch, off-nominal taps and phase shift are dropped (the shift
   is exact to drop when, as in the CIGRE networks, no loop closes through transformers);
@@ -19,6 +23,9 @@ Conventions of the conversion (the grid model is a series R-L network at one vol
 - each inverter gets its own bus behind a coupling impedance (its output filter or interface
   transformer) of ``coupling_x_pu`` on its own rating, with ``coupling_r_over_x``; with
   ``coupling_x_pu=None`` the inverters sit at the network buses themselves.
+
+Every value is checked; an error names the element in pandapower's numbering and naming
+(``line 3 ('L3') has parallel=0``, ``bus 4 ('B3', 0.4 kV)``).
 
 Droop gains are scaled to ratings: ``m_i = freq_droop * 2 pi f0 / S_i`` (rad/s per W) and
 ``n_i = volt_droop * V_ref / S_i`` (V per var), set points share the base load in proportion to
@@ -33,7 +40,7 @@ from collections.abc import Sequence
 import numpy as np
 
 from mg_envs.errors import GridError
-from mg_envs.grid import Grid, Line, electrical_neighbours
+from mg_envs.grid import MAX_F0_HZ, MIN_F0_HZ, Grid, Line, check_grid_name, electrical_neighbours
 from mg_envs.presets import Preset, get_preset
 
 
@@ -50,9 +57,43 @@ def require_pandapower():
 _UNSUPPORTED = ("trafo3w", "impedance", "ward", "xward", "dcline", "shunt", "svc", "tcsc", "ssc")
 
 
+def _bus_label(net, b: int) -> str:
+    """``bus 3 ('B2', 0.4 kV)``: a bus as pandapower numbers and names it."""
+    name = net.bus.name.at[b] if "name" in net.bus else None
+    named = f"{name!r}, " if isinstance(name, str) else ""
+    return f"bus {b} ({named}{float(net.bus.vn_kv.at[b]):g} kV)"
+
+
+def _element(table: str, idx, row) -> str:
+    """``line 3 ('L3')``: an element as pandapower numbers and names it."""
+    name = row.get("name") if hasattr(row, "get") else None
+    return f"{table} {idx}" + (f" ({name!r})" if isinstance(name, str) else "")
+
+
+def _value(row, key: str, where: str, *, minimum: float | None = None, positive: bool = False,
+           maximum: float | None = None) -> float:
+    """The column ``key`` of an element's row as a finite float in range, else GridError naming
+    the element in pandapower's numbering."""
+    value = row[key]
+    try:
+        x = float(value)
+    except (TypeError, ValueError):
+        x = math.nan
+    ok = (math.isfinite(x) and not isinstance(value, (bool, np.bool_))
+          and (minimum is None or x >= minimum) and (not positive or x > 0) and (maximum is None or x <= maximum))
+    if not ok:
+        need = " > 0" if positive else (f" >= {minimum:g}" if minimum is not None else "")
+        need += f" and <= {maximum:g}" if maximum is not None else ""
+        raise GridError(f"pandapower net: {where} has {key}={value!r}; expected a finite number{need}")
+    return x
+
+
 def _merge_buses(net) -> dict[int, int]:
-    """pandapower bus index -> representative index, joining closed bus-bus switches."""
-    parent = {int(b): int(b) for b in net.bus.index[net.bus.in_service]}
+    """pandapower bus index -> representative index, joining closed bus-bus switches.
+
+    A closed switch between buses of different nominal voltages is refused by name (pandapower's
+    diagnostic flags it too: it short-circuits the transformers between the two levels)."""
+    parent = {int(b): int(b) for b in net.bus.index[net.bus.in_service.astype(bool)]}
 
     def find(b):
         while parent[b] != b:
@@ -61,9 +102,14 @@ def _merge_buses(net) -> dict[int, int]:
         return b
 
     sw = net.switch
-    for _, s in sw[(sw.et == "b") & sw.closed.astype(bool)].iterrows():
+    for idx, s in sw[(sw.et == "b") & sw.closed.astype(bool)].iterrows():
         a, b = int(s.bus), int(s.element)
         if a in parent and b in parent:
+            if float(net.bus.vn_kv.at[a]) != float(net.bus.vn_kv.at[b]):
+                raise GridError(
+                    f"pandapower net: closed {_element('switch', idx, s)} joins {_bus_label(net, a)} and "
+                    f"{_bus_label(net, b)}, two voltage levels; expected a bus-bus switch between buses of one "
+                    "vn_kv (open it, or join the levels by a transformer)")
             ra, rb = find(a), find(b)
             parent[max(ra, rb)] = min(ra, rb)
     return {b: find(b) for b in parent}
@@ -75,10 +121,31 @@ def _der_table(net):
     for table in ("sgen", "storage", "gen"):
         df = getattr(net, table)
         for idx, row in df[df.in_service.astype(bool)].iterrows():
+            label = f"{table} {idx} ({row['name']})"
             sn = row.get("sn_mva", float("nan"))
-            rating = float(sn) if np.isfinite(sn) and sn > 0 else abs(float(row.p_mw))
-            out.append((int(row.bus), rating * 1e6, f"{table} {idx} ({row['name']})"))
+            try:
+                rating = float(sn) if np.isfinite(sn) and sn > 0 else abs(float(row.p_mw))
+            except (TypeError, ValueError):
+                rating = math.nan
+            if not (math.isfinite(rating) and rating > 0):
+                raise GridError(f"pandapower net: {label} has sn_mva={sn!r} and p_mw={row.p_mw!r}, so no rating; "
+                                "expected a positive sn_mva or p_mw, or pass ratings_va")
+            out.append((int(row.bus), rating * 1e6, label))
     return out
+
+
+def _check_keywords(words: dict) -> None:
+    """The numeric keywords of :func:`from_pandapower` as finite numbers in range (named)."""
+    from mg_envs import validate as check
+
+    ranges = {"coupling_r_over_x": {"minimum": 0.0}, "load_scale": {"minimum": 0.0}, "v_ref_pu": {"positive": True},
+              "freq_droop": {"positive": True}, "volt_droop": {"positive": True}, "tau_s": {"positive": True},
+              "u_max_frac": {"positive": True, "maximum": 1.0}}
+    for key, bounds in ranges.items():
+        check.number(words[key], key, GridError, **bounds)
+    if words["coupling_x_pu"] is not None:
+        check.number(words["coupling_x_pu"], "coupling_x_pu", GridError, positive=True)
+    check.string(words["preset_name"], "preset_name", GridError)
 
 
 def from_pandapower(
@@ -119,19 +186,23 @@ def from_pandapower(
         tau_s: power measurement filter time constant (s); u_max_frac: action scale.
         preset_name: name of the preset stored in the grid (its default preset).
     """
+    _check_keywords(dict(coupling_x_pu=coupling_x_pu, coupling_r_over_x=coupling_r_over_x, load_scale=load_scale,
+                         v_ref_pu=v_ref_pu, freq_droop=freq_droop, volt_droop=volt_droop, tau_s=tau_s,
+                         u_max_frac=u_max_frac, preset_name=preset_name))
+    check_grid_name(name, "from_pandapower: the grid")
     for table in _UNSUPPORTED:
         df = getattr(net, table, None)
         if df is not None and len(df) and df.in_service.astype(bool).any():
-            raise GridError(f"pandapower net: {len(df)} {table} element(s) in service; only lines, "
-                            "2-winding transformers, switches, loads and DER are converted")
+            active = df[df.in_service.astype(bool)]
+            shown = ", ".join(_element(table, i, row) for i, row in list(active.iterrows())[:3])
+            raise GridError(f"pandapower net: {len(active)} {table} element(s) in service ({shown}); only lines, "
+                            "2-winding transformers, switches, loads and DER are converted (set them out of service)")
+    f0 = _value({"f_hz": getattr(net, "f_hz", None)}, "f_hz", "the network", minimum=MIN_F0_HZ, maximum=MAX_F0_HZ)
+    omega0 = 2 * math.pi * f0
     rep = _merge_buses(net)
-    reps = sorted(set(rep.values()))
-    number = {r: k + 1 for k, r in enumerate(reps)}   # representative -> 1-based grid bus
 
-    def grid_bus(b: int, where: str) -> int:
-        if int(b) not in rep:
-            raise GridError(f"pandapower net: {where} refers to bus {b}, which is missing or out of service")
-        return number[rep[int(b)]]
+    def in_service(b) -> bool:
+        return int(b) in rep
 
     if isinstance(inverter_buses, str):
         if inverter_buses != "der":
@@ -144,59 +215,107 @@ def from_pandapower(
         if ratings_va is None:
             ratings_va = [d[1] for d in ders]
     else:
-        pp_buses = [int(b) for b in inverter_buses]
+        if not isinstance(inverter_buses, (list, tuple, np.ndarray)):
+            raise GridError(f"inverter_buses={inverter_buses!r}; expected a list of bus indices or 'der'")
+        pp_buses = [_index(b, f"inverter_buses[{k}]") for k, b in enumerate(inverter_buses)]
         labels = [f"bus {b}" for b in pp_buses]
     if not pp_buses:
         raise GridError("inverter_buses is empty; a microgrid needs one inverter")
-    inv_net_bus = [grid_bus(b, f"inverter_buses ({lab})") for b, lab in zip(pp_buses, labels)]
-    levels = {float(net.bus.vn_kv.at[rep[int(b)]]) for b in pp_buses}
+    for b, lab in zip(pp_buses, labels):
+        if not in_service(b):
+            raise GridError(f"pandapower net: inverter_buses ({lab}) refers to bus {b}, which is missing or out of service")
+    levels = {float(net.bus.vn_kv.at[b]) for b in pp_buses}
     if len(levels) != 1:
         raise GridError(f"inverter_buses lie at several voltage levels {sorted(levels)} kV; expected one")
-    v_base_kv = levels.pop()
-    f0 = float(net.f_hz)
-    omega0 = 2 * math.pi * f0
+    v_base_kv = _value(net.bus.loc[pp_buses[0]], "vn_kv", _bus_label(net, pp_buses[0]), positive=True)
+    if coupling_x_pu is None:
+        seen: dict[int, int] = {}
+        for b in pp_buses:
+            if rep[b] in seen:
+                first = seen[rep[b]]
+                same = "is" if first == b else f"is joined by closed switches to {_bus_label(net, first)}, which is"
+                raise GridError(f"pandapower net: inverter_buses: {_bus_label(net, b)} {same} another inverter's bus; "
+                                "with coupling_x_pu=None every inverter needs its own bus (or give coupling_x_pu)")
+            seen[rep[b]] = b
 
     def refer(vn_kv: float) -> float:
         return (v_base_kv / float(vn_kv)) ** 2
 
-    lines: list[Line] = []
+    # the branches, as (name, pandapower end buses, x and r in ohm referred to v_base, closed)
+    branches = []
     sw = net.switch
     open_line_sw = set(int(e) for e in sw[(sw.et == "l") & ~sw.closed.astype(bool)].element)
     open_trafo_sw = set(int(e) for e in sw[(sw.et == "t") & ~sw.closed.astype(bool)].element)
     for idx, ln in net.line.iterrows():
-        a, b = grid_bus(ln.from_bus, f"line {idx}"), grid_bus(ln.to_bus, f"line {idx}")
-        k = refer(net.bus.vn_kv.at[int(ln.from_bus)]) * ln.length_km / ln.parallel
-        r, x = ln.r_ohm_per_km * k, ln.x_ohm_per_km * k
-        if not x > 0:
-            raise GridError(f"pandapower net: line {idx} has x_ohm_per_km={ln.x_ohm_per_km}; expected > 0")
-        if a == b:
-            continue  # both ends merged by closed bus-bus switches
-        closed = bool(ln.in_service) and idx not in open_line_sw
-        lines.append(Line(f"L{idx}", a, b, x / omega0 * 1e3, r, normally_open=not closed))
+        where = _element("line", idx, ln)
+        ends = (int(ln.from_bus), int(ln.to_bus))
+        if not all(in_service(b) for b in ends):
+            continue  # pandapower takes a line at an out-of-service bus out of service
+        parallel = ln.parallel
+        if isinstance(parallel, (bool, np.bool_)) or not (float(parallel) >= 1 and float(parallel) == int(parallel)):
+            raise GridError(f"pandapower net: {where} has parallel={parallel!r}; expected an integer >= 1")
+        length = _value(ln, "length_km", where, positive=True)
+        r_km = _value(ln, "r_ohm_per_km", where, minimum=0.0)
+        x_km = _value(ln, "x_ohm_per_km", where, positive=True)
+        k = refer(_value(net.bus.loc[ends[0]], "vn_kv", _bus_label(net, ends[0]), positive=True)) * length / int(parallel)
+        branches.append((f"L{idx}", ends, x_km * k, r_km * k, bool(ln.in_service) and idx not in open_line_sw))
     for idx, tr in net.trafo.iterrows():
-        a, b = grid_bus(tr.hv_bus, f"trafo {idx}"), grid_bus(tr.lv_bus, f"trafo {idx}")
-        z_base = tr.vn_lv_kv**2 / tr.sn_mva * refer(tr.vn_lv_kv)
-        z, r = tr.vk_percent / 100 * z_base, tr.vkr_percent / 100 * z_base
+        where = _element("trafo", idx, tr)
+        ends = (int(tr.hv_bus), int(tr.lv_bus))
+        if not all(in_service(b) for b in ends):
+            continue
+        sn = _value(tr, "sn_mva", where, positive=True)
+        vn_lv = _value(tr, "vn_lv_kv", where, positive=True)
+        vk = _value(tr, "vk_percent", where, positive=True)
+        vkr = _value(tr, "vkr_percent", where, minimum=0.0, maximum=vk)
+        z_base = vn_lv**2 / sn * refer(vn_lv)
+        z, r = vk / 100 * z_base, vkr / 100 * z_base
         x = math.sqrt(max(z * z - r * r, 0.0))
         if not x > 0:
-            raise GridError(f"pandapower net: trafo {idx} has no reactance (vk_percent={tr.vk_percent})")
-        closed = bool(tr.in_service) and idx not in open_trafo_sw
-        lines.append(Line(f"T{idx}", a, b, x / omega0 * 1e3, r, normally_open=not closed))
+            raise GridError(f"pandapower net: {where} has no reactance (vk_percent={vk:g}, vkr_percent={vkr:g}); "
+                            "expected vk_percent > vkr_percent")
+        branches.append((f"T{idx}", ends, x, r, bool(tr.in_service) and idx not in open_trafo_sw))
+
+    # the grid's buses: the merged buses a branch or an inverter touches (a bus left with neither,
+    # e.g. behind an open bus-bus switch, is isolated: pandapower's power flow leaves it unsupplied,
+    # and it is dropped with its loads)
+    used = {rep[b] for b in pp_buses}
+    for _, (a, b), *_ in branches:
+        if rep[a] != rep[b]:
+            used.update((rep[a], rep[b]))
+    reps = sorted(used)
+    number = {r: k + 1 for k, r in enumerate(reps)}   # representative -> 1-based grid bus
+    inv_net_bus = [number[rep[b]] for b in pp_buses]
+    lines: list[Line] = []
+    for bname, (a, b), x, r, closed in branches:
+        if rep[a] == rep[b]:
+            continue  # both ends merged by closed bus-bus switches: the switch bypasses the branch
+        lines.append(Line(bname, number[rep[a]], number[rep[b]], x / omega0 * 1e3, r, normally_open=not closed))
 
     n_net = len(reps)
     load_p = np.zeros(n_net)
     load_q = np.zeros(n_net)
+    drop = {_index(i, f"drop_loads[{k}]") for k, i in enumerate(drop_loads)}
+    unknown = sorted(drop - {int(i) for i in net.load.index})
+    if unknown:
+        raise GridError(f"drop_loads names loads {unknown} that the net does not have; its loads are "
+                        f"{[int(i) for i in net.load.index][:20]}")
     for idx, ld in net.load.iterrows():
-        if not bool(ld.in_service) or idx in set(drop_loads):
+        if not bool(ld.in_service) or int(idx) in drop or not in_service(ld.bus) or rep[int(ld.bus)] not in number:
             continue
-        b = grid_bus(ld.bus, f"load {idx}") - 1
-        load_p[b] += ld.p_mw * ld.scaling * 1e6 * load_scale
-        load_q[b] += ld.q_mvar * ld.scaling * 1e6 * load_scale
+        where = _element("load", idx, ld)
+        b = number[rep[int(ld.bus)]] - 1
+        scaling = _value(ld, "scaling", where, minimum=0.0)
+        load_p[b] += _value(ld, "p_mw", where) * scaling * 1e6 * load_scale
+        load_q[b] += _value(ld, "q_mvar", where) * scaling * 1e6 * load_scale
     n_inv = len(pp_buses)
     if ratings_va is None:
         total = 1.25 * math.hypot(load_p.sum(), load_q.sum())
         ratings_va = [total / n_inv] * n_inv
-    ratings = np.asarray(ratings_va, dtype=float)
+    from mg_envs import validate as check
+
+    values = check.numbers(ratings_va, "ratings_va", GridError, positive=True, unit="VA")
+    ratings = np.atleast_1d(np.asarray(values, dtype=float))
     if ratings.shape != (n_inv,) or not np.all(ratings > 0):
         raise GridError(f"ratings_va has {ratings.size} values {ratings.tolist()}; expected {n_inv} positive ratings (VA)")
     v_base = v_base_kv * 1e3
@@ -242,6 +361,18 @@ def from_pandapower(
         v_base_v=v_base, bus_names=tuple(bus_names), presets={preset_name: preset},
         default_preset=preset_name,
     )
+
+
+def _index(value, where: str) -> int:
+    """A pandapower element index: an int (a numpy integer too), never a bool or 1.5."""
+    from mg_envs import validate as check
+
+    if not isinstance(value, (float, np.floating)):
+        try:
+            return check.integer(value, where, GridError, minimum=0)
+        except GridError:
+            pass
+    raise GridError(f"{where}={value!r}; expected an integer pandapower index >= 0")
 
 
 def _nearest_tree(n_buses, lines, inv_buses, edges, omega0):

@@ -168,3 +168,142 @@ def test_droop_equilibrium_satisfies_pandapowers_power_flow(grid_name, physics):
     s_1 = abs(complex(core.p[0, 0], core.q[0, 0]))
     assert net.res_ext_grid.p_mw.iat[0] * 1e6 == pytest.approx(core.p[0, 0], abs=1e-6 * s_1)
     assert net.res_ext_grid.q_mvar.iat[0] * 1e6 == pytest.approx(core.q[0, 0], abs=1e-6 * s_1)
+
+
+# --------------------------------------------------------------------------- bad values, named in pandapower's numbering
+def _edited(edit):
+    net = hand_built()
+    edit(net)
+    return net
+
+
+def _set(table, column, value, index=0):
+    def edit(net):
+        df = net[table]
+        net[table] = df.assign(**{column: [value if k == index else v for k, v in enumerate(df[column])]})
+    return edit
+
+
+BAD_NETS = [
+    (_set("line", "parallel", 0), r"pandapower net: line 0 has parallel=0; expected an integer >= 1"),
+    (_set("line", "parallel", 1.5), r"line 0 has parallel=1\.5; expected an integer >= 1"),
+    (_set("line", "r_ohm_per_km", float("nan")), r"pandapower net: line 0 has r_ohm_per_km=nan; expected a finite number >= 0"),
+    (_set("line", "x_ohm_per_km", 0.0), r"line 0 has x_ohm_per_km=0\.0; expected a finite number > 0"),
+    (_set("line", "length_km", float("inf"), 2), r"line 2 has length_km=inf; expected a finite number > 0"),
+    (_set("line", "name", "feeder head"), None),  # valid: a named line
+    (_set("trafo", "sn_mva", 0.0), r"pandapower net: trafo 0 has sn_mva=0\.0; expected a finite number > 0"),
+    (_set("trafo", "vk_percent", float("nan")), r"trafo 0 has vk_percent=nan; expected a finite number > 0"),
+    (_set("trafo", "vkr_percent", 5.0), r"trafo 0 has vkr_percent=5\.0; expected a finite number >= 0 and <= 4"),
+    (_set("load", "p_mw", float("nan"), 1), r"pandapower net: load 1 has p_mw=nan; expected a finite number"),
+    (_set("load", "scaling", -1.0), r"load 0 has scaling=-1\.0; expected a finite number >= 0"),
+    (lambda net: setattr(net, "f_hz", 0.0), r"pandapower net: the network has f_hz=0\.0; expected a finite number >= 1 and <= 1000"),
+    (lambda net: setattr(net, "f_hz", float("nan")), r"the network has f_hz=nan"),
+    (lambda net: pp.create_impedance(net, 1, 2, 0.1, 0.1, 1.0, name="Z1"),
+     r"pandapower net: 1 impedance element\(s\) in service \(impedance 0 \('Z1'\)\); only lines"),
+]
+
+
+@pytest.mark.parametrize("edit, pattern", BAD_NETS)
+def test_bad_pandapower_values_are_named_in_pandapowers_numbering(edit, pattern):
+    net = _edited(edit)
+    if pattern is None:
+        assert from_pandapower(net, [1, 2, 5]).n_inverters == 3
+        return
+    with pytest.raises(GridError, match=pattern):
+        from_pandapower(net, [1, 2, 5])
+
+
+@pytest.mark.parametrize("kwargs, pattern", [
+    ({"inverter_buses": [1.5, 2, 5]}, r"inverter_buses\[0\]=1\.5; expected an integer pandapower index >= 0"),
+    ({"inverter_buses": [True, 2, 5]}, r"inverter_buses\[0\]=True; expected an integer pandapower index >= 0"),
+    ({"inverter_buses": [1, "2", 5]}, r"inverter_buses\[1\]='2'; expected an integer pandapower index"),
+    ({"inverter_buses": [1, -2, 5]}, r"inverter_buses\[1\]=-2; expected an integer pandapower index"),
+    ({"inverter_buses": 1}, r"inverter_buses=1; expected a list of bus indices or 'der'"),
+    ({"inverter_buses": [1, 2, 2], "coupling_x_pu": None}, r"inverter_buses: bus 2 \('B1', 0\.4 kV\) is another inverter's bus"),
+    ({"inverter_buses": [1, 3, 4], "coupling_x_pu": None},
+     r"bus 4 \('B3', 0\.4 kV\) is joined by closed switches to bus 3 \('B2', 0\.4 kV\), which is another inverter's bus"),
+    ({"ratings_va": ["1e4", 1e4, 1e4]}, r"ratings_va\[0\]='1e4'; expected a finite number > 0 VA"),
+    ({"ratings_va": [float("nan")] * 3}, r"ratings_va\[0\]=nan; expected a finite number > 0 VA"),
+    ({"drop_loads": [9]}, r"drop_loads names loads \[9\] that the net does not have; its loads are \[0, 1, 2\]"),
+    ({"drop_loads": [0.5]}, r"drop_loads\[0\]=0\.5; expected an integer pandapower index"),
+    ({"tau_s": 0.0}, r"tau_s=0\.0; expected a number > 0"),
+    ({"coupling_x_pu": -0.05}, r"coupling_x_pu=-0\.05; expected a number > 0"),
+    ({"load_scale": True}, r"load_scale=True; expected a finite number >= 0"),
+    ({"name": "../grids/x"}, r"from_pandapower: the grid name '\.\./grids/x' is not an identifier"),
+])
+def test_bad_from_pandapower_arguments_are_named(kwargs, pattern):
+    kwargs = {"inverter_buses": [1, 2, 5], **kwargs}
+    with pytest.raises(GridError, match=pattern):
+        from_pandapower(hand_built(), **kwargs)
+
+
+def test_numpy_integer_inverter_buses_are_the_int_ones():
+    assert from_pandapower(hand_built(), np.array([1, 2, 5])) == from_pandapower(hand_built(), [1, 2, 5])
+
+
+# --------------------------------------------------------------------------- valid networks the converter once refused
+def _assert_same_flow(net, inv):
+    """The round trip's power flow equals pandapower's on the original network, bus by bus; buses
+    pandapower leaves unsupplied (NaN) are unsupplied in both."""
+    load = net.load.p_mw.sum()
+    injections = [(float(x), float(y)) for x, y in np.random.default_rng(0).uniform(0.02, 0.08, (len(inv) - 1, 2)) * load]
+    grid, orig, back = _same_flow(net, inv, injections)
+    names = list(orig.bus.name)
+    vm_back = back.res_bus.vm_pu.to_numpy()
+    vm_orig = np.array([orig.res_bus.vm_pu.at[names.index(n)] for n in grid.bus_names])
+    assert np.array_equal(np.isnan(vm_back), np.isnan(vm_orig))
+    ok = ~np.isnan(vm_orig)
+    assert ok.sum() >= 3 and np.max(np.abs(vm_back[ok] - vm_orig[ok])) < 1e-9
+    return grid, orig
+
+
+def test_an_open_bus_bus_switch_converts_and_keeps_pandapowers_power_flow():
+    net = hand_built()
+    net.switch.loc[net.switch.et == "b", "closed"] = False     # B3 is its own bus again
+    grid, _ = _assert_same_flow(net, [1, 2, 5])
+    assert grid.n_buses == 6 and "B3" in grid.bus_names
+    # CIGRE LV with the three breakers at the 20 kV node open: its bus 0 has no branch left
+    lv = pn.create_cigre_network_lv()
+    lv.switch["closed"] = False
+    inv = [list(lv.bus.name).index(f"Bus {n}") for n in ("R11", "R18", "R15", "R17")]
+    grid, orig = _assert_same_flow(lv, inv)
+    assert "Bus 0" not in grid.bus_names and len(grid.bus_names) == 43   # 44 buses, the isolated one dropped
+    assert np.isnan(orig.res_bus.vm_pu.at[0])                            # as pandapower leaves it
+
+
+def test_an_out_of_service_three_winding_transformer_and_its_buses_are_left_out():
+    plain = from_pandapower(hand_built(), [1, 2, 5])
+    net = hand_built()
+    hv, mv = pp.create_bus(net, 110.0, name="HV"), pp.create_bus(net, 20.0, name="MV2")
+    pp.create_transformer3w(net, hv, 0, mv, "63/25/38 MVA 110/20/10 kV", in_service=False, name="T3")
+    assert from_pandapower(net, [1, 2, 5]) == plain
+    net.trafo3w["in_service"] = True
+    with pytest.raises(GridError, match=r"1 trafo3w element\(s\) in service \(trafo3w 0 \('T3'\)\); only lines, "
+                                        r"2-winding transformers, switches, loads and DER are converted"):
+        from_pandapower(net, [1, 2, 5])
+
+
+def test_an_element_at_an_out_of_service_bus_is_out_of_service_as_in_pandapower():
+    plain = from_pandapower(hand_built(), [1, 2, 5])
+    net = hand_built()
+    dead = pp.create_bus(net, 0.4, name="dead", in_service=False)
+    pp.create_line_from_parameters(net, 5, dead, 0.1, 0.2, 0.08, 0.0, 0.3)
+    pp.create_load(net, dead, 0.05, 0.01)
+    assert from_pandapower(net, [1, 2, 5]) == plain
+    with pytest.raises(GridError, match=r"inverter_buses \(bus 6\) refers to bus 6, which is missing or out of service"):
+        from_pandapower(net, [1, 2, dead])
+
+
+def test_a_transformer_bypassed_by_a_closed_switch_converts_and_keeps_pandapowers_power_flow():
+    net = hand_built()
+    pp.create_transformer_from_parameters(net, 2, 5, sn_mva=0.1, vn_hv_kv=0.4, vn_lv_kv=0.4, vk_percent=4.0,
+                                          vkr_percent=1.0, pfe_kw=0.0, i0_percent=0.0, name="regulator")
+    pp.create_switch(net, 2, 5, et="b", closed=True, name="bypass")
+    grid, _ = _assert_same_flow(net, [1, 2, 4])
+    assert "T1" not in {ln.name for ln in grid.lines}       # bypassed: both ends are one bus
+    # across two voltage levels the switch short-circuits the transformer: refused in pandapower's terms
+    net = hand_built()
+    pp.create_switch(net, 0, 1, et="b", closed=True, name="bypass")
+    with pytest.raises(GridError, match=r"pandapower net: closed switch 2 \('bypass'\) joins bus 0 \('MV', 20 kV\) and "
+                                        r"bus 1 \('B0', 0\.4 kV\), two voltage levels"):
+        from_pandapower(net, [1, 2, 5])
