@@ -153,10 +153,32 @@ def scenarios(grid: Grid, switch: list[str]) -> dict[str, dict]:
     }
 
 
+def _check_out(parser: argparse.ArgumentParser, out: Path) -> None:
+    """Refuse, by name and before pandapower runs, an ``--out`` that cannot hold the output folders:
+    a file, or a path through a file (exits with status 2, as every argparse error)."""
+    for path in (out, out / "grids", out / "scenarios"):
+        if path.exists() and not path.is_dir():
+            parser.error(f"--out {out}: {path} is a file; expected a folder (it gets grids/ and scenarios/)")
+    for parent in out.parents:
+        if parent.exists():
+            if not parent.is_dir():
+                parser.error(f"--out {out}: {parent} is a file; expected a folder")
+            break
+
+
+def _write(parser: argparse.ArgumentParser, path: Path, text: str) -> None:
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        path.write_text(text)
+    except OSError as exc:
+        parser.error(f"--out: cannot write {path}: {exc.strerror or exc}")
+
+
 def main(argv=None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--out", type=Path, default=HERE, help="data folder (default: the package's)")
     args = parser.parse_args(argv)
+    _check_out(parser, args.out)
     pp = require_pandapower()
     warnings.filterwarnings("ignore", category=FutureWarning)
     for make in (cigre_lv, ieee33, cigre_mv):
@@ -166,12 +188,10 @@ def main(argv=None) -> None:
         normally_open = [ln.name for ln in grid.lines if ln.normally_open]
         data = grid_to_dict(grid)
         data["switchable_lines"] = switch + normally_open
-        (args.out / "grids").mkdir(parents=True, exist_ok=True)
-        (args.out / "grids" / f"{grid.name}.json").write_text(json.dumps(data, indent=1) + "\n")
+        _write(parser, args.out / "grids" / f"{grid.name}.json", json.dumps(data, indent=1) + "\n")
         folder = args.out / "scenarios" / grid.name
-        folder.mkdir(parents=True, exist_ok=True)
         for name, sc in scenarios(grid, picked).items():
-            (folder / f"{name}.json").write_text(json.dumps(sc, indent=2) + "\n")
+            _write(parser, folder / f"{name}.json", json.dumps(sc, indent=2) + "\n")
         print(f"{grid.name}: {grid.n_buses} buses, {grid.n_lines} lines, {grid.n_inverters} inverters, "
               f"{len(grid.load_buses)} load buses -> {args.out}")
 

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import copy
 import math
+import re
 import warnings
 
 import numpy as np
@@ -307,3 +308,29 @@ def test_a_transformer_bypassed_by_a_closed_switch_converts_and_keeps_pandapower
     with pytest.raises(GridError, match=r"pandapower net: closed switch 2 \('bypass'\) joins bus 0 \('MV', 20 kV\) and "
                                         r"bus 1 \('B0', 0\.4 kV\), two voltage levels"):
         from_pandapower(net, [1, 2, 5])
+
+
+# --------------------------------------------------------------------------- python -m mg_envs.grid_convert
+def test_grid_convert_refuses_an_out_that_is_not_a_folder_and_writes_the_shipped_files(tmp_path, capsys):
+    from importlib import resources
+
+    from mg_envs.grid_convert import main
+
+    a_file = tmp_path / "a_file"
+    a_file.write_text("x")
+    (tmp_path / "out").mkdir()
+    (tmp_path / "out" / "grids").write_text("x")
+    for out, pattern in ((a_file, rf"--out {a_file}: {a_file} is a file; expected a folder"),
+                         (a_file / "sub", rf"--out {a_file / 'sub'}: {a_file} is a file; expected a folder"),
+                         (tmp_path / "out", rf"{tmp_path / 'out' / 'grids'} is a file; expected a folder")):
+        with pytest.raises(SystemExit) as info:
+            main(["--out", str(out)])
+        assert info.value.code == 2 and re.search(pattern, capsys.readouterr().err)
+    main(["--out", str(tmp_path / "new" / "data")])
+    shipped = resources.files("mg_envs") / "data"
+    for name in ("cigre_lv", "ieee33", "cigre_mv"):
+        assert (tmp_path / "new" / "data" / "grids" / f"{name}.json").read_text() == \
+            (shipped / "grids" / f"{name}.json").read_text()
+        for sc in ("load_step", "line_switch", "comm_change", "identification"):
+            assert (tmp_path / "new" / "data" / "scenarios" / name / f"{sc}.json").read_text() == \
+                (shipped / "scenarios" / name / f"{sc}.json").read_text()
