@@ -144,7 +144,7 @@ def fault_event_fields(data: dict, kind: str, where: str) -> dict:
     if kind == "link":
         reject_unknown_keys(data, {"t_s", "kind", "edges", "status"}, where, ScenarioError)
         raw = check.sequence(data.get("edges"), f"{where}.edges", E, "[[1, 2]] (inverter pairs)", non_empty=True)
-        edges = tuple(check.pair(e, f"{where}.edges[{k}]", E, whole=True) for k, e in enumerate(raw))
+        edges = tuple(check.edge(e, f"{where}.edges[{k}]", E) for k, e in enumerate(raw))
         status = check.string(data.get("status"), f"{where}.status", E, choices=("down", "up"))
         return {"edges": edges, "closed": status == "up"}
     reject_unknown_keys(data, {"t_s", "kind", "inverters"}, where, ScenarioError)

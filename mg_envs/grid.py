@@ -287,11 +287,8 @@ class Grid:
             if not isinstance(gname, str):
                 raise GridError(f"{where}comm_graphs has the key {check.show(gname)}; expected graph names (strings)")
             pairs = []
-            for k, e in enumerate(_sequence(edges, loc)):
-                if not (isinstance(e, (list, tuple)) and len(e) == 2):
-                    raise GridError(f"{loc}[{k}]={check.show(e)}; expected an [inverter, inverter] pair")
-                pairs.append(tuple(check.integer(x, f"{loc}[{k}][{j}]", GridError, minimum=-check.MAX_COUNT)
-                                   for j, x in enumerate(e)))  # the range is checked with the inverters
+            for k, e in enumerate(_sequence(edges, loc)):  # low first; the range is checked with the inverters
+                pairs.append(check.edge(e, f"{loc}[{k}]", GridError))
             graphs[gname] = tuple(pairs)
         set_(self, "comm_graphs", FrozenMapping(graphs))
         for key in ("default_comm_graph", "description", "source"):

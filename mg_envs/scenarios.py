@@ -269,7 +269,7 @@ def _event(data, where: str) -> Event:
     edges = None
     if "edges" in data:
         raw = check.sequence(data["edges"], f"{where}.edges", E, "[[1, 2], [2, 3]] (inverter pairs)")
-        edges = tuple(check.pair(e, f"{where}.edges[{k}]", E, whole=True) for k, e in enumerate(raw))
+        edges = tuple(check.edge(e, f"{where}.edges[{k}]", E) for k, e in enumerate(raw))
     return Event(t, kind, graph=graph, edges=edges)
 
 

@@ -152,6 +152,16 @@ def pair(value: Any, where: str, error: type[Exception] = ValueError, *, whole: 
     return lo, hi
 
 
+def edge(value: Any, where: str, error: type[Exception] = ValueError) -> tuple[int, int]:
+    """``value`` as an undirected edge ``(low, high)`` of two integers, written in either order
+    (``[2, 1]`` is ``(1, 2)``, as in a grid's communication graphs); the ends are checked against
+    the inverters by the caller, which knows them."""
+    if not (isinstance(value, (list, tuple)) and len(value) == 2):
+        raise error(f"{where}={_show(value)}; expected an [inverter, inverter] pair")
+    a, b = (integer(x, f"{where}[{k}]", error) for k, x in enumerate(value))
+    return (a, b) if a <= b else (b, a)
+
+
 def numbers(value: Any, where: str, error: type[Exception] = ValueError, **bounds) -> "float | tuple[float, ...]":
     """A number, or a non-empty list of numbers (returned as a tuple), each checked by :func:`number`."""
     if isinstance(value, (list, tuple)) or type(value).__name__ == "ndarray":

@@ -248,7 +248,7 @@ def test_a_grid_built_in_python_is_checked_as_a_grid_file_is():
     # the canonical immutable form: tuples of Python ints and floats
     assert grid.inverter_buses == (1, 2) and type(grid.inverter_buses[0]) is int
     assert type(grid.lines[0].from_bus) is int and grid.lines[0].to_bus == 2 and type(grid.lines[0].l_mh) is float
-    assert grid.comm_graphs["pair"] == ((2, 1),) and type(grid.comm_graphs["pair"][0][0]) is int
+    assert grid.comm_graphs["pair"] == ((1, 2),) and type(grid.comm_graphs["pair"][0][0]) is int  # low first
     assert grid == grid_from_dict(grid_to_dict(grid))
     bad = [
         (lambda: Line("a", 1.5, 2, 1.0), r"line 'a': from_bus=1\.5; expected an integer bus number"),

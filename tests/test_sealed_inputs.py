@@ -296,3 +296,47 @@ def test_pettingzoos_api_test_passes_on_the_aec_form_with_a_trip_after_a_refused
         else:
             env.step(np.zeros(1, np.float32))
     api_test(env, num_cycles=120)  # resets the env that went through the refusals
+
+
+# --------------------------------------------------------------------------- edges in either order
+def _voltages(scenario, grid=None, steps=80):
+    from mg_envs.core import MicrogridCore
+
+    core = MicrogridCore(1, scenario=scenario, grid=grid)
+    core.reset_row(0, seed=0)
+    out = []
+    for _ in range(steps):
+        core.step(np.full((1, core.n_inv), 0.2))
+        out.append(core.observations()[0].copy())
+    return np.array(out)
+
+
+def _with_events(events):
+    return {"name": "edges", "duration_s": 10.0, "initial": {"loads": {"default": "base"}}, "events": events}
+
+
+def test_event_edges_are_accepted_in_either_order_as_graph_edges_are():
+    from mg_envs.grid import grid_from_dict, grid_to_dict, load_grid
+    from mg_envs.scenarios import scenario_from_dict
+
+    low = [[1, 2], [2, 3], [3, 4], [4, 5]]
+    high = [[2, 1], [3, 2], [4, 3], [5, 4]]
+    comm = lambda edges: _with_events([{"t_s": 2.0, "kind": "comm", "edges": edges}])  # noqa: E731
+    assert scenario_from_dict(comm(high)).events[0].edges == tuple(map(tuple, low))  # normalised, low first
+    reference = _voltages(comm(low))
+    assert not np.array_equal(reference, _voltages(_with_events([])))  # the event does change the run
+    assert np.array_equal(_voltages(comm(high)), reference)
+    assert np.array_equal(_voltages(comm([[2, 1], [2, 3], [4, 3], [4, 5]])), reference)
+    link = lambda edge: _with_events([{"t_s": 2.0, "kind": "link", "edges": [edge], "status": "down"},  # noqa: E731
+                                      {"t_s": 5.0, "kind": "link", "edges": [edge], "status": "up"}])
+    assert np.array_equal(_voltages(link([4, 1])), _voltages(link([1, 4])))
+    # a grid's graph written high first is the same grid
+    data = grid_to_dict(load_grid(None))
+    data["comm_graphs"]["L1"] = [[b, a] for a, b in data["comm_graphs"]["L1"]]
+    assert grid_from_dict(data) == load_grid(None)
+    for bad, pattern in (([2, 2], r"events\[0\]\.edges has \(2, 2\); expected two different inverters in 1\.\.5"),
+                         ([6, 1], r"events\[0\]\.edges has \(1, 6\); expected two different inverters in 1\.\.5"),
+                         ([1.5, 2], r"events\[0\]\.edges\[0\]\[0\]=1\.5; expected an integer"),
+                         ([1, 2, 3], r"events\[0\]\.edges\[0\]=\[1, 2, 3\]; expected an \[inverter, inverter\] pair")):
+        with pytest.raises(ValueError, match=pattern):
+            _voltages(comm([bad]), steps=1)
