@@ -177,17 +177,43 @@ def base_loads(grid: Grid, preset: Preset) -> tuple[np.ndarray, np.ndarray]:
     return p, q
 
 
+#: Up to this many inverters :func:`random_connected_edges` draws its extra edges as it always did
+#: (a permutation of every missing pair, O(n^2)), so the recorded trajectories stay bit-identical;
+#: beyond it, the same distribution is drawn in O(n + n_extra) (random pairs, repeats redrawn).
+DENSE_EDGE_DRAW_MAX_INVERTERS = 64
+
+
 def random_connected_edges(n: int, n_extra: int, rng: np.random.Generator) -> tuple[tuple[int, int], ...]:
-    """A random connected graph on inverters 1..n: a random spanning tree plus ``n_extra`` edges."""
+    """A random connected graph on inverters 1..n: a random spanning tree (each inverter, in a
+    random order, joined to a uniformly drawn earlier one) plus ``n_extra`` distinct extra edges
+    drawn uniformly among the pairs the tree lacks (all of them if fewer). Sorted 1-based pairs."""
     order = rng.permutation(n) + 1
-    edges = set()
-    for k in range(1, n):
-        parent = order[rng.integers(0, k)]
-        a, b = sorted((int(order[k]), int(parent)))
-        edges.add((a, b))
-    missing = [(a, b) for a in range(1, n + 1) for b in range(a + 1, n + 1) if (a, b) not in edges]
-    for idx in rng.permutation(len(missing))[: max(0, n_extra)]:
-        edges.add(missing[int(idx)])
+    if n <= DENSE_EDGE_DRAW_MAX_INVERTERS:
+        edges = set()
+        for k in range(1, n):
+            parent = order[rng.integers(0, k)]
+            a, b = sorted((int(order[k]), int(parent)))
+            edges.add((a, b))
+        missing = [(a, b) for a in range(1, n + 1) for b in range(a + 1, n + 1) if (a, b) not in edges]
+        for idx in rng.permutation(len(missing))[: max(0, n_extra)]:
+            edges.add(missing[int(idx)])
+        return tuple(sorted(edges))
+    parents = order[rng.integers(0, np.arange(1, n))]  # child order[k] joins order[j], j uniform in 0..k-1
+    lo, hi = np.minimum(order[1:], parents), np.maximum(order[1:], parents)
+    edges = set(zip(lo.tolist(), hi.tolist()))
+    want = min(max(0, n_extra), n * (n - 1) // 2 - len(edges))
+    if want > n * (n - 1) // 4:  # more than half of all pairs: the output itself is O(n^2)
+        missing = [(a, b) for a in range(1, n + 1) for b in range(a + 1, n + 1) if (a, b) not in edges]
+        chosen = rng.choice(len(missing), size=want, replace=False)
+        return tuple(sorted(edges | {missing[int(i)] for i in chosen}))
+    target = len(edges) + want
+    while len(edges) < target:  # each draw is new with probability > 1/2: O(want) draws expected
+        pairs = rng.integers(1, n + 1, size=(2 * (target - len(edges)) + 8, 2))
+        for a, b in pairs.tolist():
+            if a != b:
+                edges.add((a, b) if a < b else (b, a))
+                if len(edges) == target:
+                    break
     return tuple(sorted(edges))
 
 

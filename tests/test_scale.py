@@ -237,3 +237,51 @@ def test_paper_grid_on_the_sparse_network_agrees_with_its_dense_default(scenario
         runs[core.network] = np.array([(core.step(a), core.v[0].copy())[1] for a in actions])
     assert set(runs) == {"dense", "sparse"}
     assert np.abs(runs["dense"] - runs["sparse"]).max() <= 1e-9
+
+
+# --------------------------------------------------------------------------- cost of construction
+def _connected(n, edges):
+    parent = list(range(n + 1))
+
+    def find(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for a, b in edges:
+        parent[find(a)] = find(b)
+    return len({find(k) for k in range(1, n + 1)}) == 1
+
+
+@pytest.mark.parametrize("n", [3, 5, 64, 65, 300, 5000])
+def test_random_connected_graphs_are_connected_with_the_extra_edges_asked_for(n):
+    from mg_envs.schedule import random_connected_edges
+
+    pairs = n * (n - 1) // 2
+    for seed in range(4):
+        for extra in (0, 1, 7, 10**9):
+            if extra == 10**9 and n > 300:
+                continue  # the complete graph of 5000 inverters is 12.5 million edges
+            edges = random_connected_edges(n, extra, np.random.default_rng(seed))
+            assert edges == random_connected_edges(n, extra, np.random.default_rng(seed))  # seeded
+            assert list(edges) == sorted(set(edges)) and all(1 <= a < b <= n for a, b in edges)
+            assert len(edges) == min(n - 1 + extra, pairs) and _connected(n, edges)
+
+
+def test_the_extra_edges_of_a_large_graph_are_uniform_over_the_missing_pairs():
+    """Beyond DENSE_EDGE_DRAW_MAX_INVERTERS the extra edges are drawn pair by pair: each inverter is
+    an end of the one extra edge with probability 2/n, as with the permutation of missing pairs."""
+    from mg_envs.schedule import DENSE_EDGE_DRAW_MAX_INVERTERS, random_connected_edges
+
+    n, draws = DENSE_EDGE_DRAW_MAX_INVERTERS + 6, 4000
+    counts = np.zeros(n + 1)
+    for seed in range(draws):
+        rng = np.random.default_rng(seed)
+        tree = set(random_connected_edges(n, 0, np.random.default_rng(seed)))
+        (extra,) = set(random_connected_edges(n, 1, rng)) - tree
+        counts[list(extra)] += 1
+    expected = 2 * draws / n
+    chi2 = float(((counts[1:] - expected) ** 2 / expected).sum())
+    assert chi2 < 130  # chi-square with n - 1 = 69 degrees of freedom: p < 1e-5 beyond 130
+    assert counts[1:].min() > 0
