@@ -107,7 +107,9 @@ class StiffnessModel:
         lam, w = np.linalg.eig(self._jac(self.y_ref[None])[0])
         self.lam_ref = lam
         slopes = self.slopes.reshape(-1, 3 * n, 3 * n)
-        slopes_w = np.einsum("ij,kjl,lm->kim", np.linalg.inv(w), slopes, w).reshape(2 * n * n, -1)
+        # W^-1 S_k W for every slope S_k as two batched products, O(n^2 (3n)^3): an einsum of the three
+        # operands at once loops over every index, O(n^2 (3n)^4) (20 s at 15 inverters)
+        slopes_w = (np.linalg.inv(w) @ slopes @ w).reshape(2 * n * n, -1)
         # real and imaginary parts apart: two real products are twice as fast as one complex one
         self.slopes_w_re, self.slopes_w_im = np.ascontiguousarray(slopes_w.real), np.ascontiguousarray(slopes_w.imag)
 

@@ -581,6 +581,37 @@ def test_the_linear_stiffness_model_equals_finite_differences_and_its_bound_hold
     assert np.all(bounded >= exact * (1 - 1e-9)) and np.all(bounded <= 2.0 * exact)
 
 
+@pytest.mark.parametrize("grid", [None, "small6", "synthetic_ring_8"])
+def test_the_stiffness_models_change_of_basis_is_the_three_operand_product_to_1e_12(grid):
+    """The slopes in the eigenvector basis, W^-1 S_k W, as two batched products (O(n^5)) equal the
+    three-operand einsum they replace (O(n^6), 20 s at 15 inverters) to 1e-12 of their size."""
+    from mg_envs.substep import StiffnessModel
+
+    core = MicrogridCore(1, grid=grid, scenario="random_train", network="dense")
+    ref = core._network(core.substeps.initial)
+    model = StiffnessModel(core.n_inv, core.params, core.phasor, (ref[0], ref[1]))
+    n = core.n_inv
+    _, w = np.linalg.eig(model._jac(model.y_ref[None])[0])
+    slopes = model.slopes.reshape(-1, 3 * n, 3 * n)
+    before = np.einsum("ij,kjl,lm->kim", np.linalg.inv(w), slopes, w).reshape(2 * n * n, -1)
+    scale = np.abs(before).max()
+    assert np.abs(model.slopes_w_re - before.real).max() <= 1e-12 * scale
+    assert np.abs(model.slopes_w_im - before.imag).max() <= 1e-12 * scale
+
+
+def test_a_trip_scenario_on_a_15_inverter_grid_keeps_its_trajectory_with_the_fast_stiffness_model():
+    """cigre_mv with faults/random_train runs on the dense network (trips) and checks its network
+    changes with the stiffness model (15 inverters); its trajectory hash was recorded with the
+    three-operand einsum, before the change of basis became two batched products."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_trajectory_hashes import trajectory_hash
+
+    assert trajectory_hash("cigre_mv", "faults/random_train", "default", "phasor", 2) == \
+        "4850282b7890d1e50d70cfdb3d42f3e08426a96d364a48785a525e42ad7ca28c"
+
+
 def load_grid_inverter_buses(name: str) -> list[int]:
     return list(json.loads((DATA / "grids" / f"{name}.json").read_text())["inverter_buses"])
 
