@@ -285,3 +285,31 @@ def test_the_extra_edges_of_a_large_graph_are_uniform_over_the_missing_pairs():
     chi2 = float(((counts[1:] - expected) ** 2 / expected).sum())
     assert chi2 < 130  # chi-square with n - 1 = 69 degrees of freedom: p < 1e-5 beyond 130
     assert counts[1:].min() > 0
+
+
+@needs_numba
+def test_auto_network_chooses_by_buses_and_inverters_and_keeps_every_shipped_grid():
+    from mg_envs.core import DENSE_MAX_BUSES, auto_network
+    from mg_envs.grid import Grid, Line
+
+    assert auto_network(3, DENSE_MAX_BUSES, True) == "dense" and auto_network(3, DENSE_MAX_BUSES + 1, True) == "sparse"
+    assert auto_network(SPARSE_MIN_INVERTERS, 20, True) == "sparse" and auto_network(9, 20, True) == "dense"
+    assert auto_network(500, 3000, False) == "dense"  # no numba, numpy backend or trips
+    expected = {"ieee14_paper": "dense", "small6": "dense", "cigre_lv": "sparse", "ieee33": "sparse", "cigre_mv": "sparse"}
+    assert sorted(expected) == shipped_grids()
+    for name, network in expected.items():
+        assert MicrogridCore(1, grid=name, scenario="random_train").network == network
+    for n, network in ((3, "dense"), (9, "dense"), (10, "sparse"), (40, "sparse")):
+        assert MicrogridCore(1, grid=f"synthetic_feeder_{n}", scenario="random_train").network == network
+    # few inverters on many buses: a chain of 400 buses with 3 inverters runs sparse, as the dense one would
+    lines = tuple(Line(f"L{k}", k, k + 1, 0.5 + 0.01 * (k % 7), 0.05) for k in range(1, 400))
+    chain = Grid(name="chain400", n_buses=400, lines=lines, inverter_buses=(1, 200, 400), load_buses=tuple(range(1, 401)),
+                 comm_graphs={"line": ((1, 2), (2, 3))}, default_comm_graph="line")
+    sc = {"name": "chain", "duration_s": 1.0, "initial": {"loads": {"default": {"p_w": 30.0, "q_var": 10.0}}}}
+    auto, dense = MicrogridCore(1, grid=chain, scenario=sc), MicrogridCore(1, grid=chain, scenario=sc, network="dense")
+    assert auto.network == "sparse" and dense.network == "dense" and auto.n_sub == dense.n_sub
+    for core in (auto, dense):
+        core.reset_row(0, seed=0)
+        for _ in range(10):
+            core.step(np.full((1, 3), 0.3))
+    np.testing.assert_allclose(auto.v, dense.v, rtol=0, atol=1e-9 * float(auto.v_ref.max()))
