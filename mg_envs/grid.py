@@ -19,6 +19,7 @@ import re
 from collections import deque
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
+from functools import cached_property
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
@@ -324,16 +325,21 @@ class Grid:
         """bool (n_lines,): the line status of the grid's normal state (tie lines open)."""
         return np.array([not ln.normally_open for ln in self.lines], dtype=bool)
 
+    @cached_property
+    def _line_positions(self) -> dict[str, int]:
+        return {ln.name: k for k, ln in enumerate(self.lines)}
+
     def line_index(self, name: str) -> int:
-        """0-based index of the line called ``name``; a clear error if there is none."""
-        names = [ln.name for ln in self.lines]
-        if name not in names:
+        """0-based index of the line called ``name`` (O(1)); a clear error if there is none."""
+        k = self._line_positions.get(name) if isinstance(name, str) else None
+        if k is None:
+            names = [ln.name for ln in self.lines]
             shown = names if len(names) <= 40 else names[:40] + ["..."]
             raise GridError(
-                f"grid {self.name!r} has no line {name!r}{did_you_mean(name, names)}; "
+                f"grid {self.name!r} has no line {name!r}{did_you_mean(str(name), names)}; "
                 f"lines are {shown}"
             )
-        return names.index(name)
+        return k
 
     def comm_adjacency(self, graph: str) -> np.ndarray:
         """Symmetric 0/1 adjacency matrix (n_inverters, n_inverters) of a named graph."""
