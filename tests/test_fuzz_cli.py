@@ -75,6 +75,8 @@ def test_any_argument_list_ends_in_one_error_line_or_success(bad_files, tmp_path
         ["--out", "/dev/null/x"], ["--bogus"], ["\x00"],
     ])
 
+    succeeded = []
+
     @CLI_BUDGET
     @given(command=st.sampled_from(["run", "compare", "reproduce", "list", "nosuch"]),
            policy=st.sampled_from(policies), extra=st.lists(options, max_size=3))
@@ -88,8 +90,40 @@ def test_any_argument_list_ends_in_one_error_line_or_success(bad_files, tmp_path
             assert code in (1, 2)
             lines = err.strip().splitlines()
             assert lines and re.match(ERROR_LINE, lines[-1]), err
+        else:
+            succeeded.append(argv)
 
     check()
+    assert len(succeeded) >= 2  # not everything is refused: some lists were valid, and they ran
+
+
+VALID_OPTIONS = {  # option -> values that must be accepted
+    "--scenario": ["load_step", "line_switch", "random_train", "faults/link_loss"],
+    "--preset": ["paper", "stressed"],
+    "--seed": ["0", "3", "12345"],
+    "--physics": ["phasor", "paper"],
+    "--max-cycles": ["1", "3"],
+    "--format": ["csv"],
+}
+
+
+@settings(max_examples=12, deadline=None, derandomize=True, database=None, suppress_health_check=[HealthCheck.too_slow])
+@given(policy=st.sampled_from(["droop", "consensus"]),
+       chosen=st.dictionaries(st.sampled_from(sorted(VALID_OPTIONS)), st.integers(0, 100), max_size=4))
+def test_every_valid_argument_list_runs_and_writes_its_metrics(tmp_path_factory, policy, chosen):
+    out = tmp_path_factory.mktemp("valid")
+    extra = [x for key, k in sorted(chosen.items()) for x in (key, VALID_OPTIONS[key][k % len(VALID_OPTIONS[key])])]
+    if "--max-cycles" not in chosen:
+        extra += ["--max-cycles", "2"]
+    code, err = _main(["run", policy, "--no-plots", "--quiet", "--out", str(out)] + extra)
+    assert code == 0, err
+    runs = [p for p in out.rglob("*.json") if p.name != "summary.json"]
+    assert runs, f"no run file under {out}"
+    steps = int(VALID_OPTIONS["--max-cycles"][chosen["--max-cycles"] % 2]) if "--max-cycles" in chosen else 2
+    for path in runs:
+        metrics = json.loads(path.read_text())["metrics"]
+        assert metrics["n_steps"] == metrics["n_steps_finite"] == steps
+        assert np.isfinite(metrics["v_rms_dev_pct"]) and metrics["v_rms_dev_pct"] >= 0
 
 
 def test_an_input_error_escaping_the_handlers_is_one_line_and_exit_2(monkeypatch):
@@ -116,15 +150,30 @@ def test_any_bytes_as_a_checkpoint_are_a_named_error(tmp_path_factory, content):
 
 
 @CLI_BUDGET
+@given(algo=st.sampled_from(["ppo", "sac", "td3"]), name=st.one_of(st.none(), st.text(max_size=8)),
+       agent_id=st.one_of(st.none(), st.booleans()))
+def test_every_valid_metadata_is_read_as_written(tmp_path_factory, algo, name, agent_id):
+    meta = {"algo": algo} | ({} if name is None else {"name": name}) | ({} if agent_id is None else {"agent_id": agent_id})
+    path = _variant(tmp_path_factory.mktemp("ckpt") / "meta.zip", {"mg_envs.json": json.dumps(meta).encode()})
+    checked = read_metadata(path)
+    assert checked["algo"] == algo and checked.get("name", name) == (name if name is not None else checked.get("name"))
+    if agent_id is not None:
+        assert checked["agent_id"] is agent_id
+
+
+@CLI_BUDGET
 @given(meta=st.recursive(st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=5)),
                          lambda inner: st.one_of(st.lists(inner, max_size=3),
                                                  st.dictionaries(st.sampled_from(["algo", "name", "agent_id", "x"]),
                                                                  inner, max_size=3)), max_leaves=5))
 def test_any_metadata_is_checked_or_named(tmp_path_factory, meta):
     path = _variant(tmp_path_factory.mktemp("ckpt") / "meta.zip", {"mg_envs.json": json.dumps(meta).encode()})
+    valid = (isinstance(meta, dict) and meta.get("algo") in ("ppo", "sac", "td3") and set(meta) <= {"algo", "name", "agent_id"}
+             and isinstance(meta.get("name", ""), str) and isinstance(meta.get("agent_id", True), bool))
     try:
         checked = read_metadata(path)
     except CheckpointError as exc:
+        assert not valid, meta  # valid metadata must be read
         assert "mg_envs.json" in str(exc) and str(path) in str(exc)
     else:
         assert checked["algo"] in ("ppo", "sac", "td3")

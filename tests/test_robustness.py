@@ -140,6 +140,18 @@ def is_real(x) -> bool:
     return isinstance(x, list) and all(is_real(y) for y in x)
 
 
+def shape(x):
+    try:
+        return np.shape(x)
+    except ValueError:  # ragged
+        return None
+
+
+def valid_agent_action(x) -> bool:
+    """What a PettingZoo agent's action must be accepted as: a finite real of shape () or (1,)."""
+    return is_real(x) and shape(x) in ((), (1,))
+
+
 @BUDGET
 @given(value=ANY_VALUE, agent=st.sampled_from(AGENTS))
 def test_any_action_is_simulated_finitely_or_refused_without_a_state_change(value, agent):
@@ -151,11 +163,12 @@ def test_any_action_is_simulated_finitely_or_refused_without_a_state_change(valu
     try:
         obs, rewards, term, trunc, infos = env.step(acts)
     except ActionError as exc:
+        assert not valid_agent_action(value)  # refusing a valid action would fail here: not everything is refused
         assert f"agent {agent!r}" in str(exc)
         assert np.array_equal(env.core.v, before[0]) and np.array_equal(env.core.steps, before[1])
         assert np.array_equal(env.core.clip_total, before[2])
         return
-    assert is_real(value)  # accepted: a real number, never "0.5", True or a complex number
+    assert valid_agent_action(value)  # accepted: a real number, never "0.5", True or a complex number
     x = float(np.asarray(value, dtype=float).reshape(-1)[0])
     assert np.isfinite(x)
     assert all(np.isfinite(o).all() for o in obs.values())
@@ -173,6 +186,7 @@ def test_any_vector_action_is_simulated_or_refused_naming_row_and_agent(actions)
     try:
         obs, *_ = vec.step(a)
     except ActionError as exc:
+        assert not is_real(actions)  # ten finite reals must be taken
         assert re.search(r"action for row [01], agent 'inverter_[1-5]'", str(exc))
         assert vec.core.steps.tolist() == [0, 0] and vec.core.clip_total.sum() == 0
         return
@@ -188,6 +202,7 @@ def test_any_gymnasium_action_is_simulated_or_refused_without_a_state_change(val
     try:
         obs, reward, terminated, truncated, info = env.step(value)
     except ActionError:
+        assert not (is_real(value) and shape(value) == (5,))  # five finite reals must be taken
         assert env.core.steps.tolist() == [0] and env.core.clip_total.sum() == 0
         return
     assert is_real(value) and np.isfinite(obs).all() and np.isfinite(reward) and env.core.steps.tolist() == [1]
@@ -203,10 +218,11 @@ def test_any_aec_action_is_taken_or_refused_at_its_own_step(values):
         try:
             aec.step(value)
         except ActionError as exc:
+            assert not valid_agent_action(value)
             assert f"agent {agent!r}" in str(exc) and aec.agent_selection == agent
             aec.step(np.zeros(1, np.float32))  # the same agent acts again, validly
         else:
-            assert is_real(value)
+            assert valid_agent_action(value)
     assert aec.unwrapped.core.steps.tolist() == [1] and aec.agent_selection == "inverter_1"
     assert np.isfinite(aec.last()[0]).all()
 
