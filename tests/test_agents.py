@@ -81,7 +81,9 @@ def test_a_short_training_run_writes_a_checkpoint_that_acts_as_a_policy(tmp_path
     policy = load_policy(out)
     traj = rollout(policy, scenario="load_step", max_cycles=5, seed=0)
     assert traj.v.shape == (6, 5) and np.isfinite(traj.v).all()
-    assert np.all(np.abs(traj.actions) <= 1.0)
+    # the env applied exactly the policy's actions: none was outside [-1, 1] (the env would have clipped it)
+    np.testing.assert_allclose(traj.u[1:len(traj.actions) + 1], traj.actions * 0.1 * traj.v_ref_v, rtol=1e-12, atol=0)
+    assert np.ptp(traj.actions) > 0  # and they depend on the observation
 
 
 @pytest.mark.parametrize("preset, bound_pct", [("paper", 0.2), ("stressed", 0.5)])

@@ -131,7 +131,8 @@ def test_per_inverter_on_a_remote_env_runner(local_ray, workdir):
     assert sorted(policy.modules) == agents
     assert policy.agent_modules == {a: a for a in agents}
     traj = rollout(policy, scenario="load_step", preset="paper", seed=0)
-    assert np.all(np.isfinite(traj.u)) and np.all(np.abs(traj.actions) <= 1.0)
+    assert np.all(np.isfinite(traj.u)) and np.ptp(traj.actions) > 0
+    np.testing.assert_allclose(traj.u[1:len(traj.actions) + 1], traj.actions * 0.1 * traj.v_ref_v, rtol=1e-12, atol=0)
     other = parallel_env(grid="cigre_lv", scenario="load_step")  # 13 inverters
     other.reset(seed=0)
     with pytest.raises(ValueError, match=r"one network per inverter for \['inverter_1'.*but this env's agents are"):

@@ -200,7 +200,8 @@ def test_checkpoints_carry_their_own_name_and_summary(tmp_path, critic):
         policy = load_policy(path)
         assert policy.name == meta["name"]
         traj = rollout(policy, scenario="load_step", preset=preset, max_cycles=3, seed=0)
-        assert np.isfinite(traj.v).all() and np.all(np.abs(traj.actions) <= 1.0)
+        assert np.isfinite(traj.v).all()  # and the env applied exactly the actions: none outside [-1, 1]
+        np.testing.assert_allclose(traj.u[1:len(traj.actions) + 1], traj.actions * 0.1 * traj.v_ref_v, rtol=1e-12, atol=0)
 
 
 @pytest.mark.parametrize("change, message", [
