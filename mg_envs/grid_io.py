@@ -36,8 +36,11 @@ _GRID_KEYS = {
 }
 _LINE_KEYS = {"name", "from_bus", "to_bus", "l_mh", "r_ohm", "normally_open"}
 #: ``synthetic_<topology>_<n>`` or ``synthetic_<topology>_<n>_seed<k>``
-#: Largest synthetic grid by name (each inverter adds two buses and two lines).
-MAX_SYNTHETIC_INVERTERS = 100_000
+#: Largest synthetic grid by name (each inverter adds two buses and two lines). Construction time
+#: grows about linearly up to it, but the communication graph is held as dense n x n matrices
+#: (adjacency and Laplacian per row, in the env and in each compiled scenario), so memory grows as
+#: n^2: about 3 GB at this size, 7 GB at 10 000 inverters (benchmarks/bench_build.py).
+MAX_SYNTHETIC_INVERTERS = 5000
 SYNTHETIC_NAME = re.compile(r"^synthetic[_-](feeder|ring|meshed)[_-](\d+)(?:[_-]seed(\d+))?$")
 
 
@@ -232,8 +235,9 @@ def load_grid(grid: "str | Path | Grid | dict | None" = None) -> Grid:
     if match:
         topology, n, seed = match.group(1), int(match.group(2)), int(match.group(3) or 0)
         if n > MAX_SYNTHETIC_INVERTERS:
-            raise GridError(f"grid {text!r} asks for {n} inverters; synthetic grids have at most "
-                            f"{MAX_SYNTHETIC_INVERTERS}")
+            raise GridError(f"grid {text!r} asks for {n} inverters; synthetic grids by name have at most "
+                            f"{MAX_SYNTHETIC_INVERTERS} (beyond it the env's dense communication-graph matrices "
+                            "take gigabytes: build a larger one with mg_envs.synthetic.synthetic_grid at your own cost)")
         return _synthetic(topology, n, seed)
     path = Path(text)
     if path.suffix == ".json" or path.exists():
@@ -245,4 +249,4 @@ def load_grid(grid: "str | Path | Grid | dict | None" = None) -> Grid:
     )
 
 
-__all__ = ["SYNTHETIC_NAME", "grid_from_dict", "grid_to_dict", "load_grid", "shipped_grids"]
+__all__ = ["MAX_SYNTHETIC_INVERTERS", "SYNTHETIC_NAME", "grid_from_dict", "grid_to_dict", "load_grid", "shipped_grids"]

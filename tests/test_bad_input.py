@@ -339,8 +339,12 @@ def test_a_grid_with_vanishing_line_inductance_is_refused(tmp_path):
     data["n_buses"] = 10**6  # would allocate terabytes
     with pytest.raises(GridError, match=r"n_buses=1000000 but bus 7 \(999994 buses in all\) has no line and no inverter"):
         load_grid(_write(tmp_path, data, name="grid.json"))
-    with pytest.raises(GridError, match=r"asks for 999999999 inverters; synthetic grids have at most 100000"):
+    with pytest.raises(GridError, match=r"asks for 999999999 inverters; synthetic grids by name have at most 5000"):
         load_grid("synthetic_ring_999999999")
+    for name in ("synthetic_feeder_5001", "synthetic_meshed_10000_seed2", "synthetic-ring-100000"):
+        with pytest.raises(GridError, match=rf"grid '{name}' asks for \d+ inverters; synthetic grids by name have at "
+                                            r"most 5000 \(beyond it the env's dense communication-graph matrices"):
+            load_grid(name)
 
 
 # --------------------------------------------------------------------------- regressions: nonsense accepted

@@ -313,3 +313,14 @@ def test_auto_network_chooses_by_buses_and_inverters_and_keeps_every_shipped_gri
         for _ in range(10):
             core.step(np.full((1, 3), 0.3))
     np.testing.assert_allclose(auto.v, dense.v, rtol=0, atol=1e-9 * float(auto.v_ref.max()))
+
+
+def test_the_largest_synthetic_name_is_accepted_and_one_more_is_refused_by_name():
+    from mg_envs.errors import GridError
+    from mg_envs.grid_io import MAX_SYNTHETIC_INVERTERS
+
+    grid = load_grid(f"synthetic_meshed_{MAX_SYNTHETIC_INVERTERS}_seed1")
+    assert grid.n_inverters == MAX_SYNTHETIC_INVERTERS and grid.n_buses == 2 * MAX_SYNTHETIC_INVERTERS
+    with pytest.raises(GridError, match=rf"asks for {MAX_SYNTHETIC_INVERTERS + 1} inverters; synthetic grids by "
+                                        rf"name have at most {MAX_SYNTHETIC_INVERTERS}"):
+        load_grid(f"synthetic_meshed_{MAX_SYNTHETIC_INVERTERS + 1}_seed1")
