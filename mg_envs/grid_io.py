@@ -36,10 +36,11 @@ _GRID_KEYS = {
 }
 _LINE_KEYS = {"name", "from_bus", "to_bus", "l_mh", "r_ohm", "normally_open"}
 #: ``synthetic_<topology>_<n>`` or ``synthetic_<topology>_<n>_seed<k>``
-#: Largest synthetic grid by name (each inverter adds two buses and two lines). Construction time
-#: grows about linearly up to it, but the communication graph is held as dense n x n matrices
-#: (adjacency and Laplacian per row, in the env and in each compiled scenario), so memory grows as
-#: n^2: about 3 GB at this size, 7 GB at 10 000 inverters (benchmarks/bench_build.py).
+#: Largest synthetic grid by name (each inverter adds two buses and two lines). The env holds the
+#: communication graph as dense n x n matrices (adjacency and Laplacian per row, in the env and in
+#: each compiled scenario), so beyond about a thousand inverters its construction grows as n^2 in
+#: memory and time; this is where it still builds in gigabytes and tens of seconds
+#: (benchmarks/bench_build.py, benchmarks/results_build.json).
 MAX_SYNTHETIC_INVERTERS = 5000
 SYNTHETIC_NAME = re.compile(r"^synthetic[_-](feeder|ring|meshed)[_-](\d+)(?:[_-]seed(\d+))?$")
 
