@@ -35,22 +35,21 @@ _CACHE_SIZE = 512
 #: ``network="auto"`` uses the sparse factored network from this many inverters on, the dense
 #: Kron-reduced matrix below (measured crossover, docs/model.md and docs/performance.md).
 SPARSE_MIN_INVERTERS = 10
-#: ... and also on grids of more buses than this, whatever their inverters: the dense reduction
-#: solves with the n_buses x n_buses admittance matrix for every network configuration, O(n_buses^3)
-#: (the sparse factor is O(nnz)), and costs about what the sparse factor does at this size.
-DENSE_MAX_BUSES = 200
 NETWORKS = ("auto", "dense", "sparse")
 #: The parallel sparse kernel is used when rows * inverters reaches this (threads pay off).
 SPARSE_PARALLEL_MIN_WORK = 2048
 
 
-def auto_network(n_inverters: int, n_buses: int, sparse_possible: bool) -> str:
+def auto_network(n_inverters: int, sparse_possible: bool) -> str:
     """The network ``network="auto"`` picks: ``"sparse"`` for :data:`SPARSE_MIN_INVERTERS` inverters
-    or more, or more than :data:`DENSE_MAX_BUSES` buses, when the sparse kernels can run it (numba,
-    not the numpy backend, no inverter trips); ``"dense"`` otherwise. Every shipped grid keeps the
-    network it had: the paper grid and small6 are dense, cigre_lv, ieee33, cigre_mv sparse."""
-    big = n_inverters >= SPARSE_MIN_INVERTERS or n_buses > DENSE_MAX_BUSES
-    return "sparse" if big and sparse_possible else "dense"
+    or more when the sparse kernels can run it (numba, not the numpy backend, no inverter trips),
+    ``"dense"`` otherwise, whatever the buses. The buses decide how the dense network is built: on
+    more than :data:`mg_envs.network.DENSE_SOLVE_MAX_BUSES` buses by a sparse LU, O(nnz n_inv) per
+    configuration instead of O(n_buses^3), so a grid of few inverters on many buses builds fast and
+    steps its small n_inv x n_inv network (the sparse network would step it far slower: every
+    evaluation runs over all its buses). Every shipped grid keeps the network it had: the paper grid
+    and small6 dense, cigre_lv, ieee33, cigre_mv sparse."""
+    return "sparse" if n_inverters >= SPARSE_MIN_INVERTERS and sparse_possible else "dense"
 
 
 def chunk_width(rows: int, widest: int) -> int:
@@ -88,8 +87,8 @@ class MicrogridCore:
         backend: ``"auto"``, ``"numba"`` or ``"numpy"``.
         network: ``"dense"`` (the Kron-reduced n x n matrix), ``"sparse"`` (the sparse LU of the
             internal buses, O(nnz) per evaluation; needs numba) or ``"auto"`` (default): sparse
-            from :data:`SPARSE_MIN_INVERTERS` inverters on, or beyond :data:`DENSE_MAX_BUSES`
-            buses, when numba is available (:func:`auto_network`). In sparse
+            from :data:`SPARSE_MIN_INVERTERS` inverters on when numba is available, dense below,
+            built by a sparse LU on large grids (:func:`auto_network`). In sparse
             mode ``g``, ``b``, ``g_t``, ``b_t`` are None and ``nets[r]`` holds row r's network.
     """
 
@@ -125,7 +124,7 @@ class MicrogridCore:
         n = self.n_inv = self.grid.n_inverters
         trips = may_trip(self.scenario)  # a tripped inverter's network is reduced densely (mg_envs.faults)
         if network == "auto":
-            network = auto_network(n, self.grid.n_buses, HAVE_NUMBA and backend != "numpy" and not trips)
+            network = auto_network(n, HAVE_NUMBA and backend != "numpy" and not trips)
         elif network == "sparse" and trips:
             raise ValueError(f"network='sparse' cannot run scenario {self.scenario.name!r}: it trips inverters, "
                              "whose reduced network is dense; use network='dense' or 'auto'")

@@ -44,7 +44,7 @@ State:
 Arguments:
     scenario, preset, physics, grid, max_cycles (or its synonym max_episode_steps),
     reward_weights, u_max_frac, max_substep_s ("auto": from the grid's stiffness), backend,
-    network ("auto": the sparse factored network from 10 inverters or beyond 200 buses on),
+    network ("auto": the sparse factored network from 10 inverters on),
     render_mode (see :class:`mg_envs.core.MicrogridCore`). Unknown keywords are an error.
 
 Faults (scenarios with a ``faults`` block or fault events, :mod:`mg_envs.faults`):

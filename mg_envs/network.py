@@ -83,6 +83,29 @@ def energized_buses(grid: Grid, line_closed: np.ndarray) -> np.ndarray:
     return seen
 
 
+#: Up to this many buses :func:`reduce_network` solves with the dense Y_ee (numpy's LU, O(n_buses^3),
+#: as it always did: the recorded trajectories stay bit-identical); beyond, with a sparse LU of
+#: Y_ee and one solve per inverter, O(nnz(L + U) n_inverters): a grid of few inverters on many
+#: buses keeps the dense n_inv x n_inv network, cheap to step, without the cubic reduction.
+DENSE_SOLVE_MAX_BUSES = 200
+
+
+def kron_reduce_sparse(y_bus, keep: np.ndarray, eliminate: np.ndarray) -> np.ndarray:
+    """:func:`kron_reduce` of a scipy sparse ``y_bus``: Y_ee factored by a sparse LU (SuperLU), the
+    (n_eliminated, n_keep) block Y_ee^{-1} Y_ek solved column by column. Dense (n_keep, n_keep)."""
+    from scipy.sparse.linalg import splu
+
+    y = y_bus.tocsr()
+    rows_k = y[keep]
+    y_kk = rows_k[:, keep].toarray()
+    if eliminate.size == 0:
+        return y_kk
+    rows_e = y[eliminate]
+    y_ee = rows_e[:, eliminate].tocsc()
+    y_ek = rows_e[:, keep].toarray()
+    return y_kk - rows_k[:, eliminate] @ splu(y_ee).solve(y_ek)
+
+
 def kron_reduce(y_bus: np.ndarray, keep: np.ndarray, eliminate: np.ndarray) -> np.ndarray:
     """Kron reduction Y_red = Y_kk - Y_ke Y_ee^{-1} Y_ek onto the ``keep`` buses.
 
@@ -119,16 +142,21 @@ def reduce_network(
         load_p_w, load_q_var: (n_buses,) load at every bus at V_ref (W, var).
         v_ref_v: the voltage at which the loads draw their rated power (V).
 
-    A bus isolated from every inverter by open lines is dropped with its load and reported.
+    A bus isolated from every inverter by open lines is dropped with its load and reported. Beyond
+    :data:`DENSE_SOLVE_MAX_BUSES` buses the reduction runs on the sparse admittance matrix
+    (:func:`kron_reduce_sparse`; equal to the dense one up to rounding).
     """
     alive = energized_buses(grid, line_closed)
-    y_bus = admittance_matrix(grid, line_closed, load_admittances(load_p_w, load_q_var, v_ref_v))
     inv = np.array([b - 1 for b in grid.inverter_buses])
     is_inv = np.zeros(grid.n_buses, dtype=bool)
     is_inv[inv] = True
     eliminate = np.flatnonzero(alive & ~is_inv)
     dropped = tuple(int(b) + 1 for b in np.flatnonzero(~alive))
-    return ReducedNetwork(kron_reduce(y_bus, inv, eliminate), dropped)
+    loads = load_admittances(load_p_w, load_q_var, v_ref_v)
+    if grid.n_buses > DENSE_SOLVE_MAX_BUSES:
+        y_red = kron_reduce_sparse(admittance_matrix_sparse(grid, line_closed, loads), inv, eliminate)
+        return ReducedNetwork(y_red, dropped)
+    return ReducedNetwork(kron_reduce(admittance_matrix(grid, line_closed, loads), inv, eliminate), dropped)
 
 
 def laplacian(adjacency: np.ndarray) -> np.ndarray:

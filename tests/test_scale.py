@@ -288,31 +288,45 @@ def test_the_extra_edges_of_a_large_graph_are_uniform_over_the_missing_pairs():
 
 
 @needs_numba
-def test_auto_network_chooses_by_buses_and_inverters_and_keeps_every_shipped_grid():
-    from mg_envs.core import DENSE_MAX_BUSES, auto_network
+def test_auto_network_keeps_every_shipped_grid_and_builds_few_inverters_on_many_buses_by_a_sparse_lu():
+    from mg_envs.core import auto_network
     from mg_envs.grid import Grid, Line
+    from mg_envs.network import (DENSE_SOLVE_MAX_BUSES, admittance_matrix, kron_reduce, load_admittances,
+                                 reduce_network)
 
-    assert auto_network(3, DENSE_MAX_BUSES, True) == "dense" and auto_network(3, DENSE_MAX_BUSES + 1, True) == "sparse"
-    assert auto_network(SPARSE_MIN_INVERTERS, 20, True) == "sparse" and auto_network(9, 20, True) == "dense"
-    assert auto_network(500, 3000, False) == "dense"  # no numba, numpy backend or trips
+    assert auto_network(SPARSE_MIN_INVERTERS, True) == "sparse" and auto_network(9, True) == "dense"
+    assert auto_network(500, False) == "dense"  # no numba, the numpy backend or trips
     expected = {"ieee14_paper": "dense", "small6": "dense", "cigre_lv": "sparse", "ieee33": "sparse", "cigre_mv": "sparse"}
     assert sorted(expected) == shipped_grids()
     for name, network in expected.items():
         assert MicrogridCore(1, grid=name, scenario="random_train").network == network
     for n, network in ((3, "dense"), (9, "dense"), (10, "sparse"), (40, "sparse")):
         assert MicrogridCore(1, grid=f"synthetic_feeder_{n}", scenario="random_train").network == network
-    # few inverters on many buses: a chain of 400 buses with 3 inverters runs sparse, as the dense one would
-    lines = tuple(Line(f"L{k}", k, k + 1, 0.5 + 0.01 * (k % 7), 0.05) for k in range(1, 400))
-    chain = Grid(name="chain400", n_buses=400, lines=lines, inverter_buses=(1, 200, 400), load_buses=tuple(range(1, 401)),
-                 comm_graphs={"line": ((1, 2), (2, 3))}, default_comm_graph="line")
-    sc = {"name": "chain", "duration_s": 1.0, "initial": {"loads": {"default": {"p_w": 30.0, "q_var": 10.0}}}}
-    auto, dense = MicrogridCore(1, grid=chain, scenario=sc), MicrogridCore(1, grid=chain, scenario=sc, network="dense")
-    assert auto.network == "sparse" and dense.network == "dense" and auto.n_sub == dense.n_sub
-    for core in (auto, dense):
+    # few inverters on many buses: the dense network, its reduction by a sparse LU equal to the dense solve
+    n_buses = 2 * DENSE_SOLVE_MAX_BUSES
+    lines = tuple(Line(f"L{k}", k, k + 1, 0.5 + 0.01 * (k % 7), 0.05) for k in range(1, n_buses)) + \
+        (Line("tie", 7, n_buses - 7, 2.0, 0.1, normally_open=True),)
+    chain = Grid(name="chain", n_buses=n_buses, lines=lines, inverter_buses=(1, n_buses // 2, n_buses),
+                 load_buses=tuple(range(1, n_buses + 1)), comm_graphs={"line": ((1, 2), (2, 3))}, default_comm_graph="line")
+    rng = np.random.default_rng(0)
+    for closed in (chain.normally_closed(), np.ones(chain.n_lines, bool), rng.random(chain.n_lines) > 0.01):
+        p, q = rng.uniform(0, 50, n_buses), rng.uniform(-10, 20, n_buses)
+        red = reduce_network(chain, closed, p, q, 169.7)
+        y = admittance_matrix(chain, closed, load_admittances(p, q, 169.7))
+        alive = energized_buses(chain, closed)
+        inv = np.array(chain.inverter_buses) - 1
+        elim = np.flatnonzero(alive & ~np.isin(np.arange(n_buses), inv))
+        exact = kron_reduce(y, inv, elim)
+        assert np.abs(red.y_red - exact).max() <= 1e-10 * np.abs(exact).max()
+    sc = {"name": "chain", "duration_s": 1.0, "initial": {"loads": {"default": {"p_w": 30.0, "q_var": 10.0}}},
+          "events": [{"t_s": 0.5, "kind": "line", "lines": ["tie"], "status": "closed"}]}
+    auto, sparse = MicrogridCore(1, grid=chain, scenario=sc), MicrogridCore(1, grid=chain, scenario=sc, network="sparse")
+    assert auto.network == "dense" and sparse.network == "sparse" and auto.n_sub == sparse.n_sub
+    for core in (auto, sparse):
         core.reset_row(0, seed=0)
         for _ in range(10):
             core.step(np.full((1, 3), 0.3))
-    np.testing.assert_allclose(auto.v, dense.v, rtol=0, atol=1e-9 * float(auto.v_ref.max()))
+    np.testing.assert_allclose(auto.v, sparse.v, rtol=0, atol=1e-9 * float(auto.v_ref.max()))
 
 
 def test_the_largest_synthetic_name_is_accepted_and_one_more_is_refused_by_name():
