@@ -136,6 +136,19 @@ class Line:
         if not isinstance(self.normally_open, (bool, np.bool_)):
             raise GridError(f"{where}normally_open={check.show(self.normally_open)}; expected true or false")
         set_(self, "normally_open", bool(self.normally_open))
+        # the ranges, with the messages a grid gives (the buses' range needs the grid: Grid checks it)
+        ln = f"line {self.name}"
+        if self.from_bus == self.to_bus:
+            raise GridError(f"{ln} joins bus {self.from_bus} to itself")
+        if not self.l_mh > 0:
+            raise GridError(f"{ln} has l_mh={self.l_mh}; expected a positive inductance")
+        if not MIN_L_MH <= self.l_mh <= MAX_L_MH:
+            raise GridError(f"{ln} has l_mh={self.l_mh}; expected an inductance in [{MIN_L_MH:g}, {MAX_L_MH:g}] mH "
+                            "(a shorter line is the same bus: merge the two)")
+        if not self.r_ohm >= 0:
+            raise GridError(f"{ln} has r_ohm={self.r_ohm}; expected a resistance >= 0")
+        if self.r_ohm > MAX_R_OHM:
+            raise GridError(f"{ln} has r_ohm={self.r_ohm}; expected a resistance <= {MAX_R_OHM:g} ohm")
 
 
 @dataclass(frozen=True)
@@ -201,25 +214,6 @@ class Grid:
                 raise GridError(
                     f"{where}: line {ln.name} joins buses {ln.from_bus}-{ln.to_bus}, "
                     f"expected buses in 1..{self.n_buses}"
-                )
-            if ln.from_bus == ln.to_bus:
-                raise GridError(f"{where}: line {ln.name} joins bus {ln.from_bus} to itself")
-            if not (np.isfinite(ln.l_mh) and ln.l_mh > 0):
-                raise GridError(
-                    f"{where}: line {ln.name} has l_mh={ln.l_mh}; expected a positive inductance"
-                )
-            if not MIN_L_MH <= ln.l_mh <= MAX_L_MH:
-                raise GridError(
-                    f"{where}: line {ln.name} has l_mh={ln.l_mh}; expected an inductance in "
-                    f"[{MIN_L_MH:g}, {MAX_L_MH:g}] mH (a shorter line is the same bus: merge the two)"
-                )
-            if not (np.isfinite(ln.r_ohm) and ln.r_ohm >= 0):
-                raise GridError(
-                    f"{where}: line {ln.name} has r_ohm={ln.r_ohm}; expected a resistance >= 0"
-                )
-            if ln.r_ohm > MAX_R_OHM:
-                raise GridError(
-                    f"{where}: line {ln.name} has r_ohm={ln.r_ohm}; expected a resistance <= {MAX_R_OHM:g} ohm"
                 )
         joined = set(self.inverter_buses).union(*({ln.from_bus, ln.to_bus} for ln in self.lines))
         if self.n_buses > len(joined):  # the buses in ``joined`` lie in 1..n_buses (checked above)

@@ -72,18 +72,22 @@ def _line(ln, where: str) -> Line:
     for key in ("name", "from_bus", "to_bus", "l_mh"):
         if key not in ln:
             raise GridError(f"{where} is missing field {key!r}")
-    # the signs of r_ohm and l_mh are checked by Grid, which names the line
+    # the ranges of r_ohm and l_mh are checked by Line, which names the line
     r = _num(ln.get("r_ohm", 0.0), f"{where}.r_ohm")
     l_mh = _num(ln["l_mh"], f"{where}.l_mh")
     is_open = ln.get("normally_open", False)
     if not isinstance(is_open, bool):
         raise GridError(f"{where}.normally_open={is_open!r}; expected true or false")
-    return Line(
-        name=_str(ln["name"], f"{where}.name"),
-        from_bus=bus_number(ln["from_bus"], f"{where}.from_bus"),
-        to_bus=bus_number(ln["to_bus"], f"{where}.to_bus"),
-        l_mh=l_mh, r_ohm=r, normally_open=is_open,
-    )
+    try:
+        return Line(
+            name=_str(ln["name"], f"{where}.name"),
+            from_bus=bus_number(ln["from_bus"], f"{where}.from_bus"),
+            to_bus=bus_number(ln["to_bus"], f"{where}.to_bus"),
+            l_mh=l_mh, r_ohm=r, normally_open=is_open,
+        )
+    except GridError as exc:
+        msg = str(exc)
+        raise GridError(msg if msg.startswith(where) else f"{where}: {msg}") from None
 
 
 def _graphs(data, where: str) -> dict[str, tuple[tuple[int, int], ...]]:

@@ -352,3 +352,17 @@ def test_a_preset_keeps_no_reference_to_the_callers_array():
     ratings[:] = 0.0
     loads[0] = 0.0
     assert preset.p_ref_w == (1e4, 2e4) and preset.base_load_p_w == (1e3, 2e3, 3e3)
+
+
+def test_a_line_checks_its_own_ranges_with_the_messages_of_a_grid_file():
+    for kwargs, pattern in (({"to_bus": 1}, r"^line a joins bus 1 to itself$"),
+                            ({"l_mh": -1.0}, r"^line a has l_mh=-1\.0; expected a positive inductance$"),
+                            ({"l_mh": 1e-9}, r"^line a has l_mh=1e-09; expected an inductance in \[1e-06, 1e\+06\] mH"),
+                            ({"r_ohm": -0.5}, r"^line a has r_ohm=-0\.5; expected a resistance >= 0$"),
+                            ({"r_ohm": 1e7}, r"^line a has r_ohm=10000000\.0; expected a resistance <= 1e\+06 ohm$")):
+        with pytest.raises(GridError, match=pattern):
+            Line(**{"name": "a", "from_bus": 1, "to_bus": 2, "l_mh": 1.0, **kwargs})
+    data = json.loads(SMALL6.read_text())
+    data["lines"][1]["l_mh"] = -1.0
+    with pytest.raises(GridError, match=r"^fuzzed: lines\[1\]: line L23 has l_mh=-1\.0; expected a positive inductance$"):
+        grid_from_dict(data, "fuzzed")
