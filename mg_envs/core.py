@@ -40,6 +40,18 @@ NETWORKS = ("auto", "dense", "sparse")
 SPARSE_PARALLEL_MIN_WORK = 2048
 
 
+def auto_network(n_inverters: int, sparse_possible: bool) -> str:
+    """The network ``network="auto"`` picks: ``"sparse"`` for :data:`SPARSE_MIN_INVERTERS` inverters
+    or more when the sparse kernels can run it (numba, not the numpy backend, no inverter trips),
+    ``"dense"`` otherwise, whatever the buses. The buses decide how the dense network is built: on
+    more than :data:`mg_envs.network.DENSE_SOLVE_MAX_BUSES` buses by a sparse LU, O(nnz n_inv) per
+    configuration instead of O(n_buses^3), so a grid of few inverters on many buses builds fast and
+    steps its small n_inv x n_inv network (the sparse network would step it far slower: every
+    evaluation runs over all its buses). Every shipped grid keeps the network it had: the paper grid
+    and small6 dense, cigre_lv, ieee33, cigre_mv sparse."""
+    return "sparse" if n_inverters >= SPARSE_MIN_INVERTERS and sparse_possible else "dense"
+
+
 def chunk_width(rows: int, widest: int) -> int:
     """Rows per chunk of the sparse kernel for ``rows`` rows per thread: widths 1, 2 and 4 are
     compiled with a literal width (31, 25 and 21 ns per inverter and evaluation), wider chunks
@@ -75,7 +87,8 @@ class MicrogridCore:
         backend: ``"auto"``, ``"numba"`` or ``"numpy"``.
         network: ``"dense"`` (the Kron-reduced n x n matrix), ``"sparse"`` (the sparse LU of the
             internal buses, O(nnz) per evaluation; needs numba) or ``"auto"`` (default): sparse
-            from :data:`SPARSE_MIN_INVERTERS` inverters on when numba is available. In sparse
+            from :data:`SPARSE_MIN_INVERTERS` inverters on when numba is available, dense below,
+            built by a sparse LU on large grids (:func:`auto_network`). In sparse
             mode ``g``, ``b``, ``g_t``, ``b_t`` are None and ``nets[r]`` holds row r's network.
     """
 
@@ -111,8 +124,7 @@ class MicrogridCore:
         n = self.n_inv = self.grid.n_inverters
         trips = may_trip(self.scenario)  # a tripped inverter's network is reduced densely (mg_envs.faults)
         if network == "auto":
-            network = "sparse" if (n >= SPARSE_MIN_INVERTERS and HAVE_NUMBA and backend != "numpy"
-                                   and not trips) else "dense"
+            network = auto_network(n, HAVE_NUMBA and backend != "numpy" and not trips)
         elif network == "sparse" and trips:
             raise ValueError(f"network='sparse' cannot run scenario {self.scenario.name!r}: it trips inverters, "
                              "whose reduced network is dense; use network='dense' or 'auto'")
@@ -419,7 +431,8 @@ class MicrogridCore:
         ``clipped`` (n_envs, n_inv) flags actions that were outside [-1, 1]. State, observation
         and info arrays are updated in place.
         """
-        if type(actions) is not np.ndarray or actions.dtype.kind not in REAL_KINDS:  # "0.5", True, objects
+        if type(actions) is not np.ndarray or actions.dtype.kind not in REAL_KINDS or actions.dtype.itemsize > 8:
+            # "0.5", True, objects, longdouble beyond float64
             actions = joint_actions(actions, self.agents, (self.n_envs, self.n_inv), check_finite=False)
         actions = np.asarray(actions, dtype=np.float64)
         self.check_actions(actions)

@@ -26,7 +26,7 @@ from typing import Any
 
 from mg_envs import validate as check
 from mg_envs.errors import GridError, PresetError, did_you_mean, reject_unknown_keys
-from mg_envs.grid import GRID_FORMAT_VERSION, Grid, Line
+from mg_envs.grid import GRID_FORMAT_VERSION, Grid, Line, bus_number
 from mg_envs.presets import Preset, preset_from_dict, preset_to_dict
 
 _GRID_KEYS = {
@@ -36,8 +36,12 @@ _GRID_KEYS = {
 }
 _LINE_KEYS = {"name", "from_bus", "to_bus", "l_mh", "r_ohm", "normally_open"}
 #: ``synthetic_<topology>_<n>`` or ``synthetic_<topology>_<n>_seed<k>``
-#: Largest synthetic grid by name (each inverter adds two buses and two lines).
-MAX_SYNTHETIC_INVERTERS = 100_000
+#: Largest synthetic grid by name (each inverter adds two buses and two lines). The env holds the
+#: communication graph as dense n x n matrices (adjacency and Laplacian per row, in the env and in
+#: each compiled scenario), so beyond about a thousand inverters its construction grows as n^2 in
+#: memory and time; this is where it still builds in gigabytes and tens of seconds
+#: (benchmarks/bench_build.py, benchmarks/results_build.json).
+MAX_SYNTHETIC_INVERTERS = 5000
 SYNTHETIC_NAME = re.compile(r"^synthetic[_-](feeder|ring|meshed)[_-](\d+)(?:[_-]seed(\d+))?$")
 
 
@@ -68,18 +72,22 @@ def _line(ln, where: str) -> Line:
     for key in ("name", "from_bus", "to_bus", "l_mh"):
         if key not in ln:
             raise GridError(f"{where} is missing field {key!r}")
-    # the signs of r_ohm and l_mh are checked by Grid, which names the line
+    # the ranges of r_ohm and l_mh are checked by Line, which names the line
     r = _num(ln.get("r_ohm", 0.0), f"{where}.r_ohm")
     l_mh = _num(ln["l_mh"], f"{where}.l_mh")
     is_open = ln.get("normally_open", False)
     if not isinstance(is_open, bool):
         raise GridError(f"{where}.normally_open={is_open!r}; expected true or false")
-    return Line(
-        name=_str(ln["name"], f"{where}.name"),
-        from_bus=_int(ln["from_bus"], f"{where}.from_bus"),
-        to_bus=_int(ln["to_bus"], f"{where}.to_bus"),
-        l_mh=l_mh, r_ohm=r, normally_open=is_open,
-    )
+    try:
+        return Line(
+            name=_str(ln["name"], f"{where}.name"),
+            from_bus=bus_number(ln["from_bus"], f"{where}.from_bus"),
+            to_bus=bus_number(ln["to_bus"], f"{where}.to_bus"),
+            l_mh=l_mh, r_ohm=r, normally_open=is_open,
+        )
+    except GridError as exc:
+        msg = str(exc)
+        raise GridError(msg if msg.startswith(where) else f"{where}: {msg}") from None
 
 
 def _graphs(data, where: str) -> dict[str, tuple[tuple[int, int], ...]]:
@@ -129,12 +137,15 @@ def _grid_from_dict(data: dict[str, Any], source: str) -> Grid:
         presets[str(pname)] = preset_from_dict(pdata, name=str(pname), where=f"presets.{pname}")
     switchable = data.get("switchable_lines")
     v_base = data.get("v_base_v")
+    n_buses = _int(data["n_buses"], "n_buses")
     return Grid(
         name=_str(data["name"], "name"),
-        n_buses=_int(data["n_buses"], "n_buses"),
+        n_buses=n_buses,
         lines=tuple(lines),
-        inverter_buses=tuple(_int(b, f"inverter_buses[{k}]") for k, b in enumerate(_list(data["inverter_buses"], "inverter_buses"))),
-        load_buses=tuple(_int(b, f"load_buses[{k}]") for k, b in enumerate(_list(data.get("load_buses", []), "load_buses"))),
+        inverter_buses=tuple(bus_number(b, f"inverter_buses[{k}]", n_buses)
+                             for k, b in enumerate(_list(data["inverter_buses"], "inverter_buses"))),
+        load_buses=tuple(bus_number(b, f"load_buses[{k}]", n_buses)
+                         for k, b in enumerate(_list(data.get("load_buses", []), "load_buses"))),
         comm_graphs=graphs,
         default_comm_graph=_str(data.get("default_comm_graph", next(iter(graphs))), "default_comm_graph"),
         f0_hz=_num(data.get("f0_hz", 60.0), "f0_hz"),
@@ -229,8 +240,9 @@ def load_grid(grid: "str | Path | Grid | dict | None" = None) -> Grid:
     if match:
         topology, n, seed = match.group(1), int(match.group(2)), int(match.group(3) or 0)
         if n > MAX_SYNTHETIC_INVERTERS:
-            raise GridError(f"grid {text!r} asks for {n} inverters; synthetic grids have at most "
-                            f"{MAX_SYNTHETIC_INVERTERS}")
+            raise GridError(f"grid {text!r} asks for {n} inverters; synthetic grids by name have at most "
+                            f"{MAX_SYNTHETIC_INVERTERS} (beyond it the env's dense communication-graph matrices "
+                            "take gigabytes: build a larger one with mg_envs.synthetic.synthetic_grid at your own cost)")
         return _synthetic(topology, n, seed)
     path = Path(text)
     if path.suffix == ".json" or path.exists():
@@ -242,4 +254,4 @@ def load_grid(grid: "str | Path | Grid | dict | None" = None) -> Grid:
     )
 
 
-__all__ = ["SYNTHETIC_NAME", "grid_from_dict", "grid_to_dict", "load_grid", "shipped_grids"]
+__all__ = ["MAX_SYNTHETIC_INVERTERS", "SYNTHETIC_NAME", "grid_from_dict", "grid_to_dict", "load_grid", "shipped_grids"]

@@ -43,9 +43,13 @@ MAX_EVENTS = 10_000
 MAX_WINDOWS = 10_000
 
 
-def _show(value: Any) -> str:
+def show(value: Any) -> str:
+    """``repr(value)``, cut to 80 characters (a value in an error message)."""
     text = repr(value)
     return text if len(text) <= 80 else text[:77] + "..."
+
+
+_show = show
 
 
 def number(value: Any, where: str, error: type[Exception] = ValueError, *, minimum: float | None = None,
@@ -146,6 +150,16 @@ def pair(value: Any, where: str, error: type[Exception] = ValueError, *, whole: 
     if lo > hi:
         raise error(f"{where}={_show(list(value))}; expected low <= high")
     return lo, hi
+
+
+def edge(value: Any, where: str, error: type[Exception] = ValueError) -> tuple[int, int]:
+    """``value`` as an undirected edge ``(low, high)`` of two integers, written in either order
+    (``[2, 1]`` is ``(1, 2)``, as in a grid's communication graphs); the ends are checked against
+    the inverters by the caller, which knows them."""
+    if not (isinstance(value, (list, tuple)) and len(value) == 2):
+        raise error(f"{where}={_show(value)}; expected an [inverter, inverter] pair")
+    a, b = (integer(x, f"{where}[{k}]", error) for k, x in enumerate(value))
+    return (a, b) if a <= b else (b, a)
 
 
 def numbers(value: Any, where: str, error: type[Exception] = ValueError, **bounds) -> "float | tuple[float, ...]":

@@ -10,6 +10,7 @@ from __future__ import annotations
 import copy
 import datetime
 import json
+import math
 import re
 from pathlib import Path
 
@@ -119,18 +120,36 @@ ANY_VALUE = st.one_of(
     st.text(max_size=4), st.complex_numbers(max_magnitude=10), st.none(),
     st.lists(st.floats(-3, 3), max_size=3), st.just(np.array([np.nan], np.float32)),
     st.floats(-5, 5).map(lambda x: np.array([x], np.float32)), st.floats(-5, 5).map(np.float64),
+    # numpy counts timedelta64 as an integer; ints and longdoubles beyond the float64 range
+    st.integers(-3, 3).map(np.timedelta64), st.integers(1000, 3000).map(lambda k: 2**k),
+    st.sampled_from([np.longdouble("1e4000"), np.array([np.longdouble("-1e400")]), np.datetime64(1, "s")]),
 )
 
 
 def is_real(x) -> bool:
     """Whether ``x`` is a real number (or a list/array of them): what an env may accept as actions."""
-    if isinstance(x, (bool, np.bool_)):
+    if isinstance(x, (bool, np.bool_, np.timedelta64, np.datetime64)):
         return False
     if isinstance(x, (int, float, np.integer, np.floating)):
-        return True
+        try:
+            return math.isfinite(float(x))  # and within the float64 range
+        except OverflowError:
+            return False
     if isinstance(x, np.ndarray):
-        return x.dtype.kind in "iuf"
+        return x.dtype.kind in "iuf" and all(is_real(y) for y in x.reshape(-1).tolist())
     return isinstance(x, list) and all(is_real(y) for y in x)
+
+
+def shape(x):
+    try:
+        return np.shape(x)
+    except ValueError:  # ragged
+        return None
+
+
+def valid_agent_action(x) -> bool:
+    """What a PettingZoo agent's action must be accepted as: a finite real of shape () or (1,)."""
+    return is_real(x) and shape(x) in ((), (1,))
 
 
 @BUDGET
@@ -144,11 +163,12 @@ def test_any_action_is_simulated_finitely_or_refused_without_a_state_change(valu
     try:
         obs, rewards, term, trunc, infos = env.step(acts)
     except ActionError as exc:
+        assert not valid_agent_action(value)  # refusing a valid action would fail here: not everything is refused
         assert f"agent {agent!r}" in str(exc)
         assert np.array_equal(env.core.v, before[0]) and np.array_equal(env.core.steps, before[1])
         assert np.array_equal(env.core.clip_total, before[2])
         return
-    assert is_real(value)  # accepted: a real number, never "0.5", True or a complex number
+    assert valid_agent_action(value)  # accepted: a real number, never "0.5", True or a complex number
     x = float(np.asarray(value, dtype=float).reshape(-1)[0])
     assert np.isfinite(x)
     assert all(np.isfinite(o).all() for o in obs.values())
@@ -166,6 +186,7 @@ def test_any_vector_action_is_simulated_or_refused_naming_row_and_agent(actions)
     try:
         obs, *_ = vec.step(a)
     except ActionError as exc:
+        assert not is_real(actions)  # ten finite reals must be taken
         assert re.search(r"action for row [01], agent 'inverter_[1-5]'", str(exc))
         assert vec.core.steps.tolist() == [0, 0] and vec.core.clip_total.sum() == 0
         return
@@ -181,6 +202,7 @@ def test_any_gymnasium_action_is_simulated_or_refused_without_a_state_change(val
     try:
         obs, reward, terminated, truncated, info = env.step(value)
     except ActionError:
+        assert not (is_real(value) and shape(value) == (5,))  # five finite reals must be taken
         assert env.core.steps.tolist() == [0] and env.core.clip_total.sum() == 0
         return
     assert is_real(value) and np.isfinite(obs).all() and np.isfinite(reward) and env.core.steps.tolist() == [1]
@@ -196,10 +218,11 @@ def test_any_aec_action_is_taken_or_refused_at_its_own_step(values):
         try:
             aec.step(value)
         except ActionError as exc:
+            assert not valid_agent_action(value)
             assert f"agent {agent!r}" in str(exc) and aec.agent_selection == agent
             aec.step(np.zeros(1, np.float32))  # the same agent acts again, validly
         else:
-            assert is_real(value)
+            assert valid_agent_action(value)
     assert aec.unwrapped.core.steps.tolist() == [1] and aec.agent_selection == "inverter_1"
     assert np.isfinite(aec.last()[0]).all()
 
@@ -572,6 +595,37 @@ def test_the_linear_stiffness_model_equals_finite_differences_and_its_bound_hold
     np.testing.assert_allclose(model(g, b), exact, rtol=1e-8)
     bounded = model(g, b, enough=1e9)  # every answer a Gershgorin bound: never below the truth
     assert np.all(bounded >= exact * (1 - 1e-9)) and np.all(bounded <= 2.0 * exact)
+
+
+@pytest.mark.parametrize("grid", [None, "small6", "synthetic_ring_8"])
+def test_the_stiffness_models_change_of_basis_is_the_three_operand_product_to_1e_12(grid):
+    """The slopes in the eigenvector basis, W^-1 S_k W, as two batched products (O(n^5)) equal the
+    three-operand einsum they replace (O(n^6), 20 s at 15 inverters) to 1e-12 of their size."""
+    from mg_envs.substep import StiffnessModel
+
+    core = MicrogridCore(1, grid=grid, scenario="random_train", network="dense")
+    ref = core._network(core.substeps.initial)
+    model = StiffnessModel(core.n_inv, core.params, core.phasor, (ref[0], ref[1]))
+    n = core.n_inv
+    _, w = np.linalg.eig(model._jac(model.y_ref[None])[0])
+    slopes = model.slopes.reshape(-1, 3 * n, 3 * n)
+    before = np.einsum("ij,kjl,lm->kim", np.linalg.inv(w), slopes, w).reshape(2 * n * n, -1)
+    scale = np.abs(before).max()
+    assert np.abs(model.slopes_w_re - before.real).max() <= 1e-12 * scale
+    assert np.abs(model.slopes_w_im - before.imag).max() <= 1e-12 * scale
+
+
+def test_a_trip_scenario_on_a_15_inverter_grid_keeps_its_trajectory_with_the_fast_stiffness_model():
+    """cigre_mv with faults/random_train runs on the dense network (trips) and checks its network
+    changes with the stiffness model (15 inverters); its trajectory hash was recorded with the
+    three-operand einsum, before the change of basis became two batched products."""
+    import sys
+
+    sys.path.insert(0, str(Path(__file__).parent))
+    from test_trajectory_hashes import trajectory_hash
+
+    assert trajectory_hash("cigre_mv", "faults/random_train", "default", "phasor", 2) == \
+        "4850282b7890d1e50d70cfdb3d42f3e08426a96d364a48785a525e42ad7ca28c"
 
 
 def load_grid_inverter_buses(name: str) -> list[int]:

@@ -237,3 +237,104 @@ def test_paper_grid_on_the_sparse_network_agrees_with_its_dense_default(scenario
         runs[core.network] = np.array([(core.step(a), core.v[0].copy())[1] for a in actions])
     assert set(runs) == {"dense", "sparse"}
     assert np.abs(runs["dense"] - runs["sparse"]).max() <= 1e-9
+
+
+# --------------------------------------------------------------------------- cost of construction
+def _connected(n, edges):
+    parent = list(range(n + 1))
+
+    def find(x):
+        while parent[x] != x:
+            parent[x] = parent[parent[x]]
+            x = parent[x]
+        return x
+
+    for a, b in edges:
+        parent[find(a)] = find(b)
+    return len({find(k) for k in range(1, n + 1)}) == 1
+
+
+@pytest.mark.parametrize("n", [3, 5, 64, 65, 300, 5000])
+def test_random_connected_graphs_are_connected_with_the_extra_edges_asked_for(n):
+    from mg_envs.schedule import random_connected_edges
+
+    pairs = n * (n - 1) // 2
+    for seed in range(4):
+        for extra in (0, 1, 7, 10**9):
+            if extra == 10**9 and n > 300:
+                continue  # the complete graph of 5000 inverters is 12.5 million edges
+            edges = random_connected_edges(n, extra, np.random.default_rng(seed))
+            assert edges == random_connected_edges(n, extra, np.random.default_rng(seed))  # seeded
+            assert list(edges) == sorted(set(edges)) and all(1 <= a < b <= n for a, b in edges)
+            assert len(edges) == min(n - 1 + extra, pairs) and _connected(n, edges)
+
+
+def test_the_extra_edges_of_a_large_graph_are_uniform_over_the_missing_pairs():
+    """Beyond DENSE_EDGE_DRAW_MAX_INVERTERS the extra edges are drawn pair by pair: each inverter is
+    an end of the one extra edge with probability 2/n, as with the permutation of missing pairs."""
+    from mg_envs.schedule import DENSE_EDGE_DRAW_MAX_INVERTERS, random_connected_edges
+
+    n, draws = DENSE_EDGE_DRAW_MAX_INVERTERS + 6, 4000
+    counts = np.zeros(n + 1)
+    for seed in range(draws):
+        rng = np.random.default_rng(seed)
+        tree = set(random_connected_edges(n, 0, np.random.default_rng(seed)))
+        (extra,) = set(random_connected_edges(n, 1, rng)) - tree
+        counts[list(extra)] += 1
+    expected = 2 * draws / n
+    chi2 = float(((counts[1:] - expected) ** 2 / expected).sum())
+    assert chi2 < 130  # chi-square with n - 1 = 69 degrees of freedom: p < 1e-5 beyond 130
+    assert counts[1:].min() > 0
+
+
+@needs_numba
+def test_auto_network_keeps_every_shipped_grid_and_builds_few_inverters_on_many_buses_by_a_sparse_lu():
+    from mg_envs.core import auto_network
+    from mg_envs.grid import Grid, Line
+    from mg_envs.network import (DENSE_SOLVE_MAX_BUSES, admittance_matrix, kron_reduce, load_admittances,
+                                 reduce_network)
+
+    assert auto_network(SPARSE_MIN_INVERTERS, True) == "sparse" and auto_network(9, True) == "dense"
+    assert auto_network(500, False) == "dense"  # no numba, the numpy backend or trips
+    expected = {"ieee14_paper": "dense", "small6": "dense", "cigre_lv": "sparse", "ieee33": "sparse", "cigre_mv": "sparse"}
+    assert sorted(expected) == shipped_grids()
+    for name, network in expected.items():
+        assert MicrogridCore(1, grid=name, scenario="random_train").network == network
+    for n, network in ((3, "dense"), (9, "dense"), (10, "sparse"), (40, "sparse")):
+        assert MicrogridCore(1, grid=f"synthetic_feeder_{n}", scenario="random_train").network == network
+    # few inverters on many buses: the dense network, its reduction by a sparse LU equal to the dense solve
+    n_buses = 2 * DENSE_SOLVE_MAX_BUSES
+    lines = tuple(Line(f"L{k}", k, k + 1, 0.5 + 0.01 * (k % 7), 0.05) for k in range(1, n_buses)) + \
+        (Line("tie", 7, n_buses - 7, 2.0, 0.1, normally_open=True),)
+    chain = Grid(name="chain", n_buses=n_buses, lines=lines, inverter_buses=(1, n_buses // 2, n_buses),
+                 load_buses=tuple(range(1, n_buses + 1)), comm_graphs={"line": ((1, 2), (2, 3))}, default_comm_graph="line")
+    rng = np.random.default_rng(0)
+    for closed in (chain.normally_closed(), np.ones(chain.n_lines, bool), rng.random(chain.n_lines) > 0.01):
+        p, q = rng.uniform(0, 50, n_buses), rng.uniform(-10, 20, n_buses)
+        red = reduce_network(chain, closed, p, q, 169.7)
+        y = admittance_matrix(chain, closed, load_admittances(p, q, 169.7))
+        alive = energized_buses(chain, closed)
+        inv = np.array(chain.inverter_buses) - 1
+        elim = np.flatnonzero(alive & ~np.isin(np.arange(n_buses), inv))
+        exact = kron_reduce(y, inv, elim)
+        assert np.abs(red.y_red - exact).max() <= 1e-10 * np.abs(exact).max()
+    sc = {"name": "chain", "duration_s": 1.0, "initial": {"loads": {"default": {"p_w": 30.0, "q_var": 10.0}}},
+          "events": [{"t_s": 0.5, "kind": "line", "lines": ["tie"], "status": "closed"}]}
+    auto, sparse = MicrogridCore(1, grid=chain, scenario=sc), MicrogridCore(1, grid=chain, scenario=sc, network="sparse")
+    assert auto.network == "dense" and sparse.network == "sparse" and auto.n_sub == sparse.n_sub
+    for core in (auto, sparse):
+        core.reset_row(0, seed=0)
+        for _ in range(10):
+            core.step(np.full((1, 3), 0.3))
+    np.testing.assert_allclose(auto.v, sparse.v, rtol=0, atol=1e-9 * float(auto.v_ref.max()))
+
+
+def test_the_largest_synthetic_name_is_accepted_and_one_more_is_refused_by_name():
+    from mg_envs.errors import GridError
+    from mg_envs.grid_io import MAX_SYNTHETIC_INVERTERS
+
+    grid = load_grid(f"synthetic_meshed_{MAX_SYNTHETIC_INVERTERS}_seed1")
+    assert grid.n_inverters == MAX_SYNTHETIC_INVERTERS and grid.n_buses == 2 * MAX_SYNTHETIC_INVERTERS
+    with pytest.raises(GridError, match=rf"asks for {MAX_SYNTHETIC_INVERTERS + 1} inverters; synthetic grids by "
+                                        rf"name have at most {MAX_SYNTHETIC_INVERTERS}"):
+        load_grid(f"synthetic_meshed_{MAX_SYNTHETIC_INVERTERS + 1}_seed1")
