@@ -150,11 +150,25 @@ def lift_codes(observables) -> np.ndarray:
 
 
 # ----------------------------------------------------------------------------- the kernel
+# per-inverter constants (columns of ``consts``)
+_C_SCALE_V, _C_SCALE_VNBR, _C_OBS_V_REF, _C_V_REF, _C_U_MAX, _C_U_LO, _C_U_HI, _C_Q_SLACK, _C_GAIN, _C_SCALE_DEG = range(10)
+# per (row, inverter) state (last axis of ``state``)
+_S_U, _S_OFF_V, _S_OFF_N, _S_PRED_V, _S_PRED_N, _S_HAS_PRED, _S_DEGREE, _S_NEED = range(8)
+
+
 @numba.njit(cache=True, nogil=True)
-def _dmpc_rows(r0, r1, obs, lift, decode, ca, cb, map_l, map_u, bounds, map_q, j0, kind_ok, a, gain,
-               offset_free, tol, max_iter, kind, state, n_fail, status, iterations, actions):
-    """Rows r0..r1-1: ``state[row, i] = [u, off_v, off_n, pred_v, pred_n, has_pred]``;
-    ``decode[i] = [scale_v, scale_vnbr, obs_v_ref, v_ref, u_max]``; ``bounds[i] = [u_min, u_max, q_slack]``."""
+def _dmpc_rows(r0, r1, obs, consts, lift, ca, cb, map_l, map_u, a, map_q, free, j0, kind_ok, kind_table,
+               offset_free, tol, max_iter, state, kind, todo, n_fail, status, iterations, actions):
+    """One control step of rows r0..r1-1 for the entries with ``todo`` set (cleared when done).
+
+    An entry whose degree changed to one without a factored kind is left ``todo`` with the
+    degree in ``state[..., _S_NEED]`` and its state untouched: the caller factors it and calls again.
+
+    ``free[kind] d`` is the unconstrained minimiser over the inputs with zero slacks and its
+    voltage-box rows (``[u*; Gamma_v u*]``); when that point satisfies every constraint it is the
+    QP's optimum (the slacks' multipliers, q_slack >= 0, are dual feasible) and the active-set
+    solver is not called: the dual method's own first iterate, at less cost.
+    """
     n_inv, n_lift, h = obs.shape[1], lift.shape[1], map_l.shape[1]
     n, m = 2 * h, 4 * h
     J = np.empty((n, n))
@@ -171,20 +185,31 @@ def _dmpc_rows(r0, r1, obs, lift, decode, ca, cb, map_l, map_u, bounds, map_q, j
     dv = np.empty(n_lift + 6)
     for row in range(r0, r1):
         for i in range(n_inv):
-            st = state[row, i]
+            if todo[row, i] == 0:
+                continue
+            st, c = state[row, i], consts[i]
             if obs[row, i, _I_DEG] < 0:  # tripped: not computed, as DistributedPolicy
                 actions[row, i] = 0.0
-                status[row, i], iterations[row, i] = OFF, 0
+                status[row, i], iterations[row, i], todo[row, i] = OFF, 0, 0
                 continue
-            u_max = decode[i, 4]
-            v = np.float64(obs[row, i, _I_V]) * decode[i, 0] + decode[i, 2]
-            vbar = np.float64(obs[row, i, _I_VNBR]) * decode[i, 1] + decode[i, 2]
+            v = np.float64(obs[row, i, _I_V]) * c[_C_SCALE_V] + c[_C_OBS_V_REF]
+            vbar = np.float64(obs[row, i, _I_VNBR]) * c[_C_SCALE_VNBR] + c[_C_OBS_V_REF]
             if not (math.isfinite(v) and math.isfinite(vbar)):
                 n_fail[row, i] += 1
-                st[5] = 0.0
-                status[row, i], iterations[row, i] = NON_FINITE, 0
-                actions[row, i] = st[0] / u_max
+                st[_S_HAS_PRED] = 0.0
+                status[row, i], iterations[row, i], todo[row, i] = NON_FINITE, 0, 0
+                actions[row, i] = st[_S_U] / c[_C_U_MAX]
                 continue
+            degree = np.float64(obs[row, i, _I_DEG]) * c[_C_SCALE_DEG]
+            if degree != st[_S_DEGREE] and math.isfinite(degree):
+                degree = np.rint(degree)
+                if degree != st[_S_DEGREE]:
+                    k_new = kind_table[i, int(degree)] if degree < kind_table.shape[1] else -1
+                    if k_new < 0:
+                        st[_S_NEED] = degree
+                        continue
+                    st[_S_DEGREE], kind[row, i] = degree, k_new
+            todo[row, i] = 0
             for t in range(n_lift):
                 code, power = lift[i, t, 0], lift[i, t, 1]
                 if code == 0:
@@ -200,15 +225,16 @@ def _dmpc_rows(r0, r1, obs, lift, decode, ca, cb, map_l, map_u, bounds, map_q, j
                     dv[t] = e * e if power == 2 else e**power
                 else:
                     dv[t] = v * v if power == 2 else v**power
-            if offset_free and st[5] != 0.0:
-                ev, en = v - st[3], vbar - st[4]
-                if gain[i] < 1.0:
-                    st[1] += gain[i] * (ev - st[1])
-                    st[2] += gain[i] * (en - st[2])
+            if offset_free and st[_S_HAS_PRED] != 0.0:
+                ev, en = v - st[_S_PRED_V], vbar - st[_S_PRED_N]
+                if c[_C_GAIN] < 1.0:
+                    st[_S_OFF_V] += c[_C_GAIN] * (ev - st[_S_OFF_V])
+                    st[_S_OFF_N] += c[_C_GAIN] * (en - st[_S_OFF_N])
                 else:
-                    st[1], st[2] = ev, en
-            dv[n_lift], dv[n_lift + 1], dv[n_lift + 2] = st[1], st[2], decode[i, 3]
-            dv[n_lift + 3], dv[n_lift + 4], dv[n_lift + 5] = st[0], 0.0, 1.0
+                    st[_S_OFF_V], st[_S_OFF_N] = ev, en
+            # d = [psi0, offset, offset_n, v_ref, u_prev, u_target, 1] (baselines.qp's solve_fast)
+            dv[n_lift], dv[n_lift + 1], dv[n_lift + 2] = st[_S_OFF_V], st[_S_OFF_N], c[_C_V_REF]
+            dv[n_lift + 3], dv[n_lift + 4], dv[n_lift + 5] = st[_S_U], 0.0, 1.0
             check = 0.0
             for t in range(n_lift + 5):
                 check += dv[t]
@@ -218,29 +244,46 @@ def _dmpc_rows(r0, r1, obs, lift, decode, ca, cb, map_l, map_u, bounds, map_q, j
             elif not kind_ok[k]:
                 code_st, its = NOT_CONVEX, 0
             else:
-                for j in range(h):
-                    acc_q, acc_l, acc_u = 0.0, 0.0, 0.0
+                feasible = True
+                for j in range(2 * h):
+                    acc = 0.0
                     for t in range(n_lift + 6):
-                        acc_q += map_q[k, j, t] * dv[t]
+                        acc += free[k, j, t] * dv[t]
+                    x[j] = acc  # u* (j < h), then Gamma_v u*
+                for j in range(h):
+                    acc_l, acc_u = 0.0, 0.0
+                    for t in range(n_lift + 6):
                         acc_l += map_l[i, j, t] * dv[t]
                         acc_u += map_u[i, j, t] * dv[t]
-                    q[j], q[h + j] = acc_q, bounds[i, 2]
-                    lo[j], hi[j] = bounds[i, 0], bounds[i, 1]
-                    lo[h + j], hi[h + j] = acc_l, INF_BOUND
-                    lo[2 * h + j], hi[2 * h + j] = -INF_BOUND, acc_u
-                    lo[3 * h + j], hi[3 * h + j] = 0.0, INF_BOUND
-                code_st, its = gi_solve(j0[k], a[i], q, lo, hi, x, J, R, dw, zw, rw, mult, active, tol, max_iter)
+                    lo[h + j], hi[2 * h + j] = acc_l, acc_u
+                    if (x[j] < c[_C_U_LO] - tol or x[j] > c[_C_U_HI] + tol
+                            or x[h + j] < acc_l - tol or x[h + j] > acc_u + tol):
+                        feasible = False
+                if feasible:
+                    code_st, its = SOLVED, 0
+                else:
+                    for j in range(h):
+                        acc_q = 0.0
+                        for t in range(n_lift + 6):
+                            acc_q += map_q[k, j, t] * dv[t]
+                        q[j], q[h + j] = acc_q, c[_C_Q_SLACK]
+                        lo[j], hi[j] = c[_C_U_LO], c[_C_U_HI]
+                        hi[h + j] = INF_BOUND
+                        lo[2 * h + j] = -INF_BOUND
+                        lo[3 * h + j], hi[3 * h + j] = 0.0, INF_BOUND
+                    code_st, its = gi_solve(j0[k], a[i], q, lo, hi, x, J, R, dw, zw, rw, mult, active, tol, max_iter)
             status[row, i], iterations[row, i] = code_st, its
+            u_max = c[_C_U_MAX]
             if code_st == SOLVED:
-                st[0] = min(max(x[0], -u_max), u_max)
+                st[_S_U] = min(max(x[0], -u_max), u_max)
             else:
                 n_fail[row, i] += 1
             pv, pn = 0.0, 0.0
             for t in range(n_lift):
                 pv += ca[i, 0, t] * dv[t]
                 pn += ca[i, 1, t] * dv[t]
-            st[3], st[4], st[5] = pv + cb[i, 0] * st[0], pn + cb[i, 1] * st[0], 1.0
-            actions[row, i] = st[0] / u_max
+            st[_S_PRED_V], st[_S_PRED_N], st[_S_HAS_PRED] = pv + cb[i, 0] * st[_S_U], pn + cb[i, 1] * st[_S_U], 1.0
+            actions[row, i] = st[_S_U] / u_max
 
 
 # ----------------------------------------------------------------------------- the policy
@@ -283,19 +326,22 @@ class BatchedKoopmanDmpc:
         self.agents = context.agents
         self._controllers = ctrls
         n_inv = len(ctrls)
-        self._decode = np.array([[t.scale_v, t.scale_vnbr, t.obs_v_ref, t.v_ref, t.u_max] for t in terms])
-        self._scale_degree = np.array([t.scale_degree for t in terms])
+        qps = [condensed_qp_terms(c.qp) for c in ctrls]
+        self._consts = np.zeros((n_inv, 10))
+        for i, (t, qp) in enumerate(zip(terms, qps)):
+            self._consts[i, [_C_SCALE_V, _C_SCALE_VNBR, _C_OBS_V_REF, _C_V_REF, _C_U_MAX]] = (
+                t.scale_v, t.scale_vnbr, t.obs_v_ref, t.v_ref, t.u_max)
+            self._consts[i, [_C_U_LO, _C_U_HI, _C_Q_SLACK, _C_GAIN, _C_SCALE_DEG]] = (
+                qp.u_min, qp.u_max, qp.q_slack, t.gain, t.scale_degree)
         self._ca = np.stack([t.ca for t in terms])
         self._cb = np.stack([t.cb for t in terms])
-        self._gain = np.array([t.gain for t in terms])
         self._offset_free = terms[0].offset_free
-        qps = [condensed_qp_terms(c.qp) for c in ctrls]
         self._map_l = np.stack([t.map_l for t in qps])
         self._map_u = np.stack([t.map_u for t in qps])
         self._a = np.stack([t.a for t in qps])
-        self._bounds = np.array([[t.u_min, t.u_max, t.q_slack] for t in qps])
-        self._kinds: dict[tuple[int, float], int] = {}
+        self._kind_table = np.full((n_inv, n_inv), -1, dtype=np.int64)  # degrees 0..N-1 (grown if needed)
         self._map_q = np.zeros((0, *qps[0].map_q.shape))
+        self._free = np.zeros((0, 2 * self.horizon, qps[0].map_q.shape[1]))
         self._j0 = np.zeros((0, *qps[0].p.shape))
         self._kind_ok = np.zeros(0, dtype=np.bool_)
         self._initial_degree = np.array([t.degree for t in terms])
@@ -303,9 +349,9 @@ class BatchedKoopmanDmpc:
         self._max_iter = 4 * (2 * self.horizon + 8 * self.horizon)
         self.n_envs = int(n_envs)
         shape = (self.n_envs, n_inv)
-        self.degree = np.empty(shape)
         self._kind_of = np.empty(shape, dtype=np.int64)
-        self._state = np.empty((*shape, 6))
+        self._state = np.zeros((*shape, 8))
+        self._todo = np.ones(shape, dtype=np.uint8)
         self.n_failures = np.zeros(shape, dtype=np.int64)
         self.last_status = np.zeros(shape, dtype=np.int8)
         self.last_iterations = np.zeros(shape, dtype=np.int32)
@@ -319,26 +365,37 @@ class BatchedKoopmanDmpc:
         if rows.size == 0:
             return
         self._failures_before += int(self.n_failures[rows].sum())
-        self.degree[rows] = self._initial_degree
-        self._kind_of[rows] = self._initial_kind
         self._state[rows] = 0.0
+        self._state[rows, :, _S_DEGREE] = self._initial_degree
+        self._kind_of[rows] = self._initial_kind
         self.n_failures[rows] = 0
 
     def _kind(self, i: int, degree: float) -> int:
-        """The kind of inverter ``i`` at ``degree``, factored the first time it is met."""
-        key = (i, degree)
-        k = self._kinds.get(key)
-        if k is None:
+        """The kind of inverter ``i`` at ``degree`` (an integer >= 0), factored the first time it is met."""
+        d = int(degree)
+        if d >= self._kind_table.shape[1]:
+            grown = np.full((self._kind_table.shape[0], d + 1), -1, dtype=np.int64)
+            grown[:, : self._kind_table.shape[1]] = self._kind_table
+            self._kind_table = grown
+        k = int(self._kind_table[i, d])
+        if k < 0:
             qp = self._controllers[i].qp
             if qp.degree != degree:
-                qp.set_degree(degree)
+                qp.set_degree(float(degree))
             t = condensed_qp_terms(qp)
             j0 = factor_hessian(t.p)
-            k = len(self._kinds)
+            k = len(self._kind_ok)
+            h = self.horizon
+            if j0 is None:
+                free = np.zeros((2 * h, t.map_q.shape[1]))
+            else:
+                u_star = -np.linalg.solve(t.p[:h, :h], t.map_q)  # the unconstrained inputs, as a map of d
+                free = np.vstack([u_star, t.a[h : 2 * h, :h] @ u_star])
             self._map_q = np.concatenate([self._map_q, t.map_q[None]])
+            self._free = np.concatenate([self._free, free[None]])
             self._j0 = np.concatenate([self._j0, (np.zeros_like(t.p) if j0 is None else j0)[None]])
             self._kind_ok = np.append(self._kind_ok, j0 is not None)
-            self._kinds[key] = k
+            self._kind_table[i, d] = k
         return k
 
     # -- stepping
@@ -348,7 +405,12 @@ class BatchedKoopmanDmpc:
 
     @property
     def u_v(self) -> np.ndarray:
-        return self._state[:, :, 0].copy()
+        return self._state[:, :, _S_U].copy()
+
+    @property
+    def degree(self) -> np.ndarray:
+        """(n_envs, n_inv) each controller's degree (the one its Hessian is built for)."""
+        return self._state[:, :, _S_DEGREE].copy()
 
     def act_batch(self, observations) -> np.ndarray:
         """Actions (n_envs, n_inv) float32 in [-1, 1] for observations (n_envs, n_inv, OBS_DIM)
@@ -365,29 +427,22 @@ class BatchedKoopmanDmpc:
         if obs.dtype != np.float32:
             obs = obs.astype(np.float32)
         obs = np.ascontiguousarray(obs)
-        self._update_degrees(obs)
         actions = np.empty((self.n_envs, n_inv))
-        with compile_notice("batched Koopman-DMPC kernel"):
-            run_chunks(_dmpc_rows, self.n_envs, obs, self._lift, self._decode, self._ca, self._cb,
-                       self._map_l, self._map_u, self._bounds, self._map_q, self._j0, self._kind_ok, self._a,
-                       self._gain, self._offset_free, self.tol, self._max_iter, self._kind_of, self._state,
-                       self.n_failures, self.last_status, self.last_iterations, actions,
-                       min_items=-(-PARALLEL_MIN // n_inv))
+        self._step(obs, actions)
+        if self._todo.any():  # degrees met for the first time: factor them, then finish those entries
+            for row, i in zip(*np.nonzero(self._todo)):
+                self._kind(int(i), self._state[row, i, _S_NEED])
+            self._step(obs, actions)
+        self._todo.fill(1)
         return actions.astype(np.float32)
 
-    def _update_degrees(self, obs: np.ndarray) -> None:
-        """The controllers' degree logic: a finite, live observation whose degree field (rounded)
-        differs from the inverter's degree changes its Hessian (a new kind when first met)."""
-        degree = obs[:, :, _I_DEG].astype(np.float64) * self._scale_degree
-        live = ~(obs[:, :, _I_DEG] < 0) & np.isfinite(obs[:, :, _I_V]) & np.isfinite(obs[:, :, _I_VNBR])
-        changed = live & np.isfinite(degree) & (degree != self.degree)
-        if not changed.any():
-            return
-        for row, i in zip(*np.nonzero(changed)):
-            new = float(round(degree[row, i]))
-            if new != self.degree[row, i]:
-                self.degree[row, i] = new
-                self._kind_of[row, i] = self._kind(int(i), new)
+    def _step(self, obs: np.ndarray, actions: np.ndarray) -> None:
+        with compile_notice("batched Koopman-DMPC kernel"):
+            run_chunks(_dmpc_rows, self.n_envs, obs, self._consts, self._lift, self._ca, self._cb, self._map_l,
+                       self._map_u, self._a, self._map_q, self._free, self._j0, self._kind_ok, self._kind_table,
+                       self._offset_free, self.tol, self._max_iter, self._state, self._kind_of, self._todo,
+                       self.n_failures, self.last_status, self.last_iterations, actions,
+                       min_items=-(-PARALLEL_MIN // len(self.agents)))
 
     def act(self, observations: dict) -> dict:
         """The :class:`~mg_envs.policy.Policy` face for one PettingZoo env (``n_envs == 1``)."""
