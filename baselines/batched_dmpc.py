@@ -21,12 +21,15 @@ Use with the vector env (``gym.make_vec("mg_envs/Microgrid-v0", num_envs=N)``)::
     policy = batched_koopman_dmpc_policy(preset="paper")
     obs, _ = env.reset(seed=0)
     policy.reset(make_context(env.unwrapped), n_envs=env.num_envs)
+    ended = np.zeros(env.num_envs, dtype=bool)
     while ...:
         obs, rew, term, trunc, info = env.step(policy.act_batch(obs))
-        policy.reset_rows(np.flatnonzero(term | trunc))  # those rows autoreset at the next step
+        policy.reset_rows(ended)  # rows that ended one step ago were autoreset by this step
+        ended = term | trunc
 
-(the reset of a row takes effect at its next ``act_batch``; the action computed in between is
-ignored by the env's next-step autoreset). It is also a :class:`~mg_envs.policy.Policy` for one
+(in Gymnasium's next-step autoreset a row that ends returns its last observation; the step
+after resets it, ignoring its action, and returns the first observation of the new episode: the
+row's controller starts afresh there). It is also a :class:`~mg_envs.policy.Policy` for one
 PettingZoo env (``act`` on the observation dict), registered for ``mg-eval`` as
 ``koopman-dmpc-batched``.
 """
@@ -293,7 +296,10 @@ class BatchedKoopmanDmpc:
     Args:
         bundle: the fitted :class:`~baselines.koopman.KoopmanBundle` (one model per inverter).
         horizon, formulation, controller_kwargs: as :func:`~baselines.koopman_dmpc.koopman_dmpc_policy`.
-        tol: the QP solver's feasibility tolerance (V for the voltage box, V for the inputs).
+        tol: the QP solver's feasibility tolerance (V, for the voltage box and the inputs).
+        max_iter: cap on the active-set changes of one solve (default ``40 H``, far above the
+            ``2 H`` or so a step needs); a solve that reaches it fails (input held, counted).
+        name: the policy's name (default ``koopman-dmpc-batched``, or ``koopman-dmpc-paper-batched``).
 
     Attributes (after :meth:`reset`):
         n_failures: (n_envs, n_inv) int64, failed solves since each row's last reset (each held
@@ -305,8 +311,14 @@ class BatchedKoopmanDmpc:
     """
 
     def __init__(self, bundle: KoopmanBundle, horizon: int = 3, *, formulation: str = "offset_free",
-                 tol: float = 1e-9, name: str | None = None, **controller_kwargs):
+                 tol: float = 1e-9, max_iter: int | None = None, name: str | None = None, **controller_kwargs):
         self._reference = koopman_dmpc_policy(bundle, horizon=horizon, formulation=formulation, **controller_kwargs)
+        if not (isinstance(tol, (int, float)) and not isinstance(tol, bool) and math.isfinite(tol) and tol > 0):
+            raise ValueError(f"tol={tol!r}: expected a finite number > 0 (V)")
+        if max_iter is not None and (isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer))
+                                     or max_iter < 0):
+            raise ValueError(f"max_iter={max_iter!r}: expected an integer >= 0 or None")
+        self.max_iter = 40 * horizon if max_iter is None else int(max_iter)
         self._lift = np.stack([lift_codes(m.observables) for m in bundle.models]) if _same_n_lift(bundle) else None
         self.bundle, self.horizon, self.formulation, self.tol = bundle, horizon, formulation, float(tol)
         self.name = name or ("koopman-dmpc-batched" if formulation == "offset_free" else "koopman-dmpc-paper-batched")
@@ -346,7 +358,6 @@ class BatchedKoopmanDmpc:
         self._kind_ok = np.zeros(0, dtype=np.bool_)
         self._initial_degree = np.array([t.degree for t in terms])
         self._initial_kind = np.array([self._kind(i, d) for i, d in enumerate(self._initial_degree)], dtype=np.int64)
-        self._max_iter = 4 * (2 * self.horizon + 8 * self.horizon)
         self.n_envs = int(n_envs)
         shape = (self.n_envs, n_inv)
         self._kind_of = np.empty(shape, dtype=np.int64)
@@ -440,7 +451,7 @@ class BatchedKoopmanDmpc:
         with compile_notice("batched Koopman-DMPC kernel"):
             run_chunks(_dmpc_rows, self.n_envs, obs, self._consts, self._lift, self._ca, self._cb, self._map_l,
                        self._map_u, self._a, self._map_q, self._free, self._j0, self._kind_ok, self._kind_table,
-                       self._offset_free, self.tol, self._max_iter, self._state, self._kind_of, self._todo,
+                       self._offset_free, self.tol, self.max_iter, self._state, self._kind_of, self._todo,
                        self.n_failures, self.last_status, self.last_iterations, actions,
                        min_items=-(-PARALLEL_MIN // len(self.agents)))
 
