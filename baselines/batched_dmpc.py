@@ -161,12 +161,14 @@ _S_U, _S_OFF_V, _S_OFF_N, _S_PRED_V, _S_PRED_N, _S_HAS_PRED, _S_DEGREE, _S_NEED 
 
 @numba.njit(cache=True, nogil=True)
 def _dmpc_rows(r0, r1, obs, consts, lift, ca, cb, map_l, map_u, a, map_q, free, j0, kind_ok, kind_table,
-               offset_free, tol, max_iter, state, kind, todo, n_fail, status, iterations, actions):
+               offset_free, warm, tol, max_iter, state, kind, todo, n_fail, status, iterations, act_sets, n_act,
+               actions):
     """One control step of rows r0..r1-1 for the entries with ``todo`` set (cleared when done).
 
     An entry whose degree changed to one without a factored kind is left ``todo`` with the
     degree in ``state[..., _S_NEED]`` and its state untouched: the caller factors it and calls again.
 
+    ``act_sets[row, i, :n_act[row, i]]`` is the entry's last active set (the solver's warm start).
     ``free[kind] d`` is the unconstrained minimiser over the inputs with zero slacks and its
     voltage-box rows (``[u*; Gamma_v u*]``); when that point satisfies every constraint it is the
     QP's optimum (the slacks' multipliers, q_slack >= 0, are dual feasible) and the active-set
@@ -180,7 +182,6 @@ def _dmpc_rows(r0, r1, obs, consts, lift, ca, cb, map_l, map_u, a, map_q, free, 
     zw = np.empty(n)
     rw = np.empty(n)
     mult = np.empty(n + 1)
-    active = np.empty(n, dtype=np.int64)
     x = np.empty(n)
     q = np.empty(n)
     lo = np.empty(m)
@@ -243,9 +244,9 @@ def _dmpc_rows(r0, r1, obs, consts, lift, ca, cb, map_l, map_u, a, map_q, free, 
                 check += dv[t]
             k = kind[row, i]
             if not math.isfinite(check):
-                code_st, its = NON_FINITE, 0
+                code_st, its, n_act[row, i] = NON_FINITE, 0, 0
             elif not kind_ok[k]:
-                code_st, its = NOT_CONVEX, 0
+                code_st, its, n_act[row, i] = NOT_CONVEX, 0, 0
             else:
                 feasible = True
                 for j in range(2 * h):
@@ -263,7 +264,7 @@ def _dmpc_rows(r0, r1, obs, consts, lift, ca, cb, map_l, map_u, a, map_q, free, 
                             or x[h + j] < acc_l - tol or x[h + j] > acc_u + tol):
                         feasible = False
                 if feasible:
-                    code_st, its = SOLVED, 0
+                    code_st, its, n_act[row, i] = SOLVED, 0, 0
                 else:
                     for j in range(h):
                         acc_q = 0.0
@@ -274,7 +275,9 @@ def _dmpc_rows(r0, r1, obs, consts, lift, ca, cb, map_l, map_u, a, map_q, free, 
                         hi[h + j] = INF_BOUND
                         lo[2 * h + j] = -INF_BOUND
                         lo[3 * h + j], hi[3 * h + j] = 0.0, INF_BOUND
-                    code_st, its = gi_solve(j0[k], a[i], q, lo, hi, x, J, R, dw, zw, rw, mult, active, tol, max_iter)
+                    code_st, its, n_new = gi_solve(j0[k], a[i], q, lo, hi, x, J, R, dw, zw, rw, mult, act_sets[row, i],
+                                                   n_act[row, i] if warm else 0, tol, max_iter)
+                    n_act[row, i] = n_new if code_st == SOLVED else 0
             status[row, i], iterations[row, i] = code_st, its
             u_max = c[_C_U_MAX]
             if code_st == SOLVED:
@@ -299,6 +302,8 @@ class BatchedKoopmanDmpc:
         tol: the QP solver's feasibility tolerance (V, for the voltage box and the inputs).
         max_iter: cap on the active-set changes of one solve (default ``40 H``, far above the
             ``2 H`` or so a step needs); a solve that reaches it fails (input held, counted).
+        warm_start: start each solve from the entry's last active set (checked; the answer is the
+            same either way, and faster when the bounds bind step after step).
         name: the policy's name (default ``koopman-dmpc-batched``, or ``koopman-dmpc-paper-batched``).
 
     Attributes (after :meth:`reset`):
@@ -306,12 +311,15 @@ class BatchedKoopmanDmpc:
             the last input).
         total_failures: failed solves since :meth:`reset`, every row.
         last_status: (n_envs, n_inv) int8 of the last step (:data:`baselines.batched_qp.STATUS_NAMES`,
-            :data:`OFF` for an inverter that was off); ``last_iterations`` the active-set changes.
+            :data:`OFF` for an inverter that was off); ``last_iterations`` the active-set changes
+            (0 when the last step's active set was still the optimum's), ``last_n_active`` the
+            constraints active at the solution.
         u_v: (n_envs, n_inv) the inputs held (V).
     """
 
     def __init__(self, bundle: KoopmanBundle, horizon: int = 3, *, formulation: str = "offset_free",
-                 tol: float = 1e-9, max_iter: int | None = None, name: str | None = None, **controller_kwargs):
+                 tol: float = 1e-9, max_iter: int | None = None, warm_start: bool = True, name: str | None = None,
+                 **controller_kwargs):
         self._reference = koopman_dmpc_policy(bundle, horizon=horizon, formulation=formulation, **controller_kwargs)
         if not (isinstance(tol, (int, float)) and not isinstance(tol, bool) and math.isfinite(tol) and tol > 0):
             raise ValueError(f"tol={tol!r}: expected a finite number > 0 (V)")
@@ -319,6 +327,9 @@ class BatchedKoopmanDmpc:
                                      or max_iter < 0):
             raise ValueError(f"max_iter={max_iter!r}: expected an integer >= 0 or None")
         self.max_iter = 40 * horizon if max_iter is None else int(max_iter)
+        if not isinstance(warm_start, bool):
+            raise ValueError(f"warm_start={warm_start!r}: expected True or False")
+        self.warm_start = warm_start
         self._lift = np.stack([lift_codes(m.observables) for m in bundle.models]) if _same_n_lift(bundle) else None
         self.bundle, self.horizon, self.formulation, self.tol = bundle, horizon, formulation, float(tol)
         self.name = name or ("koopman-dmpc-batched" if formulation == "offset_free" else "koopman-dmpc-paper-batched")
@@ -363,6 +374,8 @@ class BatchedKoopmanDmpc:
         self._kind_of = np.empty(shape, dtype=np.int64)
         self._state = np.zeros((*shape, 8))
         self._todo = np.ones(shape, dtype=np.uint8)
+        self._act_sets = np.zeros((*shape, 2 * self.horizon), dtype=np.int64)
+        self._n_act = np.zeros(shape, dtype=np.int64)
         self.n_failures = np.zeros(shape, dtype=np.int64)
         self.last_status = np.zeros(shape, dtype=np.int8)
         self.last_iterations = np.zeros(shape, dtype=np.int32)
@@ -379,6 +392,7 @@ class BatchedKoopmanDmpc:
         self._state[rows] = 0.0
         self._state[rows, :, _S_DEGREE] = self._initial_degree
         self._kind_of[rows] = self._initial_kind
+        self._n_act[rows] = 0
         self.n_failures[rows] = 0
 
     def _kind(self, i: int, degree: float) -> int:
@@ -419,6 +433,11 @@ class BatchedKoopmanDmpc:
         return self._state[:, :, _S_U].copy()
 
     @property
+    def last_n_active(self) -> np.ndarray:
+        """(n_envs, n_inv) constraints active at the last step's solution (0: the unconstrained optimum)."""
+        return self._n_act.copy()
+
+    @property
     def degree(self) -> np.ndarray:
         """(n_envs, n_inv) each controller's degree (the one its Hessian is built for)."""
         return self._state[:, :, _S_DEGREE].copy()
@@ -451,8 +470,8 @@ class BatchedKoopmanDmpc:
         with compile_notice("batched Koopman-DMPC kernel"):
             run_chunks(_dmpc_rows, self.n_envs, obs, self._consts, self._lift, self._ca, self._cb, self._map_l,
                        self._map_u, self._a, self._map_q, self._free, self._j0, self._kind_ok, self._kind_table,
-                       self._offset_free, self.tol, self.max_iter, self._state, self._kind_of, self._todo,
-                       self.n_failures, self.last_status, self.last_iterations, actions,
+                       self._offset_free, self.warm_start, self.tol, self.max_iter, self._state, self._kind_of, self._todo,
+                       self.n_failures, self.last_status, self.last_iterations, self._act_sets, self._n_act, actions,
                        min_items=-(-PARALLEL_MIN // len(self.agents)))
 
     def act(self, observations: dict) -> dict:

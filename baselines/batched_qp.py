@@ -62,21 +62,122 @@ def _rotate_columns(J, a, b, c, s):
 
 
 @numba.njit(cache=True, nogil=True)
-def gi_solve(J0, A, q, lo, hi, x, J, R, d, z, r, mult, active, tol, max_iter):
+def _most_violated(A, lo, hi, x, tol):
+    """(side, value) of the most violated constraint side beyond ``tol``, or (-1, 0)."""
+    n, m = A.shape[1], A.shape[0]
+    worst = -tol
+    p = -1
+    for c in range(m):
+        lo_c, hi_c = lo[c], hi[c]
+        if lo_c <= -INF_BOUND and hi_c >= INF_BOUND:
+            continue
+        ax = 0.0
+        for i in range(n):
+            ax += A[c, i] * x[i]
+        if lo_c > -INF_BOUND and ax - lo_c < worst:
+            worst, p = ax - lo_c, c
+        if hi_c < INF_BOUND and hi_c - ax < worst:
+            worst, p = hi_c - ax, m + c
+    return p, worst
+
+
+@numba.njit(cache=True, nogil=True)
+def _try_active_set(J0, A, q, lo, hi, x, B, G, lam, c, active, k, tol):
+    """Is the optimum the point where the sides ``active[:k]`` hold with equality? Solves that
+    equality-constrained QP (``(B'B) lam = b + B'c`` with ``B = J0' N``, ``c = J0' q``,
+    ``x = J0 (B lam - c)``) into ``x`` and accepts it when every multiplier is >= 0 and every
+    constraint holds: then it is the KKT point, the unique optimum."""
+    n, m = A.shape[1], A.shape[0]
+    if k > n:
+        return False
+    for j in range(n):
+        acc = 0.0
+        for i in range(j + 1):
+            acc += J0[i, j] * q[i]
+        c[j] = acc
+    for t in range(k):
+        side = active[t]
+        row = side if side < m else side - m
+        sign = 1.0 if side < m else -1.0
+        b = lo[row] if side < m else -hi[row]
+        if abs(b) >= INF_BOUND:
+            return False
+        for j in range(n):
+            acc = 0.0
+            for i in range(j + 1):
+                acc += J0[i, j] * A[row, i]
+            B[j, t] = sign * acc
+        acc = b
+        for j in range(n):
+            acc += B[j, t] * c[j]
+        lam[t] = acc
+    # Cholesky of B'B (k x k) into G's lower triangle, then solve for lam
+    for a in range(k):
+        for b2 in range(a + 1):
+            acc = 0.0
+            for j in range(n):
+                acc += B[j, a] * B[j, b2]
+            whole = acc
+            for t in range(b2):
+                acc -= G[a, t] * G[b2, t]
+            if a == b2:
+                if acc <= 1e-12 * whole:
+                    return False  # dependent sides: not an active set the dual method keeps
+                G[a, a] = math.sqrt(acc)
+            else:
+                G[a, b2] = acc / G[b2, b2]
+    for a in range(k):
+        acc = lam[a]
+        for t in range(a):
+            acc -= G[a, t] * lam[t]
+        lam[a] = acc / G[a, a]
+    scale = 0.0
+    for a in range(k - 1, -1, -1):
+        acc = lam[a]
+        for t in range(a + 1, k):
+            acc -= G[t, a] * lam[t]
+        lam[a] = acc / G[a, a]
+        scale += abs(lam[a])
+    for a in range(k):
+        if lam[a] < -1e-12 * (1.0 + scale):
+            return False
+    for j in range(n):
+        acc = -c[j]
+        for t in range(k):
+            acc += B[j, t] * lam[t]
+        c[j] = acc
+    for i in range(n):
+        acc = 0.0
+        for j in range(i, n):
+            acc += J0[i, j] * c[j]
+        x[i] = acc
+    p, _ = _most_violated(A, lo, hi, x, tol)
+    return p < 0
+
+
+@numba.njit(cache=True, nogil=True)
+def gi_solve(J0, A, q, lo, hi, x, J, R, d, z, r, mult, active, n_warm, tol, max_iter):
     """Solve one QP ``min 1/2 x'Px + q'x, lo <= A x <= hi`` with ``J0 = L^-T``, ``P = L L'``.
 
     ``x`` (n,) receives the solution; ``J`` (n, n), ``R`` (n, n), ``d``, ``z``, ``r`` (n,),
-    ``mult`` (n + 1,) and ``active`` (n,) int64 are workspace. Constraint sides are numbered
-    ``c < m`` for ``A_c x >= lo_c`` and ``m + c`` for ``-A_c x >= -hi_c``. Returns
-    ``(status, iterations)``; the iterations count the constraints added or dropped.
+    ``mult`` (n + 1,) are workspace; ``active`` (n,) int64 receives the active constraint
+    sides, numbered ``c < m`` for ``A_c x >= lo_c`` and ``m + c`` for ``-A_c x >= -hi_c``.
+    With ``n_warm > 0``, ``active[:n_warm]`` is a guess (the last solve's active set): when it
+    is the optimum's, that is checked and returned without iterating. Returns
+    ``(status, iterations, n_active)``; the iterations count the constraints added or dropped.
     """
     n, m = A.shape[1], A.shape[0]
     for i in range(n):
         if not math.isfinite(q[i]):
-            return NON_FINITE, 0
+            return NON_FINITE, 0, 0
     for c in range(m):
         if math.isnan(lo[c]) or math.isnan(hi[c]) or lo[c] >= INF_BOUND or hi[c] <= -INF_BOUND:
-            return NON_FINITE, 0
+            return NON_FINITE, 0, 0
+    if n_warm > 0 and _try_active_set(J0, A, q, lo, hi, x, J, R, d, z, active, n_warm, tol):
+        for i in range(n):
+            if not math.isfinite(x[i]):
+                return NON_FINITE, 0, 0
+        return SOLVED, 0, n_warm
     # unconstrained minimum x = -J0 J0' q (J0 upper triangular)
     for j in range(n):
         acc = 0.0
@@ -93,24 +194,12 @@ def gi_solve(J0, A, q, lo, hi, x, J, R, d, z, r, mult, active, tol, max_iter):
     iterations = 0
     while True:
         # step 1: the most violated constraint side
-        worst = -tol
-        p = -1
-        for c in range(m):
-            lo_c, hi_c = lo[c], hi[c]
-            if lo_c <= -INF_BOUND and hi_c >= INF_BOUND:
-                continue
-            ax = 0.0
-            for i in range(n):
-                ax += A[c, i] * x[i]
-            if lo_c > -INF_BOUND and ax - lo_c < worst:
-                worst, p = ax - lo_c, c
-            if hi_c < INF_BOUND and hi_c - ax < worst:
-                worst, p = hi_c - ax, m + c
+        p, worst = _most_violated(A, lo, hi, x, tol)
         if p < 0:
             for i in range(n):
                 if not math.isfinite(x[i]):
-                    return NON_FINITE, iterations
-            return SOLVED, iterations
+                    return NON_FINITE, iterations, n_act
+            return SOLVED, iterations, n_act
         sign = 1.0 if p < m else -1.0
         row = p if p < m else p - m
         slack = worst  # n_p' x - b_p < 0
@@ -118,7 +207,7 @@ def gi_solve(J0, A, q, lo, hi, x, J, R, d, z, r, mult, active, tol, max_iter):
         # step 2: move towards satisfying constraint p, dropping constraints whose multiplier hits 0
         while True:
             if iterations >= max_iter:
-                return MAX_ITER, iterations
+                return MAX_ITER, iterations, n_act
             iterations += 1
             total = 0.0
             for j in range(n):
@@ -148,7 +237,7 @@ def gi_solve(J0, A, q, lo, hi, x, J, R, d, z, r, mult, active, tol, max_iter):
                         t_partial, k_drop = ratio, j
             t_full = -slack / zz if zz > DEPENDENT * total else math.inf
             if t_full == math.inf and t_partial == math.inf:
-                return INFEASIBLE, iterations
+                return INFEASIBLE, iterations, n_act
             t = min(t_full, t_partial)
             if t_full < math.inf:
                 for i in range(n):
@@ -193,7 +282,8 @@ def gi_solve(J0, A, q, lo, hi, x, J, R, d, z, r, mult, active, tol, max_iter):
 
 
 @numba.njit(cache=True, nogil=True)
-def _solve_range(i0, i1, kinds, J0s, As, ok, q, lo, hi, x, status, iterations, tol, max_iter):
+def _solve_range(i0, i1, kinds, J0s, As, ok, q, lo, hi, x, status, iterations, active_sets, n_active, warm, tol,
+                 max_iter):
     n = q.shape[1]
     J = np.empty((n, n))
     R = np.empty((n, n))
@@ -201,15 +291,16 @@ def _solve_range(i0, i1, kinds, J0s, As, ok, q, lo, hi, x, status, iterations, t
     z = np.empty(n)
     r = np.empty(n)
     mult = np.empty(n + 1)
-    active = np.empty(n, dtype=np.int64)
     for k in range(i0, i1):
         kind = kinds[k]
         if not ok[kind]:
-            status[k], iterations[k] = NOT_CONVEX, 0
+            status[k], iterations[k], n_active[k] = NOT_CONVEX, 0, 0
             x[k, :] = np.nan
             continue
-        st, it = gi_solve(J0s[kind], As[kind], q[k], lo[k], hi[k], x[k], J, R, d, z, r, mult, active, tol, max_iter)
+        st, it, n_act = gi_solve(J0s[kind], As[kind], q[k], lo[k], hi[k], x[k], J, R, d, z, r, mult, active_sets[k],
+                                 n_active[k] if warm else 0, tol, max_iter)
         status[k], iterations[k] = st, it
+        n_active[k] = n_act if st == SOLVED else 0
         if st != SOLVED:
             x[k, :] = np.nan
 
@@ -281,12 +372,14 @@ class BatchSolution(NamedTuple):
     Attributes:
         x: solutions (n_qp, n); rows that failed are all nan.
         status: (n_qp,) int8 codes, names in :data:`STATUS_NAMES` (0 is solved).
-        iterations: (n_qp,) constraints added or dropped.
+        iterations: (n_qp,) constraints added or dropped (0 when the last active set was taken).
+        n_active: (n_qp,) constraint sides active at the solution.
     """
 
     x: np.ndarray
     status: np.ndarray
     iterations: np.ndarray
+    n_active: np.ndarray
 
     @property
     def ok(self) -> np.ndarray:
@@ -307,9 +400,14 @@ class BatchedDenseQp:
         n_vars, n_cons: problem sizes (n, m).
         tol: a constraint counts as violated beyond this (its own units).
         max_iter: cap on constraint additions and drops per problem (default ``4 (n + 2 m)``).
+        warm_start: try each problem's last active set first (problem ``k`` of this call against
+            problem ``k`` of the last call with as many problems): in an MPC loop it is usually
+            still the optimum's, which is then checked and taken without iterating. The answer
+            is the same either way.
     """
 
-    def __init__(self, n_vars: int, n_cons: int, *, tol: float = 1e-9, max_iter: int | None = None):
+    def __init__(self, n_vars: int, n_cons: int, *, tol: float = 1e-9, max_iter: int | None = None,
+                 warm_start: bool = True):
         for name, value in (("n_vars", n_vars), ("n_cons", n_cons)):
             if isinstance(value, bool) or not isinstance(value, (int, np.integer)) or value < (1 if name == "n_vars" else 0):
                 raise ValueError(f"expected {name} as an integer >= {1 if name == 'n_vars' else 0} but found {value!r}")
@@ -324,6 +422,11 @@ class BatchedDenseQp:
         self._A = np.zeros((4, self.n_cons, self.n_vars))
         self._ok = np.zeros(4, dtype=np.bool_)
         self.n_kinds = 0
+        if not isinstance(warm_start, bool):
+            raise ValueError(f"expected warm_start as True or False but found {warm_start!r}")
+        self.warm_start = warm_start
+        self._active = np.zeros((0, self.n_vars), dtype=np.int64)
+        self._n_active = np.zeros(0, dtype=np.int64)
 
     def add_kind(self, P: np.ndarray, A: np.ndarray) -> int:
         """Factor ``P`` (n, n) and store it with ``A`` (m, n); returns the kind's index.
@@ -373,7 +476,11 @@ class BatchedDenseQp:
         x = np.empty((n_qp, self.n_vars))
         status = np.empty(n_qp, dtype=np.int8)
         iterations = np.empty(n_qp, dtype=np.int32)
+        warm = self.warm_start and len(self._n_active) == n_qp
+        if not warm:
+            self._active = np.zeros((n_qp, self.n_vars), dtype=np.int64)
+            self._n_active = np.zeros(n_qp, dtype=np.int64)
         with compile_notice("batched QP solver"):
             run_chunks(_solve_range, n_qp, kinds, self._J0, self._A, self._ok, arrays["q"], arrays["l"], arrays["u"],
-                       x, status, iterations, self.tol, self.max_iter)
-        return BatchSolution(x, status, iterations)
+                       x, status, iterations, self._active, self._n_active, warm, self.tol, self.max_iter)
+        return BatchSolution(x, status, iterations, self._n_active.copy())

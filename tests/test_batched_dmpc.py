@@ -137,6 +137,26 @@ def test_random_qps_with_active_bounds_equal_tight_osqp_and_satisfy_kkt():
     assert sol.iterations.max() >= 3
 
 
+def test_a_warm_start_from_the_last_active_sets_gives_the_cold_answers():
+    """The last active sets are only a guess, checked before they are taken: on new data the
+    answers equal a cold solver's; on the same data again no iteration is needed."""
+    rng = np.random.default_rng(4)
+    warm, P, A, kinds, q, l, u = random_feasible_qps(rng)
+    cold = BatchedDenseQp(5, 8, warm_start=False)
+    for Pk, Ak in zip(P, A):
+        cold.add_kind(Pk, Ak)
+    first = warm.solve(kinds, q, l, u)
+    assert first.n_active.max() >= 3
+    q2 = q + rng.normal(scale=2.0, size=q.shape)
+    second, reference = warm.solve(kinds, q2, l, u), cold.solve(kinds, q2, l, u)
+    assert second.ok.all() and reference.ok.all()
+    np.testing.assert_allclose(second.x, reference.x, rtol=0, atol=1e-10)
+    np.testing.assert_array_equal(second.n_active, reference.n_active)
+    again = warm.solve(kinds, q2, l, u)
+    assert (again.iterations == 0).all() and reference.iterations.max() >= 3
+    np.testing.assert_allclose(again.x, reference.x, rtol=0, atol=1e-10)
+
+
 def test_the_parallel_path_gives_the_serial_answers():
     rng = np.random.default_rng(2)
     solver, _, _, kinds, q, l, u = random_feasible_qps(rng, n_qp=600)
@@ -278,7 +298,7 @@ def test_actions_equal_the_osqp_controllers_on_nmpc_compare_with_the_box_active(
     while env.agents:
         a, b = reference.act(obs), batched.act(obs)
         worst = max(worst, max(abs(float(a[k][0]) - float(b[k][0])) for k in a))
-        active.append(batched.last_iterations.max())
+        active.append(batched.last_n_active.max())
         obs, *_ = env.step(a)
     assert len(active) == 300 and np.mean(np.array(active) >= 1) > 0.9 and max(active) >= 5
     assert worst <= ACTION_ATOL and batched.total_failures == 0
@@ -358,7 +378,8 @@ def test_a_non_finite_observation_is_counted_for_its_row_and_inverter_and_holds_
 
 def test_failed_solves_hold_the_last_input_and_are_counted_per_row_and_inverter():
     """A voltage box above V_ref binds at every step; with the solver capped at zero active-set
-    changes every solve then fails: the inputs stay where they were, every failure counted."""
+    changes (and no warm start to take the last active set from) every solve then fails: the
+    inputs stay where they were, every failure counted."""
     box = dict(v_min_v=170.0, v_max_v=171.0)
     env = MicrogridVectorEnv(num_envs=2, scenario="load_step", preset="paper")
     obs, _ = env.reset(seed=0)
@@ -367,8 +388,8 @@ def test_failed_solves_hold_the_last_input_and_are_counted_per_row_and_inverter(
     for _ in range(10):
         last = policy.act_batch(obs)
         obs, *_ = env.step(last)
-    assert policy.total_failures == 0 and (policy.last_iterations >= 1).all()
-    policy.max_iter = 0
+    assert policy.total_failures == 0 and (policy.last_n_active >= 1).all()
+    policy.max_iter, policy.warm_start = 0, False
     for k in range(15):
         act = policy.act_batch(obs)
         np.testing.assert_array_equal(act, last)

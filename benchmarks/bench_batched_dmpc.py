@@ -1,0 +1,470 @@
+"""Batched Koopman-DMPC against the per-inverter OSQP path: QP solvers, accuracy, throughput in the loop.
+
+Three sections, printed as one JSON object (``--out FILE`` also writes it):
+
+* ``qp_libraries``: the controller's own QPs (the condensed QP with the soft-box slack, recorded
+  from closed-loop runs of the OSQP controller: load_step stressed, line_switch paper,
+  comm_change stressed) at H_p = 3 and 10, ``free`` as the closed loop gives them and ``box``
+  with the voltage bounds moved to nmpc_compare's 170-171 V so that they bind. Batch sizes 5,
+  320 and 6400: each entry of a batch follows one inverter's recorded sequence, so warm starts
+  see the next step's problem. Time per QP includes the Python that updates the batch through
+  the solver's API (a loop of per-problem updates for proxsuite, one call per problem for daqp
+  and quadprog; the stacked arrays that are the API of the two batched solvers are filled
+  before the clock starts). Solvers: ``batched_gi`` (:class:`baselines.batched_qp.BatchedDenseQp`,
+  warm-started from each problem's last active set), ``osqp`` (the controller's own
+  ``CondensedMpcQp.solve_fast``, one problem per inverter, sequential), and where installed
+  ``proxsuite`` (dense ``BatchQP`` + ``solve_in_parallel``), ``daqp``, ``quadprog`` (one call
+  per QP), ``qpax`` (JAX, ``vmap`` + ``jit``). ``max_u_error_v``: worst |u_0 - u_0 of batched_gi|.
+* ``accuracy``: max |action difference| between the batched policy and the per-inverter
+  OSQP controllers, step by step along the OSQP policy's trajectory (paper scenarios at
+  H_p = 3, both presets; nmpc_compare with its controller block, models fitted at T_s = 0.01 s;
+  random_test rows).
+* ``loop``: agent-steps per second with the policy in the loop (vector env step + policy), on
+  the paper grid and on ``synthetic_feeder_100`` (random_test, ``--agents`` agents per step),
+  beside the vector env alone (random actions) and the per-inverter OSQP policy through the
+  PettingZoo env, trial by trial in turn so that all see the same load. Wall and process CPU
+  time (all threads); the target is >= 2e5 agent-steps/s with the batched DMPC in the loop.
+
+The feeder's Koopman models are not shipped: they are fitted once (minutes) and kept in
+``--models-dir`` (default: a folder in the system's temp dir). Timings depend on the machine
+and its load: the JSON records both. Run::
+
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_batched_dmpc.py --out benchmarks/results_batched_dmpc.json
+    PYTHONPATH=. python benchmarks/bench_batched_dmpc.py --quick          # a check of the wiring
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numba
+import numpy as np
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import gymnasium as gym  # noqa: E402
+
+import mg_envs  # noqa: E402
+from baselines.batched_dmpc import BatchedKoopmanDmpc, condensed_qp_terms  # noqa: E402
+from baselines.batched_qp import BatchedDenseQp  # noqa: E402
+from baselines.koopman import (  # noqa: E402
+    KoopmanBundle,
+    bundle_filename,
+    grid_identification_options,
+    identify,
+    load_bundle,
+)
+from baselines.koopman_dmpc import koopman_dmpc_policy  # noqa: E402
+from baselines.qp import CondensedMpcQp  # noqa: E402
+from mg_envs.grid import load_grid  # noqa: E402
+from mg_envs.microgrid_v0 import parallel_env  # noqa: E402
+from mg_envs.policy import make_context  # noqa: E402
+
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+from bench_dmpc import load_average, machine_info  # noqa: E402  (the same machine record as the OSQP timing)
+
+TARGET_AGENT_STEPS_PER_S = 2e5
+BATCH_SIZES = (5, 320, 6400)
+FEEDER = "synthetic_feeder_100"
+BOX_V = (170.0, 171.0)  # nmpc_compare's box
+
+
+def log(msg: str) -> None:
+    print(f"[bench_batched_dmpc {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+# ----------------------------------------------------------------------------- the QPs
+def record_qps(horizon: int, n_steps: int) -> list[list[tuple]]:
+    """Per (scenario, inverter): the sequence of (qp, d, P, A, q, l, u) the OSQP controller solved."""
+    sequences: dict[tuple, list] = {}
+    original = CondensedMpcQp.solve_fast
+    key = [None]  # the scenario being run
+
+    def spy(self, psi0, v_ref, u_prev, offset=0.0, offset_n=0.0, u_target=0.0):
+        t = condensed_qp_terms(self)
+        d = np.array([*psi0, offset, offset_n, v_ref, u_prev, u_target, 1.0])
+        h = self.horizon
+        q = np.concatenate([t.map_q @ d, np.full(h, t.q_slack)])
+        lo = np.concatenate([np.full(h, t.u_min), t.map_l @ d, np.full(h, -np.inf), np.zeros(h)])
+        hi = np.concatenate([np.full(h, t.u_max), np.full(h, np.inf), t.map_u @ d, np.full(h, np.inf)])
+        sequences.setdefault((key[0], id(self)), []).append(
+            ((psi0, v_ref, u_prev, offset, offset_n), t.p, t.a, q, lo, hi, self))
+        return original(self, psi0, v_ref, u_prev, offset, offset_n, u_target)
+
+    CondensedMpcQp.solve_fast = spy
+    try:
+        for scenario, preset in (("load_step", "stressed"), ("line_switch", "paper"), ("comm_change", "stressed")):
+            key[0] = scenario
+            env = parallel_env(scenario=scenario, preset=preset, max_cycles=n_steps)
+            obs, _ = env.reset(seed=0)
+            policy = koopman_dmpc_policy(preset=preset, horizon=horizon)
+            policy.reset(make_context(env))
+            while env.agents:
+                obs, *_ = env.step(policy.act(obs))
+    finally:
+        CondensedMpcQp.solve_fast = original
+    return list(sequences.values())
+
+
+def with_box(lo: np.ndarray, hi: np.ndarray, h: int, v_ref: float, v_min: float, v_max: float):
+    """Bounds of the same QP with the soft box moved to BOX_V (the rows hold v_min/max - v_free)."""
+    lo, hi = lo.copy(), hi.copy()
+    lo[h : 2 * h] += BOX_V[0] - v_min
+    hi[2 * h : 3 * h] += BOX_V[1] - v_max
+    return lo, hi
+
+
+def qp_library_bench(horizon: int, quick: bool) -> dict:
+    seqs = record_qps(horizon, 30 if quick else 100)
+    n_t = min(len(s) for s in seqs)
+    out = {"horizon": horizon, "n_vars": 2 * horizon, "n_constraint_rows": 4 * horizon,
+           "recorded_sequences": len(seqs), "steps_per_sequence": n_t}
+    h = horizon
+    for variant in ("free", "box"):
+        # instance (j, t): sequence j % n_seq at step t; the QP's P and A are its kind
+        insts = []
+        for s in seqs:
+            qp = s[0][6]
+            rows = []
+            for args, P, A, q, lo, hi, _ in s[:n_t]:
+                if variant == "box":
+                    lo, hi = with_box(lo, hi, h, args[1], qp.v_min, qp.v_max)
+                rows.append((P, A, q, lo, hi))
+            insts.append(rows)
+        res = {}
+        for size in BATCH_SIZES[:2] if quick else BATCH_SIZES:
+            steps = 3 if size >= 6400 else 6
+            seq_of = np.arange(size) % len(insts)
+            shift = np.arange(size) // len(insts)
+            batch = [[insts[seq_of[j]][(t + shift[j]) % n_t] for j in range(size)] for t in range(steps + 1)]
+            res[str(size)] = solvers_on(batch, h)
+            log(f"H_p={h} {variant} batch {size}: " + ", ".join(
+                f"{k} {v['us_per_qp']:.3g} us" for k, v in res[str(size)].items() if "us_per_qp" in v))
+        out[variant] = res
+    out["osqp_controller_us_per_qp"] = osqp_controller_time(seqs, n_t)
+    return out
+
+
+def solvers_on(batch: list[list[tuple]], h: int) -> dict:
+    """Each solver over the steps of ``batch`` (step 0 is a warm-up); us per QP, worst u_0 error."""
+    size, n = len(batch[0]), 2 * h
+    out = {}
+    # ours: kinds = distinct (P, A) objects
+    solver = BatchedDenseQp(n, 4 * h)
+    kind_of: dict[int, int] = {}
+    kinds = np.empty((len(batch), size), dtype=np.int64)
+    for t, step in enumerate(batch):
+        for j, (P, A, *_rest) in enumerate(step):
+            k = kind_of.get(id(P))
+            if k is None:
+                k = kind_of[id(P)] = solver.add_kind(P, A)
+            kinds[t, j] = k
+    times, ref = [], []
+    for t, step in enumerate(batch):
+        q, lo, hi = (np.array([e[c] for e in step]) for c in (2, 3, 4))  # its API: arrays, filled by the caller
+        t0 = time.perf_counter()
+        sol = solver.solve(kinds[t], q, lo, hi)
+        times.append(time.perf_counter() - t0)
+        ref.append(sol.x[:, 0])
+    out["batched_gi"] = {"us_per_qp": 1e6 * float(np.median(times[1:])) / size,
+                         "failures": int((~sol.ok).sum()), "max_iterations": int(sol.iterations.max())}
+    for name, run in (("proxsuite", _proxsuite), ("daqp", _daqp), ("quadprog", _quadprog), ("qpax", _qpax)):
+        try:
+            t_per, u0 = run(batch, h)
+        except ImportError as exc:
+            out[name] = {"skipped": f"not installed ({exc.name or exc})"}
+            continue
+        err = max(float(np.nanmax(np.abs(u0[t] - ref[t]))) for t in range(len(batch)))
+        out[name] = {"us_per_qp": 1e6 * t_per / size, "max_u_error_v": err}
+    return out
+
+
+def _proxsuite(batch, h):
+    from proxsuite import proxqp
+
+    n, m = 2 * h, 4 * h
+    qps = proxqp.dense.BatchQP()
+    for P, A, q, lo, hi in batch[0]:
+        qp = qps.init_qp_in_place(n, 0, m)
+        qp.settings.eps_abs, qp.settings.eps_rel = 1e-9, 0.0
+        qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
+        qp.init(P, q, None, None, A, np.maximum(lo, -1e20), np.minimum(hi, 1e20))
+    handles = [qps.get(j) for j in range(len(batch[0]))]  # after every insert: the vector does not move again
+    proxqp.dense.solve_in_parallel(qps, numba.config.NUMBA_NUM_THREADS)
+    times, u0 = [], [np.array([hd.results.x[0] for hd in handles])]
+    for step in batch[1:]:
+        t0 = time.perf_counter()
+        for hd, (P, A, q, lo, hi) in zip(handles, step):
+            hd.update(g=q, l=np.maximum(lo, -1e20), u=np.minimum(hi, 1e20))
+        proxqp.dense.solve_in_parallel(qps, numba.config.NUMBA_NUM_THREADS)
+        times.append(time.perf_counter() - t0)
+        u0.append(np.array([hd.results.x[0] for hd in handles]))
+    return float(np.median(times)), u0
+
+
+def _daqp(batch, h):
+    from ctypes import c_int
+
+    import daqp
+
+    sense = np.zeros(4 * h, dtype=c_int)
+    times, u0 = [], []
+    for step in batch:
+        t0 = time.perf_counter()
+        xs = [daqp.solve(P, q, A, np.minimum(hi, 1e30), np.maximum(lo, -1e30), sense)[0] for P, A, q, lo, hi in step]
+        times.append(time.perf_counter() - t0)
+        u0.append(np.array([x[0] for x in xs]))
+    return float(np.median(times[1:])), u0
+
+
+def _quadprog(batch, h):
+    import quadprog
+
+    # C' x >= b over the finite sides: u >= u_min, -u >= -u_max, V + s >= lo, -(V - s) >= -hi, s >= 0
+    times, u0, prepared = [], [], {}
+    for step in batch:
+        t0 = time.perf_counter()
+        xs = []
+        for P, A, q, lo, hi in step:
+            if id(P) not in prepared:
+                C = np.vstack([A[:h], -A[:h], A[h : 2 * h], -A[2 * h : 3 * h], A[3 * h :]]).T.copy()
+                prepared[id(P)] = (P.copy(), C)
+            G, C = prepared[id(P)]
+            b = np.concatenate([lo[:h], -hi[:h], lo[h : 2 * h], -hi[2 * h : 3 * h], lo[3 * h :]])
+            xs.append(quadprog.solve_qp(G, -q, C, b, 0)[0])
+        times.append(time.perf_counter() - t0)
+        u0.append(np.array([x[0] for x in xs]))
+    return float(np.median(times[1:])), u0
+
+
+def _qpax(batch, h):
+    import jax
+    import jax.numpy as jnp
+    import qpax
+
+    jax.config.update("jax_enable_x64", True)
+    n = 2 * h
+    solve = jax.jit(jax.vmap(lambda P, q, G, g: qpax.solve_qp(P, q, jnp.zeros((0, n)), jnp.zeros(0), G, g,
+                                                               solver_tol=1e-8)[0]))
+    times, u0 = [], []
+    for step in batch:
+        P, A, q, lo, hi = (np.array([e[c] for e in step]) for c in range(5))
+        G = np.concatenate([-A[:, :h], A[:, :h], -A[:, h : 2 * h], A[:, 2 * h : 3 * h], -A[:, 3 * h :]], axis=1)
+        g = np.concatenate([-lo[:, :h], hi[:, :h], -lo[:, h : 2 * h], hi[:, 2 * h : 3 * h], -lo[:, 3 * h :]], axis=1)
+        t0 = time.perf_counter()
+        x = np.asarray(solve(P, q, G, g))
+        times.append(time.perf_counter() - t0)
+        u0.append(x[:, 0])
+    return float(np.median(times[1:])), u0
+
+
+def osqp_controller_time(seqs, n_t: int) -> float:
+    """The controller's own OSQP call (solve_fast, warm-started along each recorded sequence), us per QP."""
+    total, count = 0.0, 0
+    for s in seqs:
+        qp = s[0][6]
+        for args, *_ in s[:n_t]:
+            t0 = time.perf_counter()
+            qp.solve_fast(*args)
+            total += time.perf_counter() - t0
+            count += 1
+    return 1e6 * total / count
+
+
+# ----------------------------------------------------------------------------- accuracy
+def accuracy(quick: bool) -> dict:
+    out = {}
+    scenarios = [("load_step", "paper"), ("load_step", "stressed")] if quick else [
+        (sc, preset) for sc in ("load_step", "line_switch", "comm_change") for preset in ("paper", "stressed")]
+    for sc, preset in scenarios:
+        out[f"{sc}/{preset}"] = _compare(sc, preset, load_bundle(preset), {"horizon": 3})
+    if not quick:
+        from mg_envs.scenarios import load_scenario
+
+        block = dict(load_scenario("nmpc_compare").controller)
+        for preset in ("paper", "stressed"):
+            bundle = identify(preset, control_period_s=0.01)
+            out[f"nmpc_compare/{preset}"] = _compare("nmpc_compare", preset, bundle, block)
+    for seed in ((0,) if quick else (0, 1, 2, 3, 4)):
+        out[f"random_test/paper/seed{seed}"] = _compare("random_test", "paper", load_bundle("paper"), {"horizon": 3},
+                                                        seed=seed)
+    log("accuracy: " + ", ".join(f"{k} {v['max_abs_action_diff']:.2g}" for k, v in out.items()))
+    return out
+
+
+def _compare(scenario, preset, bundle, block, seed=0) -> dict:
+    settings = dict(block)
+    horizon = int(settings.pop("horizon", 3))
+    env = parallel_env(scenario=scenario, preset=preset)
+    obs, _ = env.reset(seed=seed)
+    reference = koopman_dmpc_policy(bundle, horizon=horizon, **settings)
+    batched = BatchedKoopmanDmpc(bundle, horizon, **settings)
+    reference.reset(make_context(env))
+    batched.reset(make_context(env))
+    worst, steps, active = 0.0, 0, 0
+    while env.agents:
+        a, b = reference.act(obs), batched.act(obs)
+        worst = max(worst, max(abs(float(a[k][0]) - float(b[k][0])) for k in a))
+        active += int((batched.last_iterations > 0).sum())
+        obs, *_ = env.step(a)
+        steps += 1
+    return {"max_abs_action_diff": worst, "steps": steps, "horizon": horizon,
+            "qps_with_active_bounds": active, "failures_batched": batched.total_failures,
+            "failures_osqp": reference.n_failures}
+
+
+# ----------------------------------------------------------------------------- throughput
+def feeder_bundle(models_dir: Path) -> KoopmanBundle:
+    grid = load_grid(FEEDER)
+    try:
+        return load_bundle(None, grid=FEEDER)
+    except FileNotFoundError:
+        pass
+    path = models_dir / bundle_filename("paper", "paper+const", grid.name)
+    if path.is_file():
+        return load_bundle(str(path))
+    log(f"fitting the Koopman models of {FEEDER} (once; kept in {path})")
+    t0 = time.perf_counter()
+    bundle = identify(None, **grid_identification_options(FEEDER))
+    models_dir.mkdir(parents=True, exist_ok=True)
+    bundle.save(path)
+    log(f"fitted in {time.perf_counter() - t0:.0f} s")
+    return bundle
+
+
+def loop_bench(grid: str | None, bundle: KoopmanBundle, agents: int, steps: int, trials: int) -> dict:
+    n_inv = len(bundle.models)
+    rows = max(1, round(agents / n_inv))
+    kw = {} if grid is None else {"grid": grid}
+    env = gym.make_vec(mg_envs.ENV_ID, num_envs=rows, scenario="random_test", **kw)
+    plain = gym.make_vec(mg_envs.ENV_ID, num_envs=rows, scenario="random_test", **kw)
+    obs, _ = env.reset(seed=0)
+    plain.reset(seed=0)
+    policy = BatchedKoopmanDmpc(bundle, 3)
+    t0 = time.perf_counter()
+    policy.reset(make_context(env.unwrapped), n_envs=rows)
+    setup_s = time.perf_counter() - t0
+    random_actions = np.random.default_rng(0).uniform(-1, 1, (8, rows, n_inv)).astype(np.float32)
+    state = {"obs": obs, "ended": np.zeros(rows, dtype=bool), "k": 0}
+
+    def dmpc_trial():
+        t_policy = 0.0
+        c0, t0 = time.process_time(), time.perf_counter()
+        for _ in range(steps):
+            t1 = time.perf_counter()
+            a = policy.act_batch(state["obs"])
+            t_policy += time.perf_counter() - t1
+            state["obs"], _, term, trunc, _ = env.step(a)
+            policy.reset_rows(state["ended"])
+            state["ended"] = term | trunc
+        return time.perf_counter() - t0, time.process_time() - c0, t_policy
+
+    def env_trial():
+        c0, t0 = time.process_time(), time.perf_counter()
+        for _ in range(steps):
+            state["k"] += 1
+            plain.step(random_actions[state["k"] % 8])
+        return time.perf_counter() - t0, time.process_time() - c0
+
+    dmpc_trial()  # warm-up (compiles on a first run)
+    env_trial()
+    d_runs, e_runs = [], []
+    for _ in range(trials):
+        d_runs.append(dmpc_trial())
+        e_runs.append(env_trial())
+    agent_steps = rows * n_inv * steps
+    wall = float(np.median([r[0] for r in d_runs]))
+    out = {
+        "grid": load_grid(grid).name, "n_inverters": n_inv, "num_envs": rows, "agents_per_step": rows * n_inv,
+        "steps_per_trial": steps, "trials": trials, "policy_setup_s": round(setup_s, 3),
+        "dmpc_loop_agent_steps_per_s": agent_steps / wall,
+        "dmpc_loop_agent_steps_per_cpu_s": agent_steps / float(np.median([r[1] for r in d_runs])),
+        "policy_us_per_agent_step": 1e6 * float(np.median([r[2] for r in d_runs])) / agent_steps,
+        "env_alone_agent_steps_per_s": agent_steps / float(np.median([r[0] for r in e_runs])),
+        "env_alone_agent_steps_per_cpu_s": agent_steps / float(np.median([r[1] for r in e_runs])),
+        "solver_failures": policy.total_failures,
+        "qps_with_active_bounds_last_step": int((policy.last_iterations > 0).sum()),
+    }
+    out.update(osqp_loop(grid, bundle, trials))
+    out["speedup_over_osqp_loop"] = out["dmpc_loop_agent_steps_per_s"] / out["osqp_loop_agent_steps_per_s"]
+    out["target_met"] = out["dmpc_loop_agent_steps_per_s"] >= TARGET_AGENT_STEPS_PER_S
+    log(f"{out['grid']}: batched DMPC in the loop {out['dmpc_loop_agent_steps_per_s']:.3g} agent-steps/s "
+        f"(env alone {out['env_alone_agent_steps_per_s']:.3g}, OSQP loop {out['osqp_loop_agent_steps_per_s']:.3g})")
+    return out
+
+
+def osqp_loop(grid, bundle, trials) -> dict:
+    """The per-inverter OSQP policy through the PettingZoo env: one episode per trial."""
+    kw = {} if grid is None else {"grid": grid}
+    walls, cpus, n = [], [], 0
+    for trial in range(max(1, trials)):
+        env = parallel_env(scenario="random_test", **kw)
+        obs, _ = env.reset(seed=trial)
+        policy = koopman_dmpc_policy(bundle, horizon=3)
+        policy.reset(make_context(env))
+        steps = 0
+        c0, t0 = time.process_time(), time.perf_counter()
+        while env.agents:
+            obs, *_ = env.step(policy.act(obs))
+            steps += 1
+        walls.append(time.perf_counter() - t0)
+        cpus.append(time.process_time() - c0)
+        n = steps * len(bundle.models)
+    return {"osqp_loop_agent_steps_per_s": n / float(np.median(walls)),
+            "osqp_loop_agent_steps_per_cpu_s": n / float(np.median(cpus)), "osqp_loop_agent_steps_per_trial": n}
+
+
+def library_versions() -> dict:
+    from importlib import metadata
+
+    versions = {"numba": numba.__version__}
+    for name in ("proxsuite", "daqp", "quadprog", "qpax", "jax"):
+        try:
+            versions[name] = metadata.version(name)
+        except metadata.PackageNotFoundError:
+            versions[name] = None
+    return versions
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--quick", action="store_true", help="fewer sizes, steps and scenarios: a check of the wiring")
+    parser.add_argument("--agents", type=int, default=6400, help="agents per vector step in the loop (default 6400)")
+    parser.add_argument("--steps", type=int, default=200, help="vector steps per loop trial (default 200: two episodes)")
+    parser.add_argument("--trials", type=int, default=3)
+    parser.add_argument("--skip", action="append", default=[], choices=["qp_libraries", "accuracy", "loop"])
+    parser.add_argument("--models-dir", type=Path, default=Path(tempfile.gettempdir()) / "mg_envs_koopman_models")
+    parser.add_argument("--out", type=Path, help="also write the JSON to this file")
+    args = parser.parse_args(argv)
+    steps, trials = (20, 1) if args.quick else (args.steps, args.trials)
+    load_before, t0 = load_average(), time.perf_counter()
+    out: dict = {"benchmark": "batched_koopman_dmpc", "generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+                 "quick": args.quick, "numba_threads": numba.config.NUMBA_NUM_THREADS,
+                 "target_agent_steps_per_s": TARGET_AGENT_STEPS_PER_S}
+    if "qp_libraries" not in args.skip:
+        out["qp_libraries"] = [qp_library_bench(h, args.quick) for h in (3, 10)]
+    if "accuracy" not in args.skip:
+        out["accuracy"] = accuracy(args.quick)
+    if "loop" not in args.skip:
+        loops = [loop_bench(None, load_bundle("paper"), args.agents, steps, trials)]
+        loops.append(loop_bench(FEEDER, feeder_bundle(args.models_dir), args.agents, steps, trials))
+        out["loop"] = loops
+        out["target_met"] = all(r["target_met"] for r in loops)
+    out.update({"machine": {**machine_info(), **library_versions()}, "load_average_before": load_before, "load_average_after": load_average(),
+                "wall_time_s": round(time.perf_counter() - t0, 1)})
+    text = json.dumps(out, indent=1, default=float)
+    print(text)
+    if args.out:
+        args.out.write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
