@@ -189,9 +189,9 @@ def gi_solve(J0, A, q, lo, hi, x, J, R, d, z, r, mult, active, n_warm, tol, max_
         for j in range(i, n):
             acc += J0[i, j] * d[j]
         x[i] = -acc
-    J[:, :] = J0
     n_act = 0
     iterations = 0
+    copied = False  # J starts as J0, copied only once a constraint is violated
     while True:
         # step 1: the most violated constraint side
         p, worst = _most_violated(A, lo, hi, x, tol)
@@ -200,6 +200,9 @@ def gi_solve(J0, A, q, lo, hi, x, J, R, d, z, r, mult, active, n_warm, tol, max_
                 if not math.isfinite(x[i]):
                     return NON_FINITE, iterations, n_act
             return SOLVED, iterations, n_act
+        if not copied:
+            J[:, :] = J0
+            copied = True
         sign = 1.0 if p < m else -1.0
         row = p if p < m else p - m
         slack = worst  # n_p' x - b_p < 0
