@@ -199,10 +199,15 @@ def _proxsuite(batch, h):
     handles = [qps.get(j) for j in range(len(batch[0]))]  # after every insert: the vector does not move again
     proxqp.dense.solve_in_parallel(qps, numba.config.NUMBA_NUM_THREADS)
     times, u0 = [], [np.array([hd.results.x[0] for hd in handles])]
+    hessian = [id(e[0]) for e in batch[0]]
     for step in batch[1:]:
         t0 = time.perf_counter()
-        for hd, (P, A, q, lo, hi) in zip(handles, step):
-            hd.update(g=q, l=np.maximum(lo, -1e20), u=np.minimum(hi, 1e20))
+        for j, (hd, (P, A, q, lo, hi)) in enumerate(zip(handles, step)):
+            if id(P) != hessian[j]:  # the inverter's degree changed: a new Hessian
+                hessian[j] = id(P)
+                hd.update(H=P, g=q, l=np.maximum(lo, -1e20), u=np.minimum(hi, 1e20))
+            else:
+                hd.update(g=q, l=np.maximum(lo, -1e20), u=np.minimum(hi, 1e20))
         proxqp.dense.solve_in_parallel(qps, numba.config.NUMBA_NUM_THREADS)
         times.append(time.perf_counter() - t0)
         u0.append(np.array([hd.results.x[0] for hd in handles]))

@@ -72,6 +72,8 @@ STEPS = (
          (f"{B}/bench_scale.py", "--quick", "--sizes", "5,100", "--out", "{tmp}/results_scale.json")),
     Step("dmpc", (f"{B}/bench_dmpc.py", "--out", _r("dmpc")),
          (f"{B}/bench_dmpc.py", "--horizons", "3", "--repeats", "1", "--out", "{tmp}/results_dmpc.json")),
+    Step("batched-dmpc", (f"{B}/bench_batched_dmpc.py", "--out", _r("batched_dmpc")),
+         (f"{B}/bench_batched_dmpc.py", "--quick", "--out", "{tmp}/results_batched_dmpc.json")),
     Step("policies", (f"{B}/bench_policies.py", "--out", _r("policies")),
          (f"{B}/bench_policies.py", "--steps", "50", "--presets", "paper", "--out", "{tmp}/results_policies.json")),
     Step("controllers", (f"{B}/bench_controllers.py", "--out", _r("controllers")),
