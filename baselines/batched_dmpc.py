@@ -320,6 +320,8 @@ class BatchedKoopmanDmpc:
     def __init__(self, bundle: KoopmanBundle, horizon: int = 3, *, formulation: str = "offset_free",
                  tol: float = 1e-9, max_iter: int | None = None, warm_start: bool = True, name: str | None = None,
                  **controller_kwargs):
+        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
+            raise ValueError(f"horizon={horizon!r}: expected an integer >= 1 (control steps)")
         self._reference = koopman_dmpc_policy(bundle, horizon=horizon, formulation=formulation, **controller_kwargs)
         if not (isinstance(tol, (int, float)) and not isinstance(tol, bool) and math.isfinite(tol) and tol > 0):
             raise ValueError(f"tol={tol!r}: expected a finite number > 0 (V)")

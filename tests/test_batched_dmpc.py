@@ -332,6 +332,21 @@ def test_actions_equal_the_osqp_controllers_row_by_row_on_random_test(seed):
     assert batched.total_failures == sum(r.n_failures for r in refs) == 0
 
 
+@pytest.mark.parametrize("scenario", ["faults/trip", "faults/noise", "faults/link_loss"])
+def test_fault_scenarios_through_rollout_act_like_the_osqp_controllers(scenario):
+    """Closed loop (each policy drives its own episode): a tripped inverter is not computed and
+    acts 0 while it is off (faults/trip: inverter 2 from t = 3 s to 7 s), noise and lost links
+    reach both policies alike."""
+    osqp_run = rollout(koopman_dmpc_policy(), scenario=scenario)
+    batched_run = rollout(batched_koopman_dmpc_policy(), scenario=scenario)
+    assert batched_run.failure is None and np.abs(osqp_run.actions).max() > 1e-2
+    np.testing.assert_allclose(batched_run.actions, osqp_run.actions, rtol=0, atol=ACTION_ATOL)
+    if scenario == "faults/trip":
+        off = batched_run.actions[31:70, 1]
+        assert np.all(off == 0.0) and np.all(osqp_run.actions[31:70, 1] == 0.0)
+        assert np.abs(batched_run.actions[75:, 1]).max() > 1e-3  # back on after t = 7 s
+
+
 def test_an_action_does_not_depend_on_a_non_neighbours_observation():
     env = parallel_env(scenario="load_step", preset="paper")
     obs, _ = env.reset(seed=0)
@@ -457,6 +472,8 @@ def test_bad_arguments_name_what_is_wrong():
         policy.act({})
     with pytest.raises(ValueError, match=r"formulation='ofset_free'.*did you mean 'offset_free'"):
         batched_koopman_dmpc_policy(formulation="ofset_free")
+    with pytest.raises(ValueError, match=r"horizon=0: expected an integer >= 1"):
+        batched_koopman_dmpc_policy(horizon=0)
     with pytest.raises(ValueError, match=r"tol=0: expected a finite number > 0"):
         batched_koopman_dmpc_policy(tol=0)
     with pytest.raises(ValueError, match=r"max_iter=-1: expected an integer >= 0 or None"):
