@@ -159,7 +159,7 @@ _C_SCALE_V, _C_SCALE_VNBR, _C_OBS_V_REF, _C_V_REF, _C_U_MAX, _C_U_LO, _C_U_HI, _
 _S_U, _S_OFF_V, _S_OFF_N, _S_PRED_V, _S_PRED_N, _S_HAS_PRED, _S_DEGREE, _S_NEED = range(8)
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _dmpc_rows(r0, r1, obs, consts, lift, ca, cb, map_l, map_u, a, map_q, free, j0, kind_ok, kind_table,
                offset_free, warm, tol, max_iter, state, kind, todo, n_fail, status, iterations, act_sets, n_act,
                actions):

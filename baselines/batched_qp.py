@@ -52,7 +52,7 @@ PARALLEL_MIN = 256
 
 
 # ----------------------------------------------------------------------------- one problem
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _rotate_columns(J, a, b, c, s):
     """Columns a, b of J <- (c J_a + s J_b, -s J_a + c J_b)."""
     for i in range(J.shape[0]):
@@ -61,7 +61,7 @@ def _rotate_columns(J, a, b, c, s):
         J[i, b] = c * jb - s * ja
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _most_violated(A, lo, hi, x, tol):
     """(side, value) of the most violated constraint side beyond ``tol``, or (-1, 0)."""
     n, m = A.shape[1], A.shape[0]
@@ -81,7 +81,7 @@ def _most_violated(A, lo, hi, x, tol):
     return p, worst
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _try_active_set(J0, A, q, lo, hi, x, B, G, lam, c, active, k, tol):
     """Is the optimum the point where the sides ``active[:k]`` hold with equality? Solves that
     equality-constrained QP (``(B'B) lam = b + B'c`` with ``B = J0' N``, ``c = J0' q``,
@@ -155,7 +155,7 @@ def _try_active_set(J0, A, q, lo, hi, x, B, G, lam, c, active, k, tol):
     return p < 0
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def gi_solve(J0, A, q, lo, hi, x, J, R, d, z, r, mult, active, n_warm, tol, max_iter):
     """Solve one QP ``min 1/2 x'Px + q'x, lo <= A x <= hi`` with ``J0 = L^-T``, ``P = L L'``.
 
@@ -200,8 +200,10 @@ def gi_solve(J0, A, q, lo, hi, x, J, R, d, z, r, mult, active, n_warm, tol, max_
                 if not math.isfinite(x[i]):
                     return NON_FINITE, iterations, n_act
             return SOLVED, iterations, n_act
-        if not copied:
-            J[:, :] = J0
+        if not copied:  # element by element: a slice assignment compiles numba's shape-error formatting
+            for i in range(n):
+                for j in range(n):
+                    J[i, j] = J0[i, j]
             copied = True
         sign = 1.0 if p < m else -1.0
         row = p if p < m else p - m
@@ -284,7 +286,7 @@ def gi_solve(J0, A, q, lo, hi, x, J, R, d, z, r, mult, active, n_warm, tol, max_
             n_act -= 1
 
 
-@numba.njit(cache=True, nogil=True)
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _solve_range(i0, i1, kinds, J0s, As, ok, q, lo, hi, x, status, iterations, active_sets, n_active, warm, tol,
                  max_iter):
     n = q.shape[1]
@@ -298,14 +300,14 @@ def _solve_range(i0, i1, kinds, J0s, As, ok, q, lo, hi, x, status, iterations, a
         kind = kinds[k]
         if not ok[kind]:
             status[k], iterations[k], n_active[k] = NOT_CONVEX, 0, 0
-            x[k, :] = np.nan
+            x[k].fill(np.nan)
             continue
         st, it, n_act = gi_solve(J0s[kind], As[kind], q[k], lo[k], hi[k], x[k], J, R, d, z, r, mult, active_sets[k],
                                  n_active[k] if warm else 0, tol, max_iter)
         status[k], iterations[k] = st, it
         n_active[k] = n_act if st == SOLVED else 0
         if st != SOLVED:
-            x[k, :] = np.nan
+            x[k].fill(np.nan)
 
 
 def run_chunks(kernel, n_items: int, *args, min_items: int = PARALLEL_MIN) -> None:
