@@ -312,14 +312,15 @@ def _solve_range(i0, i1, kinds, J0s, As, ok, q, lo, hi, x, status, iterations, a
 
 def run_chunks(kernel, n_items: int, *args, min_items: int = PARALLEL_MIN) -> None:
     """``kernel(i0, i1, *args)`` over ``[0, n_items)``: in one call below ``min_items`` items,
-    else in one chunk per core on threads (the kernels release the GIL)."""
-    n_threads = numba.config.NUMBA_NUM_THREADS
+    else in one chunk per thread on ``numba.get_num_threads()`` threads (the kernels release the
+    GIL; ``numba.set_num_threads`` limits them as it limits the env's kernels)."""
+    n_threads = numba.get_num_threads()
     if n_items < min_items or n_threads < 2:
         kernel(0, n_items, *args)
         return
     global _POOL
     if _POOL is None:
-        _POOL = ThreadPoolExecutor(max_workers=n_threads, thread_name_prefix="batched-qp")
+        _POOL = ThreadPoolExecutor(max_workers=numba.config.NUMBA_NUM_THREADS, thread_name_prefix="batched-qp")
     bounds = [n_items * c // n_threads for c in range(n_threads + 1)]
     futures = [_POOL.submit(kernel, bounds[c], bounds[c + 1], *args) for c in range(1, n_threads)]
     kernel(bounds[0], bounds[1], *args)

@@ -197,7 +197,7 @@ def _proxsuite(batch, h):
         qp.settings.initial_guess = proxqp.InitialGuess.WARM_START_WITH_PREVIOUS_RESULT
         qp.init(P, q, None, None, A, np.maximum(lo, -1e20), np.minimum(hi, 1e20))
     handles = [qps.get(j) for j in range(len(batch[0]))]  # after every insert: the vector does not move again
-    proxqp.dense.solve_in_parallel(qps, numba.config.NUMBA_NUM_THREADS)
+    proxqp.dense.solve_in_parallel(qps, numba.get_num_threads())
     times, u0 = [], [np.array([hd.results.x[0] for hd in handles])]
     hessian = [id(e[0]) for e in batch[0]]
     for step in batch[1:]:
@@ -208,7 +208,7 @@ def _proxsuite(batch, h):
                 hd.update(H=P, g=q, l=np.maximum(lo, -1e20), u=np.minimum(hi, 1e20))
             else:
                 hd.update(g=q, l=np.maximum(lo, -1e20), u=np.minimum(hi, 1e20))
-        proxqp.dense.solve_in_parallel(qps, numba.config.NUMBA_NUM_THREADS)
+        proxqp.dense.solve_in_parallel(qps, numba.get_num_threads())
         times.append(time.perf_counter() - t0)
         u0.append(np.array([hd.results.x[0] for hd in handles]))
     return float(np.median(times)), u0
@@ -451,7 +451,7 @@ def main(argv=None) -> int:
     steps, trials = (20, 1) if args.quick else (args.steps, args.trials)
     load_before, t0 = load_average(), time.perf_counter()
     out: dict = {"benchmark": "batched_koopman_dmpc", "generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
-                 "quick": args.quick, "numba_threads": numba.config.NUMBA_NUM_THREADS,
+                 "quick": args.quick, "numba_threads": numba.get_num_threads(),
                  "target_agent_steps_per_s": TARGET_AGENT_STEPS_PER_S}
     if "qp_libraries" not in args.skip:
         out["qp_libraries"] = [qp_library_bench(h, args.quick) for h in (3, 10)]
