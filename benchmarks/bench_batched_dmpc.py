@@ -20,10 +20,13 @@ Three sections, printed as one JSON object (``--out FILE`` also writes it):
   H_p = 3, both presets; nmpc_compare with its controller block, models fitted at T_s = 0.01 s;
   random_test rows).
 * ``loop``: agent-steps per second with the policy in the loop (vector env step + policy), on
-  the paper grid and on ``synthetic_feeder_100`` (random_test, ``--agents`` agents per step),
-  beside the vector env alone (random actions) and the per-inverter OSQP policy through the
-  PettingZoo env, trial by trial in turn so that all see the same load. Wall and process CPU
-  time (all threads); the target is >= 2e5 agent-steps/s with the batched DMPC in the loop.
+  the paper grid and on ``synthetic_feeder_100`` (``--agents`` agents per step), beside the
+  vector env alone (random actions) and the per-inverter OSQP policy through the PettingZoo
+  env, trial by trial in turn so that all see the same load. Two scenarios: ``load_step`` (the
+  paper's on the paper grid; on the feeder the load step of ``bench_scale.py``, the scenario of
+  the env's own throughput figures) and ``random_test`` (a new random scenario drawn at every
+  autoreset, which the env alone pays for). Wall and process CPU time (all threads); the
+  target is >= 2e5 agent-steps/s with the batched DMPC in the loop.
 
 The feeder's Koopman models are not shipped: they are fitted once (minutes) and kept in
 ``--models-dir`` (default: a folder in the system's temp dir). Timings depend on the machine
@@ -69,6 +72,7 @@ from mg_envs.policy import make_context  # noqa: E402
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 from bench_dmpc import load_average, machine_info  # noqa: E402  (the same machine record as the OSQP timing)
+from bench_scale import scenario_for as scale_scenario  # noqa: E402  (the env benchmark's load step)
 
 TARGET_AGENT_STEPS_PER_S = 2e5
 BATCH_SIZES = (5, 320, 6400)
@@ -344,12 +348,20 @@ def feeder_bundle(models_dir: Path) -> KoopmanBundle:
     return bundle
 
 
-def loop_bench(grid: str | None, bundle: KoopmanBundle, agents: int, steps: int, trials: int) -> dict:
+def loop_scenario(grid: str | None, kind: str):
+    """``"load_step"``: the paper's load step on the paper grid, the scale sweep's load step
+    (bench_scale.py) elsewhere; ``"random_test"``: a new random scenario at every (auto)reset."""
+    if kind == "random_test":
+        return "random_test"
+    return "load_step" if grid is None else scale_scenario(load_grid(grid))
+
+
+def loop_bench(grid: str | None, scenario: str, bundle: KoopmanBundle, agents: int, steps: int, trials: int) -> dict:
     n_inv = len(bundle.models)
     rows = max(1, round(agents / n_inv))
-    kw = {} if grid is None else {"grid": grid}
-    env = gym.make_vec(mg_envs.ENV_ID, num_envs=rows, scenario="random_test", **kw)
-    plain = gym.make_vec(mg_envs.ENV_ID, num_envs=rows, scenario="random_test", **kw)
+    kw = {"scenario": loop_scenario(grid, scenario)} | ({} if grid is None else {"grid": grid})
+    env = gym.make_vec(mg_envs.ENV_ID, num_envs=rows, **kw)
+    plain = gym.make_vec(mg_envs.ENV_ID, num_envs=rows, **kw)
     obs, _ = env.reset(seed=0)
     plain.reset(seed=0)
     policy = BatchedKoopmanDmpc(bundle, 3)
@@ -387,7 +399,8 @@ def loop_bench(grid: str | None, bundle: KoopmanBundle, agents: int, steps: int,
     agent_steps = rows * n_inv * steps
     wall = float(np.median([r[0] for r in d_runs]))
     out = {
-        "grid": load_grid(grid).name, "n_inverters": n_inv, "num_envs": rows, "agents_per_step": rows * n_inv,
+        "grid": load_grid(grid).name, "scenario": scenario, "n_inverters": n_inv, "num_envs": rows,
+        "agents_per_step": rows * n_inv,
         "steps_per_trial": steps, "trials": trials, "policy_setup_s": round(setup_s, 3),
         "dmpc_loop_agent_steps_per_s": agent_steps / wall,
         "dmpc_loop_agent_steps_per_cpu_s": agent_steps / float(np.median([r[1] for r in d_runs])),
@@ -397,20 +410,19 @@ def loop_bench(grid: str | None, bundle: KoopmanBundle, agents: int, steps: int,
         "solver_failures": policy.total_failures,
         "qps_with_active_bounds_last_step": int((policy.last_iterations > 0).sum()),
     }
-    out.update(osqp_loop(grid, bundle, trials))
+    out.update(osqp_loop(kw, bundle, trials))
     out["speedup_over_osqp_loop"] = out["dmpc_loop_agent_steps_per_s"] / out["osqp_loop_agent_steps_per_s"]
     out["target_met"] = out["dmpc_loop_agent_steps_per_s"] >= TARGET_AGENT_STEPS_PER_S
-    log(f"{out['grid']}: batched DMPC in the loop {out['dmpc_loop_agent_steps_per_s']:.3g} agent-steps/s "
+    log(f"{out['grid']} {scenario}: batched DMPC in the loop {out['dmpc_loop_agent_steps_per_s']:.3g} agent-steps/s "
         f"(env alone {out['env_alone_agent_steps_per_s']:.3g}, OSQP loop {out['osqp_loop_agent_steps_per_s']:.3g})")
     return out
 
 
-def osqp_loop(grid, bundle, trials) -> dict:
+def osqp_loop(env_kw: dict, bundle, trials) -> dict:
     """The per-inverter OSQP policy through the PettingZoo env: one episode per trial."""
-    kw = {} if grid is None else {"grid": grid}
     walls, cpus, n = [], [], 0
     for trial in range(max(1, trials)):
-        env = parallel_env(scenario="random_test", **kw)
+        env = parallel_env(**env_kw)
         obs, _ = env.reset(seed=trial)
         policy = koopman_dmpc_policy(bundle, horizon=3)
         policy.reset(make_context(env))
@@ -458,10 +470,12 @@ def main(argv=None) -> int:
     if "accuracy" not in args.skip:
         out["accuracy"] = accuracy(args.quick)
     if "loop" not in args.skip:
-        loops = [loop_bench(None, load_bundle("paper"), args.agents, steps, trials)]
-        loops.append(loop_bench(FEEDER, feeder_bundle(args.models_dir), args.agents, steps, trials))
+        bundles = {None: load_bundle("paper"), FEEDER: feeder_bundle(args.models_dir)}
+        loops = [loop_bench(grid, scenario, bundle, args.agents, steps, trials)
+                 for scenario in ("load_step", "random_test") for grid, bundle in bundles.items()]
         out["loop"] = loops
-        out["target_met"] = all(r["target_met"] for r in loops)
+        out["target_met"] = {scenario: all(r["target_met"] for r in loops if r["scenario"] == scenario)
+                             for scenario in ("load_step", "random_test")}
     out.update({"machine": {**machine_info(), **library_versions()}, "load_average_before": load_before, "load_average_after": load_average(),
                 "wall_time_s": round(time.perf_counter() - t0, 1)})
     text = json.dumps(out, indent=1, default=float)
