@@ -317,18 +317,19 @@ class BatchedKoopmanDmpc:
         u_v: (n_envs, n_inv) the inputs held (V).
     """
 
-    def __init__(self, bundle: KoopmanBundle, horizon: int = 3, *, formulation: str = "offset_free",
+    def __init__(self, bundle: KoopmanBundle, horizon: int | None = None, *, formulation: str = "offset_free",
                  tol: float = 1e-9, max_iter: int | None = None, warm_start: bool = True, name: str | None = None,
                  **controller_kwargs):
-        if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 1:
-            raise ValueError(f"horizon={horizon!r}: expected an integer >= 1 (control steps)")
+        if horizon is not None and (isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer))
+                                    or horizon < 1):
+            raise ValueError(f"horizon={horizon!r}: expected an integer >= 1 (control steps) or None")
         self._reference = koopman_dmpc_policy(bundle, horizon=horizon, formulation=formulation, **controller_kwargs)
         if not (isinstance(tol, (int, float)) and not isinstance(tol, bool) and math.isfinite(tol) and tol > 0):
             raise ValueError(f"tol={tol!r}: expected a finite number > 0 (V)")
         if max_iter is not None and (isinstance(max_iter, bool) or not isinstance(max_iter, (int, np.integer))
                                      or max_iter < 0):
             raise ValueError(f"max_iter={max_iter!r}: expected an integer >= 0 or None")
-        self.max_iter = 40 * horizon if max_iter is None else int(max_iter)
+        self._max_iter = max_iter
         if not isinstance(warm_start, bool):
             raise ValueError(f"warm_start={warm_start!r}: expected True or False")
         self.warm_start = warm_start
@@ -345,6 +346,10 @@ class BatchedKoopmanDmpc:
             raise ValueError(f"{self.name}: expected n_envs as an integer >= 1 but found {n_envs!r}")
         self._reference.reset(context)  # checks the bundle against the env, resolves the settings
         ctrls = self._reference.locals
+        # the horizon the controllers resolved (the argument, else the scenario's controller block,
+        # else the paper's), as the OSQP path does
+        self.horizon = int(ctrls[0].horizon)
+        self.max_iter = 40 * self.horizon if self._max_iter is None else int(self._max_iter)
         terms = [controller_terms(c) for c in ctrls]
         if self._lift is None:
             raise ValueError(f"{self.name}: the bundle's models lift to different sizes; one observable set expected")
@@ -496,7 +501,7 @@ def _same_n_lift(bundle: KoopmanBundle) -> bool:
 
 
 def batched_koopman_dmpc_policy(bundle: KoopmanBundle | str | None = None, *, preset: str | None = "paper",
-                                observables: str = "paper+const", horizon: int = 3,
+                                observables: str = "paper+const", horizon: int | None = None,
                                 formulation: str = "offset_free", grid: str | None = None,
                                 **controller_kwargs) -> BatchedKoopmanDmpc:
     """:class:`BatchedKoopmanDmpc` with the models of :func:`~baselines.koopman_dmpc.koopman_dmpc_policy`
@@ -506,20 +511,10 @@ def batched_koopman_dmpc_policy(bundle: KoopmanBundle | str | None = None, *, pr
     return BatchedKoopmanDmpc(bundle, horizon, formulation=formulation, **controller_kwargs)
 
 
-def _mpc_settings_of(request):
-    """(horizon, settings) of an ``mg-eval`` request, resolved as the OSQP Koopman-DMPC's factory does.
-
-    The one place that reads :mod:`baselines.policies`' private ``_mpc_settings``.
-    """
-    from baselines.policies import _mpc_settings
-
-    return _mpc_settings(request)
-
-
 @policy_factory("Koopman-DMPC, offset-free, every inverter's QP in one compiled call (the koopman-dmpc actions)",
                 uses_horizon=True)
 def koopman_dmpc_batched(request):
     from baselines.policies import koopman_bundle
 
-    horizon, settings = _mpc_settings_of(request)
-    return BatchedKoopmanDmpc(koopman_bundle(request), horizon, formulation="offset_free", **settings)
+    # --horizon only: the rest comes from the scenario's controller block at reset, as for koopman-dmpc
+    return BatchedKoopmanDmpc(koopman_bundle(request), request.horizon, formulation="offset_free")

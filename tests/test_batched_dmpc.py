@@ -279,7 +279,7 @@ def nmpc_compare_requests():
     sc = load_scenario("nmpc_compare")
     shared: dict = {}
     return {preset: PolicyRequest(name="koopman-dmpc", preset=preset, control_period_s=sc.control_period_s,
-                                  controller=dict(sc.controller), scenario=sc.name, shared=shared)
+                                  controller=dict(sc.controller), shared=shared)
             for preset in ("paper", "stressed")}
 
 
@@ -289,11 +289,12 @@ def test_actions_equal_the_osqp_controllers_on_nmpc_compare_with_the_box_active(
     both mg-eval factories: the box binds, so nearly every step runs the active-set solver."""
     request = nmpc_compare_requests[preset]
     reference, batched = koopman_dmpc(request), koopman_dmpc_batched(request)
-    assert batched.name == "koopman-dmpc-batched" and batched.horizon == 10
     env = parallel_env(scenario="nmpc_compare", preset=preset)
     obs, _ = env.reset(seed=0)
     reference.reset(make_context(env))
     batched.reset(make_context(env))
+    # the horizon resolved at reset from the scenario's controller block, as the OSQP path does
+    assert batched.name == "koopman-dmpc-batched" and batched.horizon == 10
     worst, active = 0.0, []
     while env.agents:
         a, b = reference.act(obs), batched.act(obs)
