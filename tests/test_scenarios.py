@@ -12,6 +12,7 @@ from mg_envs.core import MicrogridCore
 from mg_envs.grid import adjacency_from_edges, load_grid
 from mg_envs.network import laplacian
 from mg_envs.presets import get_preset
+from mg_envs.errors import ScenarioError
 from mg_envs.scenarios import Scenario, load_scenario, scenario_from_dict, scenario_path, shipped_scenarios
 from mg_envs.schedule import apply_event, compile_scenario
 
@@ -43,10 +44,117 @@ def connected(adjacency: np.ndarray) -> bool:
 
 
 # --------------------------------------------------------------------------- every shipped file
+FAULT_SCENARIOS = {f"faults/{n}" for n in ("comm_delay", "link_loss", "measurement_delay", "no_spanning_tree",
+                                             "noise", "packet_drop", "trip", "random_train", "random_test")}
+STANDARD = {"load_step", "line_switch", "comm_change", "random_train", "random_test", "random_ood"}
+
+
 def test_the_shipped_set():
     names = set(shipped_scenarios())
-    assert PAPER_SCENARIOS | {"random_train", "random_test", "random_ood"} == names
+    assert PAPER_SCENARIOS | {"random_train", "random_test", "random_ood"} | FAULT_SCENARIOS == names
     assert scenario_path("random") == scenario_path("random_train")
+
+
+@pytest.mark.parametrize("grid", ["ieee14_paper", "small6", "ieee33", "cigre_lv", "cigre_mv"])
+def test_every_shipped_grid_has_the_standard_and_the_fault_scenarios(grid):
+    names = set(shipped_scenarios(grid))
+    assert STANDARD | FAULT_SCENARIOS <= names
+    g = load_grid(grid)
+    for name in sorted(STANDARD | FAULT_SCENARIOS):
+        sc = load_scenario(name, grid)
+        assert sc.name == name and sc.grid in (None, grid)
+        if sc.random is None:  # every reference (buses, lines, links, inverters) checked against the grid
+            compiled = compile_scenario(sc, g, get_preset(None, g))
+            assert compiled.n_steps == 100
+
+
+def test_the_other_grids_fault_files_are_what_their_generator_writes():
+    from mg_envs import fault_scenarios
+
+    for grid in fault_scenarios.generated_grids():
+        for stem, data in fault_scenarios.fault_scenarios(grid).items():
+            assert scenario_path(f"faults/{stem}", grid).read_text() == fault_scenarios.render(data), (grid, stem)
+    assert fault_scenarios.main(["--check"]) == 0
+
+
+def test_a_generated_fault_scenario_picks_its_links_on_the_grids_graph():
+    # small6: graph 'line' 1-2, 2-3; the last inverter (3) hears nobody while 2-3 and 1-2 are down
+    sc = load_scenario("faults/link_loss", "small6")
+    down = [ev for ev in sc.events if ev.kind == "link" and not ev.closed]
+    assert [tuple(map(tuple, ev.edges)) for ev in down] == [((1, 2), (2, 3))]
+    split = load_scenario("faults/no_spanning_tree", "cigre_mv")
+    g = load_grid("cigre_mv")
+    kept = {tuple(e) for e in split.events[-1].edges}
+    graph = {tuple(sorted(e)) for e in g.comm_graphs[g.default_comm_graph]}
+    assert kept == {e for e in graph if g.n_inverters not in e} and kept < graph
+    # the paper grid's own files are the reference: inverter 2 trips at 3 s and reconnects at 7 s everywhere
+    for grid in ("ieee14_paper", "ieee33", "small6"):
+        trip = [(ev.t_s, ev.kind, ev.inverters) for ev in load_scenario("faults/trip", grid).events if ev.inverters]
+        assert trip == [(3.0, "trip", (2,)), (7.0, "reconnect", (2,))]
+
+
+def test_small6_load_step_is_the_one_generated_for_a_grid_without_scenarios():
+    from dataclasses import replace
+
+    from baselines.grid_results import generated_load_step
+
+    g = load_grid("small6")
+    shipped = load_scenario("load_step", g)
+    generated = scenario_from_dict(generated_load_step(g))
+    assert replace(shipped, description="", grid=None) == replace(generated, description="")
+
+
+def test_names_are_never_paths(tmp_path):
+    # a grid whose name is a folder holding a load_step.json: the short name still finds the shipped file
+    evil = tmp_path / "evil"
+    evil.mkdir()
+    data = json.loads(scenario_path("random_train").read_text())
+    data["name"] = "load_step"
+    data["duration_s"] = 1.0
+    (evil / "load_step.json").write_text(json.dumps(data))
+    (evil / "random_train.json").write_text(json.dumps({**data, "name": "random_train"}))
+    grid = load_grid()
+    from dataclasses import replace
+
+    impostor = replace(grid, name=str(evil))
+    assert load_scenario("random_train", impostor).duration_s == 10.0
+    assert scenario_path("random_train", impostor) == scenario_path("random_train")
+    with pytest.raises(ScenarioError, match="written for grid 'ieee14_paper'; grid '.*evil' has no scenario"):
+        load_scenario("load_step", impostor)
+    with pytest.raises(ScenarioError, match="written for grid 'ieee14_paper'"):
+        load_scenario("load_step", str(evil))
+    # "<folder>/<name>" is no lookup either
+    with pytest.raises(ScenarioError, match="unknown scenario"):
+        scenario_path(f"{evil}/load_step")
+    # names the file system refuses are named errors, not OSError
+    with pytest.raises(ScenarioError, match=r"unknown scenario 'x{77}\.\.\.'"):
+        load_scenario("x" * 300)
+    with pytest.raises(ScenarioError, match="unknown scenario"):
+        load_scenario("x" * 300, impostor)
+    with pytest.raises(ScenarioError, match="File name too long; expected a readable JSON file"):
+        load_scenario("x" * 300 + ".json")
+    with pytest.raises(ScenarioError, match="scenario name 5; expected a string"):
+        scenario_path(5)
+
+
+def test_a_shipped_name_wins_over_a_file_of_that_name_in_the_working_folder(tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "load_step").write_text("not json")
+    assert load_scenario("load_step").name == "load_step"
+    data = json.loads(scenario_path("load_step").read_text())
+    (tmp_path / "mine").write_text(json.dumps({**data, "name": "mine"}))
+    assert load_scenario("mine").name == "mine"  # a file that is no shipped name is read
+
+
+def test_unknown_scenarios_list_every_scenario_of_the_grid_faults_included():
+    with pytest.raises(ScenarioError, match=r"unknown scenario 'faults/trap'.*did you mean 'faults/trip'.*"
+                                            r"'faults/comm_delay'.*'faults/trip'.*'load_step'"):
+        load_scenario("faults/trap")
+    with pytest.raises(ScenarioError, match=r"scenarios are \[.*'faults/link_loss'.*'load_step'.*\] \(on grid 'ieee33'\)"):
+        load_scenario("no_such", "ieee33")
+    # a synthetic grid runs the generic scenarios only, and the error lists them
+    with pytest.raises(ScenarioError, match=r"written for grid 'ieee14_paper'.*'faults/random_test'"):
+        load_scenario("faults/trip", "synthetic_feeder_12")
 
 
 @pytest.mark.parametrize("preset", ["paper", "stressed"])

@@ -25,7 +25,8 @@ STEPS = 60
 
 
 def _cases() -> list[tuple[str, str, str, str, int]]:
-    """(grid, scenario, preset, physics, n_envs) of every shipped grid and scenario."""
+    """(grid, scenario, preset, physics, n_envs) of every shipped grid and scenario (the fault
+    scenarios included: ``shipped_scenarios`` lists them)."""
     from mg_envs.grid_io import shipped_grids
     from mg_envs.scenarios import shipped_scenarios
 
@@ -36,10 +37,6 @@ def _cases() -> list[tuple[str, str, str, str, int]]:
     for sc in ("load_step", "line_switch", "comm_change", "random_train"):
         cases.append(("ieee14_paper", sc, "stressed", "phasor", 1))
         cases.append(("ieee14_paper", sc, "paper", "paper", 1))
-    faults = sorted(p.stem for p in (Path(__file__).resolve().parents[1] / "mg_envs" / "data" / "scenarios"
-                                     / "faults").glob("*.json"))
-    for sc in faults:
-        cases.append(("ieee14_paper", f"faults/{sc}", "default", "phasor", 1))
     cases.append(("synthetic_feeder_40", "random_train", "default", "phasor", 1))
     cases.append(("synthetic_meshed_12_seed3", "random_test", "default", "phasor", 1))
     cases.append(("ieee14_paper", "random_train", "default", "phasor", 3))
