@@ -20,16 +20,33 @@ naming it; :class:`agents.sb3_policy.SB3Policy` then uses SB3's own ``predict``.
 The arithmetic is float32, as in torch's forward pass (float64 was measured 30 % slower for
 these sizes); only the order of the sums differs, so the actions agree with SB3's to about
 1e-7 (tests hold them to 1e-6).
+
+:meth:`NumpyActor.save` writes the extracted weights as a ``.npz`` file (plain arrays, no
+pickle) and :meth:`NumpyActor.load` reads them back without torch or stable-baselines3: the
+shipped checkpoints carry such a file beside each ``.zip`` (``python -m agents.export_actors``),
+so their inference needs numpy only.
 """
 
 from __future__ import annotations
 
+import io
+import json
+import zipfile
 from dataclasses import dataclass
 from functools import partial
+from pathlib import Path
 
 import numpy as np
 
-__all__ = ["NumpyActor", "UnsupportedActor"]
+__all__ = ["NumpyActor", "UnsupportedActor", "ActorFileError", "ACTOR_FORMAT"]
+
+#: ``format`` of the metadata in a saved actor file (:meth:`NumpyActor.save`).
+ACTOR_FORMAT = "mg_envs-numpy-actor-1"
+OUTPUTS = ("clip", "tanh_rescale", "rescale")
+
+
+class ActorFileError(ValueError):
+    """A saved actor file (``.npz``) is missing, corrupt or not written by :meth:`NumpyActor.save`."""
 
 
 class UnsupportedActor(TypeError):
@@ -121,6 +138,75 @@ class NumpyActor:
                                    f"{layers[-1].weight.shape[1]} outputs but the spaces have {obs_dim} and {act_dim}")
         return cls(layers, output, low.reshape(-1), high.reshape(-1))
 
+    # ---------------------------------------------------------------- files
+    def save(self, path: "str | Path", meta: dict | None = None) -> Path:
+        """Write the actor to ``path`` (``.npz``: arrays ``w<k>``, ``b<k>``, ``low``, ``high`` and a JSON
+        ``meta`` entry with ``format``, ``output``, the activations and ``meta``'s keys)."""
+        if any(np.ndim(layer.bias) != 1 for layer in self.layers):
+            raise ValueError("an actor with fixed inputs folded in (fixing_inputs) cannot be saved; save the original")
+        acts = []
+        for layer in self.layers:
+            act = layer.activation
+            if act is None:
+                acts.append("identity")
+            elif act is _tanh:
+                acts.append("tanh")
+            elif act is _relu:
+                acts.append("relu")
+            else:  # partial(_leaky, slope=...)
+                acts.append(f"leaky_relu:{act.keywords['slope']!r}")
+        info = {**(meta or {}), "format": ACTOR_FORMAT, "output": self.output, "activations": acts}
+        arrays = {f"w{k}": layer.weight for k, layer in enumerate(self.layers)}
+        arrays |= {f"b{k}": layer.bias for k, layer in enumerate(self.layers)}
+        arrays |= {"low": self.low, "high": self.high, "meta": np.array(json.dumps(info, sort_keys=True))}
+        path = Path(path)
+        # written entry by entry with a fixed time stamp, so the same actor gives the same bytes
+        with zipfile.ZipFile(path, "w", compression=zipfile.ZIP_DEFLATED) as zf:
+            for key in sorted(arrays):
+                info_ = zipfile.ZipInfo(f"{key}.npy", date_time=(1980, 1, 1, 0, 0, 0))
+                info_.compress_type = zipfile.ZIP_DEFLATED
+                buf = io.BytesIO()
+                np.lib.format.write_array(buf, np.asarray(arrays[key]), allow_pickle=False)
+                zf.writestr(info_, buf.getvalue())
+        return path
+
+    @classmethod
+    def load(cls, path: "str | Path") -> tuple[NumpyActor, dict]:
+        """The actor saved at ``path`` and its metadata (the ``meta`` given to :meth:`save` plus
+        ``format``, ``output``, ``activations``); :class:`ActorFileError` naming the file and the
+        problem otherwise. Needs numpy only."""
+        path = Path(path)
+        if not path.is_file():
+            raise FileNotFoundError(f"actor file {path} does not exist")
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                arrays = {k: data[k] for k in data.files}
+        except (OSError, ValueError, EOFError) as exc:
+            raise ActorFileError(f"actor file {path} is not a .npz file written by NumpyActor.save ({exc})") from None
+        try:
+            meta = json.loads(str(arrays.pop("meta")))
+        except (KeyError, json.JSONDecodeError):
+            raise ActorFileError(f"actor file {path} has no valid meta entry; write it with NumpyActor.save") from None
+        if not isinstance(meta, dict) or meta.get("format") != ACTOR_FORMAT:
+            got = meta.get("format") if isinstance(meta, dict) else type(meta).__name__
+            raise ActorFileError(f"actor file {path}: format {got!r}; expected {ACTOR_FORMAT!r}")
+        acts, output = meta.get("activations"), meta.get("output")
+        if output not in OUTPUTS or not isinstance(acts, list) or not acts:
+            raise ActorFileError(f"actor file {path}: output {output!r} / activations {acts!r}; expected one of "
+                                 f"{OUTPUTS} and a list of activations")
+        layers = []
+        for k, name in enumerate(acts):
+            w, b = arrays.get(f"w{k}"), arrays.get(f"b{k}")
+            if w is None or b is None or w.ndim != 2 or b.shape != (w.shape[1],) or (
+                    layers and layers[-1].weight.shape[1] != w.shape[0]):
+                raise ActorFileError(f"actor file {path}: layer {k} is missing or its weights do not chain "
+                                     "with the previous layer's")
+            layers.append(_Layer(np.ascontiguousarray(w, dtype=np.float32), b.astype(np.float32), _activation(name, path)))
+        low, high = arrays.get("low"), arrays.get("high")
+        if low is None or high is None or low.shape != high.shape or low.size != layers[-1].weight.shape[1]:
+            raise ActorFileError(f"actor file {path}: action bounds low/high missing or not one per action")
+        return cls(layers, output, low, high), meta
+
     # ---------------------------------------------------------------- evaluation
     def __call__(self, obs: np.ndarray) -> np.ndarray:
         """Deterministic actions ``(B, act_dim)`` float32 for observations ``(B, obs_dim)``."""
@@ -183,6 +269,21 @@ def _sequential(module) -> list[_Layer]:
     if not layers:
         raise UnsupportedActor(f"module {module!r} has no Linear layer")
     return layers
+
+
+def _activation(name: str, path) -> object:
+    if name == "identity":
+        return None
+    if name == "tanh":
+        return _tanh
+    if name == "relu":
+        return _relu
+    if isinstance(name, str) and name.startswith("leaky_relu:"):
+        try:
+            return partial(_leaky, slope=float(name.split(":", 1)[1]))
+        except ValueError:
+            pass
+    raise ActorFileError(f"actor file {path}: activation {name!r}; expected identity, tanh, relu or leaky_relu:<slope>")
 
 
 def _leaky(x: np.ndarray, slope: float) -> np.ndarray:

@@ -15,22 +15,20 @@ policy reports the fleet's time (``last_act_time_s``), never a per-inverter one.
 from __future__ import annotations
 
 import json
-import time
 import zipfile
 from pathlib import Path
 
 import numpy as np
 
+from agents.actor_policy import ActorPolicy
 from agents.numpy_actor import NumpyActor, UnsupportedActor
 from mg_envs.errors import did_you_mean
-from mg_envs.observation import OBS_DIM
-from mg_envs.policy import PolicyContext
 
 ALGOS = ("ppo", "sac", "td3")
 INFERENCE = ("auto", "numpy", "sb3")
 
 
-class SB3Policy:
+class SB3Policy(ActorPolicy):
     """A policy backed by an SB3 model (deterministic actions).
 
     Args:
@@ -51,57 +49,33 @@ class SB3Policy:
         if inference not in INFERENCE:
             raise ValueError(f"inference={inference!r}{did_you_mean(str(inference), INFERENCE)}; "
                              f"expected one of {INFERENCE}")
-        self.model = model
-        self.name = name
-        self.agent_id = agent_id
-        self.unsupported_reason: str | None = None
-        self.actor: NumpyActor | None = None
+        actor: NumpyActor | None = None
+        reason = None
         if inference != "sb3":
             try:
-                self.actor = NumpyActor.from_sb3(model)
+                actor = NumpyActor.from_sb3(model)
             except UnsupportedActor as exc:
                 if inference == "numpy":
                     raise UnsupportedActor(f"{name}: no numpy inference for this model: {exc}; "
                                            "use inference='sb3'") from None
-                self.unsupported_reason = str(exc)
+                reason = str(exc)
+        super().__init__(actor, name, agent_id)
+        self.model = model
+        self.unsupported_reason = reason
         self.inference = "sb3" if self.actor is None else "numpy"
-        self.last_act_time_s = np.nan
 
-    def reset(self, context: PolicyContext) -> None:
-        self.agents = context.agents
-        n = len(self.agents)
-        expected = OBS_DIM + (n if self.agent_id else 0)
-        got = int(np.prod(self.model.observation_space.shape))
-        if got != expected:
-            raise ValueError(f"{self.name}: the checkpoint expects observations of size {got} but this env "
-                             f"gives {expected} ({n} inverters{', with agent ids' if self.agent_id else ''})")
-        self._eye = np.eye(n, dtype=np.float32)
-        self._obs = np.empty((n, OBS_DIM), dtype=np.float32)
-        self._forward = None
-        if self.actor is not None:
-            self._forward = self.actor.fixing_inputs(OBS_DIM, self._eye) if self.agent_id else self.actor
-        self.last_act_time_s = np.nan
+    def _input_size(self) -> int:
+        return int(np.prod(self.model.observation_space.shape))
 
-    def act(self, observations):
-        t0 = time.perf_counter()
-        obs = self._obs
-        for i, agent in enumerate(self.agents):
-            obs[i] = observations[agent]
-        if self._forward is not None:
-            actions = self._forward(obs)
-        else:
-            full = np.concatenate([obs, self._eye], axis=1) if self.agent_id else obs
-            actions, _ = self.model.predict(full, deterministic=True)
-            actions = np.asarray(actions, dtype=np.float32).reshape(len(self.agents), 1)
-        out = {a: actions[i] for i, a in enumerate(self.agents)}
-        self.last_act_time_s = time.perf_counter() - t0
-        return out
+    def _predict(self, obs: np.ndarray) -> np.ndarray:
+        return self.model.predict(obs, deterministic=True)[0]
 
 
 def load_policy(path, inference: str = "auto") -> SB3Policy:
     """Load a checkpoint written by ``python -m agents.train`` (a zip with an ``mg_envs.json`` entry).
 
-    ``inference`` selects the forward pass (see :class:`SB3Policy`): numpy by default.
+    ``inference`` selects the forward pass (see :class:`SB3Policy`): numpy by default. The
+    policy is named by the file's stem.
     """
     if inference not in INFERENCE:
         raise ValueError(f"inference={inference!r}{did_you_mean(str(inference), INFERENCE)}; "
@@ -125,4 +99,6 @@ def load_policy(path, inference: str = "auto") -> SB3Policy:
         raise ImportError("loading RL checkpoints needs the rl extra: pip install torch==2.13.0 'mg-envs[rl]'") from exc
     cls = {"ppo": sb3.PPO, "sac": sb3.SAC, "td3": sb3.TD3}[algo]
     model = cls.load(str(path), device="cpu")
-    return SB3Policy(model, meta.get("name", f"{algo}-shared"), bool(meta.get("agent_id", True)), inference)
+    # named by its file, never by the name it was trained under (a copy of a shipped checkpoint
+    # must not take the shipped name)
+    return SB3Policy(model, path.stem, bool(meta.get("agent_id", True)), inference)

@@ -1,10 +1,11 @@
 """The checkpoints shipped with ``agents`` as named policies for ``mg-eval`` (group ``mg_envs.policies``).
 
 pyproject.toml registers ``ppo-shared-paper = "agents.shipped:ppo_shared_paper"`` and the like,
-so ``mg-eval run ppo-shared-paper`` works after ``pip install 'mg-envs[rl]'``: the file is found
-with :mod:`importlib.resources` inside the installed package (a wheel has no repository folder)
-and loaded once per command through :func:`agents.load_policy`. Importing this module imports
-no torch; the factories do (the ``rl`` extra).
+so ``mg-eval run ppo-shared-paper`` works on a plain install: the file is found with
+:mod:`importlib.resources` inside the installed package (a wheel has no repository folder) and
+loaded once per command through :func:`agents.load_policy`, which runs the actor file beside the
+checkpoint (``.npz``, numpy only) when torch is not installed and SB3's model (the same weights,
+the same numpy forward pass) when it is. Importing this module imports no torch.
 """
 
 from __future__ import annotations
@@ -53,15 +54,14 @@ def _shipped(name: str, description: str):
 
 
 ppo_shared_paper = _shipped("ppo-shared-paper", "shipped PPO checkpoint, shared actor-critic, trained on the "
-                                                "paper preset (needs the rl extra)")
+                                                "paper preset")
 ppo_shared_stressed = _shipped("ppo-shared-stressed", "shipped PPO checkpoint, shared actor-critic, trained on the "
-                                                      "stressed preset (needs the rl extra)")
+                                                      "stressed preset")
 ppo_central_paper = _shipped("ppo-central-paper", "shipped PPO checkpoint, shared actor with a centralised critic, "
-                                                  "trained on the paper preset (needs the rl extra)")
+                                                  "trained on the paper preset")
 ppo_central_stressed = _shipped("ppo-central-stressed", "shipped PPO checkpoint, shared actor with a centralised "
-                                                        "critic, trained on the stressed preset (needs the rl extra)")
+                                                        "critic, trained on the stressed preset")
 ppo_shared_faults_paper = _shipped("ppo-shared-faults-paper", "shipped PPO checkpoint, shared actor-critic, trained "
-                                                              "on the random fault split, paper preset (needs the rl extra)")
+                                                              "on the random fault split, paper preset")
 ppo_shared_faults_stressed = _shipped("ppo-shared-faults-stressed", "shipped PPO checkpoint, shared actor-critic, "
-                                                                    "trained on the random fault split, stressed preset "
-                                                                    "(needs the rl extra)")
+                                                                    "trained on the random fault split, stressed preset")

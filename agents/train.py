@@ -6,12 +6,16 @@
 Every inverter is driven by one shared network from its own observation (see
 :mod:`agents.shared_vec_env`); with ``--critic central`` PPO's critic sees the whole grid's state
 while the actor still sees only its own observation (:mod:`agents.central_critic`). The run
-writes the checkpoint (default ``agents/checkpoints/<algo>_<critic>_<preset>.zip`` under the
-current directory; evaluated with ``mg-eval run <path>``) and a training summary beside it
-(``<same stem>.train.json``:
-arguments, wall time, agent-steps per second, mean episode return over training). The policy
-names itself ``<algo>-<critic>[-<scenario>]-<preset>`` (``ppo-shared-paper``; the scenario
-part only when it is not the default randomized split). A centralised-critic run saves
+writes the checkpoint (default ``checkpoints/<algo>_<critic>[_<scenario>]_<preset>.zip`` under
+the current directory; evaluated with ``mg-eval run <path>``), the actor's weights beside it
+(``<same stem>.npz``: inference without torch, :mod:`agents.export_actors`) and a training
+summary (``<same stem>.train.json``: arguments, wall time, agent-steps per second, mean episode
+return over training). The policy is named by its file (``my_ppo.zip`` runs as ``my_ppo``), so
+a checkpoint you train never takes the name of a shipped one (``ppo-shared-paper``), whose runs
+``mg-eval`` keeps apart. A progress bar on stderr shows agent-steps, agent-steps per second and
+the mean episode return (``--no-progress`` hides it). Torch runs on ``--torch-threads`` threads
+(default 1: the networks are small and the simulator shares the cores; measured faster than
+torch's default on a 2-core machine). A centralised-critic run saves
 its trained actor as a plain shared-PPO checkpoint (:func:`deployable_actor`): deployed, each
 inverter has only its own observation, so the critic is not part of the policy.
 
@@ -51,20 +55,27 @@ class TrainArgs:
     seed: int = field(default=0, metadata={"help": "seed of the env generators and of the network initialisation"})
     r_weight: float = field(default=0.2, metadata={"help": "weight R of the (u_k - u_{k-1})^2 term of the training reward (the env default is 5: with exploration noise that large a penalty teaches PPO to park u at a bound, where clipping makes u constant; evaluation always reports the common metrics)"})
     log_std_init: float = field(default=-1.5, metadata={"help": "initial log standard deviation of PPO's Gaussian actions (exp(-1.5) = 0.22, about 3.8 V)"})
-    out: str = field(default="", metadata={"help": "checkpoint path (empty: agents/checkpoints/<algo>_<critic>_<preset>.zip in the current directory, the shipped ones in a clone's root)"})
+    torch_threads: int = field(default=1, metadata={"help": "torch's intra-op threads (torch.set_num_threads); 1 is fastest for these small networks on a few cores"})
+    out: str = field(default="", metadata={"help": "checkpoint path (empty: checkpoints/<algo>_<critic>[_<scenario>]_<preset>.zip in the current directory); the policy is named by the file"})
 
     @property
-    def name(self) -> str:
-        """The policy's name: algorithm, critic, training scenario unless it is the default
+    def settings_tag(self) -> str:
+        """What was trained: algorithm, critic, training scenario unless it is the default
         randomized split, and preset (``ppo-shared-paper``; ``ppo-shared-faults-paper`` for
-        ``--scenario faults/random_train``)."""
+        ``--scenario faults/random_train``). The shipped checkpoints are registered under these
+        tags; a trained checkpoint's policy name is its file's stem, never this tag."""
         tag = "" if self.scenario in ("random", "random_train") else self.scenario.split("/")[0].replace("_", "-")
         return "-".join(part for part in (self.algo, self.critic, tag, self.preset) if part)
 
     def checkpoint_path(self) -> Path:
         if self.out:
             return Path(self.out)
-        return Path("agents") / "checkpoints" / f"{self.name.replace('-', '_')}.zip"
+        return Path("checkpoints") / f"{self.settings_tag.replace('-', '_')}.zip"
+
+    @property
+    def name(self) -> str:
+        """The policy's name: the checkpoint file's stem (``my_ppo`` for ``--out my_ppo.zip``)."""
+        return self.checkpoint_path().stem
 
 
 def check_args(args: TrainArgs) -> None:
@@ -75,7 +86,7 @@ def check_args(args: TrainArgs) -> None:
         raise ValueError(f"critic={args.critic!r}: expected one of {CRITICS}")
     if args.critic == "central" and args.algo != "ppo":
         raise ValueError(f"critic='central' needs algo='ppo' (got algo={args.algo!r})")
-    for name in ("timesteps", "n_grids", "n_steps", "batch_size", "n_epochs"):
+    for name in ("timesteps", "n_grids", "n_steps", "batch_size", "n_epochs", "torch_threads"):
         value = getattr(args, name)
         if value < 1:
             raise ValueError(f"{name}={value!r}: expected an integer >= 1")
@@ -83,6 +94,9 @@ def check_args(args: TrainArgs) -> None:
         raise ValueError(f"gamma={args.gamma!r}: expected a number in (0, 1]")
     if not args.learning_rate > 0:
         raise ValueError(f"learning_rate={args.learning_rate!r}: expected a positive number")
+    if args.out and Path(args.out).suffix != ".zip":
+        raise ValueError(f"out={args.out!r}: expected a path ending in .zip (the actor file and the summary go "
+                         "beside it, with the same stem)")
 
 
 def make_model(args: TrainArgs, env):
@@ -134,40 +148,73 @@ def deployable_actor(model, args: TrainArgs):
     return plain
 
 
-def train(args: TrainArgs) -> Path:
-    """Train, save the checkpoint and its ``.train.json`` summary; returns the checkpoint path."""
-    import torch
+def _progress_callback(args: TrainArgs, curve: list):
+    """An SB3 callback that records the mean training return of each rollout in ``curve`` and,
+    unless None is returned for ``progress=False``, shows a tqdm bar on stderr."""
     from stable_baselines3.common.callbacks import BaseCallback
 
-    check_args(args)
-    torch.set_num_threads(1)
-    env = make_env(args)
-    model = make_model(args, env)
+    class Progress(BaseCallback):
+        """Mean return of the episodes finished in each rollout (per inverter, training reward)
+        into ``curve``; a bar of agent-steps with their rate and that mean."""
 
-    curve: list[list[float]] = []
+        def __init__(self, show: bool):
+            super().__init__()
+            self.show = show
+            self.bar = None
 
-    class Curve(BaseCallback):
-        """Mean return of the episodes finished in each rollout (per inverter, training reward)."""
+        def _on_training_start(self) -> None:
+            if self.show:
+                from tqdm.auto import tqdm
+
+                self.bar = tqdm(total=args.timesteps, desc=f"training {args.name}", unit=" agent-steps",
+                                unit_scale=True, mininterval=1.0, dynamic_ncols=True)
 
         def _on_rollout_end(self) -> None:
             if self.model.ep_info_buffer:
                 returns = [ep["r"] for ep in self.model.ep_info_buffer]
                 curve.append([int(self.num_timesteps), float(sum(returns) / len(returns))])
+                if self.bar is not None:
+                    self.bar.set_postfix_str(f"mean episode return {curve[-1][1]:.4g}", refresh=False)
 
         def _on_step(self) -> bool:
+            if self.bar is not None:
+                self.bar.update(self.training_env.num_envs)
             return True
 
+        def _on_training_end(self) -> None:
+            if self.bar is not None:
+                self.bar.close()
+
+    return Progress
+
+
+def train(args: TrainArgs, progress: bool = True) -> Path:
+    """Train, save the checkpoint, its actor file and its ``.train.json`` summary; returns the
+    checkpoint path. ``progress`` shows a bar on stderr (agent-steps, their rate, mean return)."""
+    import torch
+
+    from agents.export_actors import export_actor
+
+    check_args(args)
+    torch.set_num_threads(args.torch_threads)
+    env = make_env(args)
+    model = make_model(args, env)
+
+    curve: list[list[float]] = []
+    callback = _progress_callback(args, curve)(progress)
     t0 = time.perf_counter()
-    model.learn(total_timesteps=args.timesteps, progress_bar=False, callback=Curve())
+    model.learn(total_timesteps=args.timesteps, progress_bar=False, callback=callback)
     wall = time.perf_counter() - t0
     out = args.checkpoint_path()
     out.parent.mkdir(parents=True, exist_ok=True)
     (deployable_actor(model, args) if args.critic == "central" else model).save(str(out))
-    meta = {"algo": args.algo, "name": args.name, "agent_id": True, "critic": args.critic,
-            "global_state": args.critic == "central", "train": asdict(replace(args, out=str(out.name)))}
+    meta = {"algo": args.algo, "name": out.stem, "settings": args.settings_tag, "agent_id": True,
+            "critic": args.critic, "global_state": args.critic == "central",
+            "train": asdict(replace(args, out=str(out.name)))}
     with zipfile.ZipFile(out, "a") as zf:
         zf.writestr("mg_envs.json", json.dumps(meta))
-    summary = {"name": args.name, "checkpoint": out.name, "train": meta["train"],
+    export_actor(out)
+    summary = {"name": out.stem, "settings": args.settings_tag, "checkpoint": out.name, "train": meta["train"],
                "agent_steps": int(model.num_timesteps), "wall_s": round(wall, 2),
                "agent_steps_per_s": round(model.num_timesteps / wall, 1),
                "mean_episode_return_per_rollout": curve}
@@ -180,13 +227,17 @@ def main(argv=None) -> int:
     for f in fields(TrainArgs):
         parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default,
                             help=f"{f.metadata['help']} (default: {f.default!r})")
-    ns = parser.parse_args(argv)
-    args = TrainArgs(**vars(ns))
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
+    ns = vars(parser.parse_args(argv))
+    progress = not ns.pop("no_progress")
+    args = TrainArgs(**ns)
     try:
         check_args(args)
     except ValueError as exc:
         parser.error(str(exc))
-    print(train(args))
+    out = train(args, progress=progress)
+    print(f"{out} (policy {out.stem}: mg-eval run {out}); actor {out.with_suffix('.npz').name}, summary "
+          f"{out.with_suffix('.train.json').name} beside it")
     return 0
 
 

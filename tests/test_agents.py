@@ -234,3 +234,124 @@ def test_docs_agents_carries_the_inference_table_of_the_results_file():
     spec.loader.exec_module(bench)
     results = json.loads((root / "benchmarks" / "results_policies.json").read_text())
     assert bench.write_docs(results, check=True) is False
+
+
+# --- actor files: inference without torch ----------------------------------------------------------
+SHIPPED_STEMS = ("ppo_shared_paper", "ppo_shared_stressed", "ppo_central_paper", "ppo_central_stressed",
+                 "ppo_shared_faults_paper", "ppo_shared_faults_stressed")
+
+
+def _checkpoint(stem: str) -> Path:
+    import agents
+
+    return Path(agents.__file__).parent / "checkpoints" / f"{stem}.zip"
+
+
+@pytest.mark.parametrize("stem", SHIPPED_STEMS)
+def test_the_shipped_actor_file_holds_the_checkpoints_actor_and_acts_as_sb3_predict(stem):
+    """The .npz beside each shipped .zip: the very float32 weights NumpyActor.from_sb3 extracts
+    (bit for bit), written from that .zip (its checksum), and actions within 1e-6 of SB3's
+    deterministic predict on [obs | id] over 8000 observations up to the space's +-100."""
+    import agents
+    from agents.actor_policy import load_actor_policy
+
+    zip_path = _checkpoint(stem)
+    sb3_policy = load_policy(zip_path)
+    npz = load_actor_policy(agents.actor_file(zip_path))
+    assert npz.name == stem and npz.agent_id is True
+    assert len(npz.actor.layers) == len(sb3_policy.actor.layers)
+    for mine, theirs in zip(npz.actor.layers, sb3_policy.actor.layers):
+        np.testing.assert_array_equal(mine.weight, theirs.weight)
+        np.testing.assert_array_equal(mine.bias, theirs.bias)
+        assert (mine.activation is None) == (theirs.activation is None)
+    rng = np.random.default_rng(5)
+    for scale in (0.1, 1.0, 10.0, 100.0):
+        obs = rng.uniform(-scale, scale, (2000, OBS_DIM + 5)).astype(np.float32)
+        np.testing.assert_array_equal(npz.actor(obs), sb3_policy.actor(obs))
+        np.testing.assert_allclose(npz.actor(obs), sb3_actions(sb3_policy.model, obs), rtol=0, atol=1e-6)
+    from agents.export_actors import main as export_main
+
+    assert export_main(["--check", str(zip_path)]) == 0
+
+
+def test_without_torch_a_checkpoint_runs_its_actor_file_and_gives_the_same_episode(monkeypatch, tmp_path):
+    import agents
+    from agents.actor_policy import ActorPolicy
+    from agents.checkpoint_check import CheckpointError
+
+    zip_path = _checkpoint("ppo_shared_faults_paper")
+    with_torch = rollout(load_policy(zip_path), scenario="faults/trip", preset="paper", seed=0)
+    monkeypatch.setattr(agents, "rl_extra_installed", lambda: False)
+    policy = load_policy(zip_path)
+    assert type(policy) is ActorPolicy and policy.name == "ppo_shared_faults_paper"
+    without = rollout(policy, scenario="faults/trip", preset="paper", seed=0)
+    np.testing.assert_array_equal(without.actions, with_torch.actions)
+    np.testing.assert_array_equal(without.v, with_torch.v)
+    # a checkpoint without its actor file names the extra and the export command
+    lone = tmp_path / "lone.zip"
+    lone.write_bytes(zip_path.read_bytes())
+    with pytest.raises(ImportError, match=r"needs the rl extra .*or its actor file lone.npz beside it "
+                                          r"\(python -m agents.export_actors"):
+        load_policy(lone)
+    # an actor file exported from another checkpoint is refused
+    agents.actor_file(lone).write_bytes(agents.actor_file(_checkpoint("ppo_shared_paper")).read_bytes())
+    with pytest.raises(CheckpointError, match="was not written from .*lone.zip .*checksum differs.*export_actors"):
+        load_policy(lone)
+
+
+@pytest.mark.parametrize("content, message", [
+    (b"not a zip", "is not a .npz file written by NumpyActor.save"),
+    ("meta", "format 'other'; expected 'mg_envs-numpy-actor-1'"),
+    ("layers", "layer 1 is missing or its weights do not chain"),
+])
+def test_bad_actor_files_give_clear_errors(tmp_path, content, message):
+    from agents.actor_policy import load_actor_policy
+    from agents.numpy_actor import ActorFileError
+
+    good = np.load(_checkpoint("ppo_shared_paper").with_suffix(".npz"))
+    arrays = {k: good[k] for k in good.files}
+    path = tmp_path / "bad.npz"
+    if content == "meta":
+        arrays["meta"] = np.array(json.dumps({"format": "other"}))
+    elif content == "layers":
+        arrays["w1"] = arrays["w1"][:3]
+    if isinstance(content, bytes):
+        path.write_bytes(content)
+    else:
+        np.savez(path, **arrays)
+    with pytest.raises(ActorFileError, match=message):
+        load_actor_policy(path)
+
+
+def test_a_trained_checkpoint_is_named_by_its_file_and_ships_its_actor_file(tmp_path, monkeypatch):
+    import agents
+    from agents.actor_policy import load_actor_policy
+    from agents.train import TrainArgs
+
+    monkeypatch.chdir(tmp_path)
+    args = TrainArgs(timesteps=640, n_grids=1)
+    assert args.checkpoint_path() == Path("checkpoints") / "ppo_shared_paper.zip"  # not agents/checkpoints/
+    assert args.settings_tag == "ppo-shared-paper" and args.name == "ppo_shared_paper"
+    out = train(TrainArgs(timesteps=640, n_grids=1, out=str(tmp_path / "my_ppo.zip")), progress=False)
+    with zipfile.ZipFile(out) as zf:
+        meta = json.loads(zf.read("mg_envs.json"))
+    assert meta["name"] == "my_ppo" and meta["settings"] == "ppo-shared-paper"
+    summary = json.loads(out.with_suffix(".train.json").read_text())
+    assert summary["name"] == "my_ppo" and summary["train"]["torch_threads"] == 1
+    sb3_policy, npz = load_policy(out), load_actor_policy(agents.actor_file(out))
+    assert sb3_policy.name == npz.name == "my_ppo"
+    obs = np.random.default_rng(0).uniform(-1, 1, (100, OBS_DIM + 5)).astype(np.float32)
+    np.testing.assert_array_equal(npz.actor(obs), sb3_policy.actor(obs))
+    with pytest.raises(ValueError, match=r"out='my_ppo': expected a path ending in .zip"):
+        train(TrainArgs(timesteps=640, n_grids=1, out="my_ppo"))
+
+
+def test_training_shows_a_bar_with_agent_steps_per_second_and_the_mean_return(tmp_path, capsys):
+    from agents.train import main as train_main
+
+    assert train_main(["--timesteps", "1280", "--n-grids", "1", "--n-steps", "128", "--batch-size", "128",
+                       "--out", str(tmp_path / "p.zip")]) == 0
+    captured = capsys.readouterr()
+    bar = captured.err.replace("\r", "\n")
+    assert "training p: 100%" in bar and "agent-steps/s" in bar and "mean episode return -" in bar
+    assert captured.out.startswith(f"{tmp_path / 'p.zip'} (policy p: mg-eval run ")

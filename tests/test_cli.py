@@ -223,8 +223,13 @@ def test_module_object_policy(tmp_path, monkeypatch, capsys):
     (tmp_path / "cli_test_policies.py").write_text(POLICY_MODULE)
     monkeypatch.syspath_prepend(str(tmp_path))
     out = tmp_path / "res"
-    for spec in ("cli_test_policies:ConstantPolicy", "cli_test_policies:make_constant"):
-        assert main(["run", spec, "--max-cycles", "4", "--no-plots", "--quiet", "--out", str(out)]) == 0
+    assert main(["run", "cli_test_policies:ConstantPolicy", "--max-cycles", "4", "--no-plots", "--quiet",
+                 "--out", str(out)]) == 0
+    # another object of the same name may not take its folder unless asked
+    argv = ["run", "cli_test_policies:make_constant", "--max-cycles", "4", "--no-plots", "--quiet", "--out", str(out)]
+    assert main(argv) == 1
+    assert "holds the runs of policy 'cli_test_policies:ConstantPolicy'" in capsys.readouterr().err
+    assert main([*argv, "--overwrite"]) == 0
     header, data = _read_csv(out / "constant" / "load_step_paper_seed0.csv")
     np.testing.assert_allclose(data[:, header.index("action_inverter_3")], 0.25, rtol=1e-6)
     u_max = 0.1 * 120 * np.sqrt(2)  # the paper preset's u_max = 0.1 V_ref
@@ -275,7 +280,8 @@ def test_shipped_checkpoint_runs_through_the_entry_point_loader(tmp_path, capsys
     assert main(["run", str(ckpt), "--scenario", "load_step", "--max-cycles", "5", "--out", str(tmp_path),
                  "--no-plots", "--quiet"]) == 0
     out = capsys.readouterr().out
-    assert "ppo-shared" in out
-    (path,) = tmp_path.glob("ppo-shared*/load_step_paper_seed0.json")  # the folder is the checkpoint's name
+    assert out.startswith("policy: ppo_shared_paper (")
+    (path,) = tmp_path.glob("*/load_step_paper_seed0.json")
+    assert path.parent.name == "ppo_shared_paper"  # the folder is the checkpoint file's stem
     record = json.loads(path.read_text())
     assert record["metrics"]["n_steps"] == 5

@@ -222,6 +222,11 @@ def make_hold(request):
 
 def not_a_factory_result(request):
     return 42
+
+
+@policy_factory("needs a package that is not installed (a test plugin)")
+def needs_extra(request):
+    raise ImportError("the frobnicator needs the frob extra: pip install 'fake-mg-plugin[frob]'")
 '''
 
 
@@ -238,6 +243,7 @@ def fake_plugin(tmp_path, monkeypatch):
         "[mg_envs.policies]\n"
         "hold-quarter = fake_mg_plugin:make_hold\n"
         "broken-one = fake_mg_plugin:not_a_factory_result\n"
+        "needs-extra = fake_mg_plugin:needs_extra\n"
         "missing-one = fake_mg_plugin_gone:make\n")
     monkeypatch.syspath_prepend(str(site))
     yield
@@ -317,4 +323,73 @@ def test_shipped_checkpoints_run_by_name_and_report_their_own_name(name, tmp_pat
     assert capsys.readouterr().out.startswith(f"policy: {name} (")
     summary = json.loads((tmp_path / name / "summary.json").read_text())
     assert summary["policy"] == name and summary["runs"][0]["preset"] == preset
-    assert agents.load_policy(path).name == name  # the checkpoint's own name carries its preset
+    assert agents.load_policy(path).name == path.stem  # a file is named by its file, never by a registered name
+
+
+# ------------------------------------------------------------------ names that never collide
+def test_every_policy_is_built_before_anything_is_written(fake_plugin, tmp_path, capsys):
+    out = tmp_path / "o"
+    assert main(["compare", "droop", "needs-extra", "--max-cycles", "2", "--no-plots", "--quiet", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert err == ("mg-eval: error: policy needs-extra: a package it needs is missing: the frobnicator needs the frob "
+                   "extra: pip install 'fake-mg-plugin[frob]'; nothing was run or written\n")
+    assert not (out / "droop").exists() and list(out.iterdir()) == []
+    # a folder written before stays as it was
+    assert main(["compare", "droop", "consensus", "--max-cycles", "2", "--no-plots", "--quiet", "--out", str(out)]) == 0
+    before = sorted(p.name for p in (out / "droop").iterdir())
+    assert main(["compare", "droop", "needs-extra", "--max-cycles", "3", "--no-plots", "--quiet", "--out", str(out)]) == 1
+    assert sorted(p.name for p in (out / "droop").iterdir()) == before and (out / "consensus").is_dir()
+    assert json.loads((out / "droop" / "summary.json").read_text())["runs"][0]["n_steps"] == 2
+
+
+def _checkpoint_copy(folder: Path, stem: str) -> Path:
+    """A copy of the shipped ppo_shared_paper checkpoint (zip and actor file) as ``folder/stem.zip``."""
+    import agents
+
+    src = Path(agents.__file__).parent / "checkpoints" / "ppo_shared_paper"
+    folder.mkdir(parents=True, exist_ok=True)
+    for ext in (".zip", ".npz"):
+        (folder / f"{stem}{ext}").write_bytes(src.with_suffix(ext).read_bytes())
+    return folder / f"{stem}.zip"
+
+
+def test_a_checkpoint_file_is_named_by_its_file_and_never_replaces_a_shipped_policys_runs(tmp_path, capsys):
+    out = tmp_path / "results"
+    common = ["--max-cycles", "3", "--no-plots", "--quiet", "--out", str(out)]
+    assert main(["compare", "droop", "ppo-shared-paper", *common]) == 0
+    shipped_runs = sorted(p.name for p in (out / "ppo-shared-paper").iterdir())
+    mine = _checkpoint_copy(tmp_path / "train", "my_ppo")
+    capsys.readouterr()
+    assert main(["run", str(mine), *common]) == 0
+    assert capsys.readouterr().out.startswith("policy: my_ppo (")
+    assert json.loads((out / "my_ppo" / "summary.json").read_text())["policy"] == "my_ppo"
+    assert sorted(p.name for p in (out / "ppo-shared-paper").iterdir()) == shipped_runs
+    with open(out / "comparison.csv") as fh:
+        listed = {row["policy"] for row in csv.DictReader(fh)}
+    assert listed == {"droop", "ppo-shared-paper"} and all((out / p).is_dir() for p in listed)
+    # a file that takes a shipped name is refused: the folder, the policy that wrote it and the flag are named
+    impostor = _checkpoint_copy(tmp_path / "elsewhere", "ppo-shared-paper")
+    assert main(["run", str(impostor), *common]) == 1
+    err = capsys.readouterr().err
+    assert f"{out / 'ppo-shared-paper'} holds the runs of policy 'ppo-shared-paper' (its summary.json), not of " \
+           f"'{impostor}'" in err and "--overwrite" in err
+    assert sorted(p.name for p in (out / "ppo-shared-paper").iterdir()) == shipped_runs
+    # the same file however it is typed is the same policy
+    assert main(["run", str(mine.parent / ".." / "train" / "my_ppo.zip"), *common]) == 0
+    # --overwrite replaces
+    assert main(["run", str(impostor), "--overwrite", *common[:-2], "--out", str(tmp_path / "other")]) == 0
+    assert main(["compare", str(impostor), "droop", "--overwrite", *common]) == 0
+    summary = json.loads((out / "ppo-shared-paper" / "summary.json").read_text())
+    assert Path(summary["policy_identity"]) == impostor.resolve()
+
+
+def test_run_refuses_a_folder_that_a_comparison_lists(tmp_path, capsys):
+    out = tmp_path / "o"
+    common = ["--max-cycles", "2", "--no-plots", "--quiet", "--out", str(out)]
+    assert main(["compare", "droop", "consensus", *common]) == 0
+    capsys.readouterr()
+    assert main(["run", "droop", "--scenario", "line_switch", *common]) == 1
+    err = capsys.readouterr().err
+    assert f"{out / 'droop'} is part of the comparison {out / 'comparison.json'} (policy 'droop')" in err
+    assert "--overwrite" in err
+    assert main(["run", "droop", "--scenario", "line_switch", "--overwrite", *common]) == 0

@@ -35,6 +35,13 @@ infinite, so null; every run's ``never_settled`` is true then (a null settling t
 A folder written before is replaced, not mixed: before a policy's runs are written, the files its
 old ``summary.json`` lists (and that summary) are removed, and ``compare`` removes as well the
 files and policy folders its old ``comparison.json`` lists; files mg-eval did not write stay.
+A policy's folder is named after the policy (a registered name, a checkpoint file's stem, the
+object's ``name``), so two policies could share one: ``run`` and ``compare`` refuse to write
+into a folder whose ``summary.json`` was written by another policy (another name, file or
+``module:object``), and ``run`` refuses a folder that an earlier ``compare`` into the same DIR
+lists; the error names the folder, the policy that wrote it and ``--overwrite``, which replaces
+it. Nothing is written before every policy has been built for its first run, so a missing
+optional extra or a broken checkpoint stops the command before any folder changes.
 
 Scenarios are keyed by name. Two scenarios of the same name from different files (a copy of
 ``load_step.json`` beside the shipped one) are both run: the shipped one keeps its name, every
@@ -207,6 +214,22 @@ def run_record(traj, metrics: dict, *, label: str, spec: str, run: RunSpec, file
     }
 
 
+def _build(src: PolicySource, run: RunSpec):
+    """``src.make(run)``, with any failure as one EvaluationError naming the policy."""
+    try:
+        return src.make(run)
+    except EvaluationError:
+        raise
+    except ImportError as exc:
+        raise EvaluationError(f"policy {src.spec}: a package it needs is missing: {one_line(exc)}; nothing was "
+                              "run or written") from None
+    except Exception as exc:  # noqa: BLE001 - a policy may fail in any way; say which
+        if os.environ.get("MG_EVAL_DEBUG"):
+            raise
+        raise EvaluationError(f"policy {src.spec} cannot be built for {run.key}: {type(exc).__name__}: "
+                              f"{one_line(exc)}; nothing was run or written") from None
+
+
 @dataclass
 class RunResult:
     source: PolicySource
@@ -217,9 +240,12 @@ class RunResult:
 
 
 def _run_all(sources: list[PolicySource], runs: list[RunSpec], out: Path, *, fmt: str, plots: bool,
-             progress: bool, per_run_plots: bool = True) -> list[RunResult]:
+             progress: bool, per_run_plots: bool = True, first: dict | None = None) -> list[RunResult]:
+    """Run every source on every run; ``first`` maps ``id(source)`` to its policy already built
+    for ``runs[0]`` (:func:`_prepare` builds them before anything is written)."""
     from mg_envs.policy import rollout
 
+    first = dict(first or {})
     results = []
     bar = None
     if progress:
@@ -231,10 +257,10 @@ def _run_all(sources: list[PolicySource], runs: list[RunSpec], out: Path, *, fmt
             folder = out / safe_name(src.label)
             clear_previous_run(folder)
             folder.mkdir(parents=True, exist_ok=True)
-            for run in runs:
+            for k, run in enumerate(runs):
                 where = f"{src.label} on {run.key}"
                 try:
-                    policy = src.make(run)
+                    policy = first.pop(id(src)) if k == 0 and id(src) in first else src.make(run)
                     traj = rollout(policy, seed=run.seed, progress=progress, scenario=run.scenario,
                                    preset=run.preset, physics=run.physics, max_cycles=run.max_cycles,
                                    grid=run.grid)
@@ -264,13 +290,66 @@ def _run_all(sources: list[PolicySource], runs: list[RunSpec], out: Path, *, fmt
     for src in sources:
         mine = [r for r in results if r.source is src]
         write_json(out / safe_name(src.label) / "summary.json", {
-            "policy": src.label, "policy_spec": src.spec, "runs": [r.record for r in mine],
+            "policy": src.label, "policy_spec": src.spec, "policy_identity": policy_identity(src.spec),
+            "runs": [r.record for r in mine],
             "mean": mean_metrics([r.metrics for r in mine]), "metric_units": METRIC_UNITS,
         })
     return results
 
 
-def _prepare(args, policies: Sequence[str], log) -> tuple[list[PolicySource], list[RunSpec], Path]:
+def policy_identity(spec: str) -> str:
+    """What a POLICY argument is, independent of how it was typed: a file's resolved path, else the spec."""
+    try:
+        path = Path(spec)
+        if path.exists():
+            return str(path.resolve())
+    except (OSError, ValueError):
+        pass
+    return spec
+
+
+def _read_index(path: Path) -> dict:
+    import json
+
+    try:
+        data = json.loads(path.read_text()) if path.is_file() else {}
+    except (OSError, ValueError):
+        return {}
+    return data if isinstance(data, dict) and "metric_units" in data else {}  # only indexes mg-eval wrote
+
+
+def check_folders_free(sources: Sequence[PolicySource], out: Path, *, overwrite: bool, in_comparison: bool) -> None:
+    """EvaluationError unless each source's folder in ``out`` is free, or its own from an earlier run.
+
+    A folder is taken when its ``summary.json`` was written by another policy (its
+    ``policy_identity``, or for older files its ``policy_spec``), and, with ``in_comparison``
+    (``run``), when ``out/comparison.json`` lists it. ``overwrite`` allows both.
+    """
+    if overwrite:
+        return
+    listed = {entry.get("label") for entry in _read_index(out / "comparison.json").get("policies", [])
+              if isinstance(entry, dict)} if in_comparison else set()
+    for src in sources:
+        folder = out / safe_name(src.label)
+        old = _read_index(folder / "summary.json")
+        if old:
+            old_spec = str(old.get("policy_spec", "?"))
+            theirs = old.get("policy_identity") or policy_identity(old_spec)
+            if theirs != policy_identity(src.spec):
+                raise EvaluationError(
+                    f"{folder} holds the runs of policy {old_spec!r} (its summary.json), not of {src.spec!r}, "
+                    f"whose runs are named {src.label!r} too; pass --overwrite to replace them, or choose "
+                    "another --out")
+        if safe_name(src.label) in listed:
+            raise EvaluationError(
+                f"{folder} is part of the comparison {out / 'comparison.json'} (policy {src.label!r}); running "
+                f"{src.spec!r} alone would replace runs that comparison.csv lists; pass --overwrite to replace "
+                "them, or choose another --out")
+
+
+def _prepare(args, policies: Sequence[str], log) -> tuple[list[PolicySource], list[RunSpec], Path, dict]:
+    """Check every argument, resolve every policy and build each for its first run, check the
+    output folder; nothing is written before this returns."""
     grid_obj = _load_grid(args.grid)
     presets = args.preset = _validate_presets(args.preset, grid_obj)
     scenarios, labels = _validate_scenarios(args.scenario, grid_obj, presets)
@@ -288,7 +367,11 @@ def _prepare(args, policies: Sequence[str], log) -> tuple[list[PolicySource], li
             for sc, label in zip(scenarios, labels) for preset in presets for seed in args.seed]
     args.plots = _can_plot(args.no_plots)
     out = ensure_writable_dir(args.out)
-    return sources, runs, out
+    check_folders_free(sources, out, overwrite=args.overwrite, in_comparison=args.command == "run")
+    # every policy built for its first run before anything is written: a missing extra, a broken
+    # checkpoint or a factory that fails stops the command with every folder as it was
+    first = {id(src): _build(src, runs[0]) for src in sources} if runs else {}
+    return sources, runs, out, first
 
 
 def _logger(quiet: bool) -> Callable[[str], None]:
@@ -299,8 +382,8 @@ def _logger(quiet: bool) -> Callable[[str], None]:
 
 def cmd_run(args) -> int:
     log = _logger(args.quiet)
-    sources, runs, out = _prepare(args, [args.policy], log)
-    results = _run_all(sources, runs, out, fmt=args.format, plots=args.plots, progress=not args.quiet)
+    sources, runs, out, first = _prepare(args, [args.policy], log)
+    results = _run_all(sources, runs, out, fmt=args.format, plots=args.plots, progress=not args.quiet, first=first)
     src = sources[0]
     print(f"policy: {src.label} ({args.physics} physics)")
     print(format_table({r.run.key: r.metrics for r in results}))
@@ -343,10 +426,10 @@ def _clear_previous_comparison(out: Path) -> None:
 
 def cmd_compare(args) -> int:
     log = _logger(args.quiet)
-    sources, runs, out = _prepare(args, args.policies, log)
+    sources, runs, out, first = _prepare(args, args.policies, log)
     _clear_previous_comparison(out)
     results = _run_all(sources, runs, out, fmt=args.format, plots=args.plots,
-                       progress=not args.quiet, per_run_plots=False)
+                       progress=not args.quiet, per_run_plots=False, first=first)
     groups: dict[tuple[str, str], list[RunResult]] = {}
     for r in results:
         groups.setdefault((r.run.label, r.run.preset), []).append(r)
@@ -373,7 +456,7 @@ def cmd_compare(args) -> int:
         writer.writerow(header)
         writer.writerows(rows)
     write_json(out / "comparison.json", {
-        "policies": [{"label": s.label, "spec": s.spec} for s in sources],
+        "policies": [{"label": s.label, "spec": s.spec, "identity": policy_identity(s.spec)} for s in sources],
         "scenarios": sorted({r.run.label for r in results}), "presets": list(args.preset),
         "seeds": list(args.seed), "physics": args.physics, "tables": tables, "figures": figures,
         "files": {"table": "comparison.csv"}, "runs": [r.record for r in results], "metric_units": METRIC_UNITS,
@@ -467,6 +550,9 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--max-cycles", type=_positive_int, default=None, metavar="K",
                    help="stop each episode after K control steps (default: the scenario's duration)")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG figures")
+    p.add_argument("--overwrite", action="store_true",
+                   help="replace a folder in DIR that another policy of the same name wrote (or, for run, that "
+                        "an earlier compare into DIR lists); without it such a folder is an error")
     p.add_argument("--quiet", action="store_true", help="no progress bars or notes (the table still prints)")
 
 
