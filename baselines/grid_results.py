@@ -6,7 +6,7 @@ the grid's identification data (its own ``identification`` scenario when it ship
 at T_s; the paper grid's as shipped; see :func:`baselines.koopman.grid_identification_options`),
 then every controller runs each of the grid's shipped scenarios among ``load_step``,
 ``line_switch`` and ``comm_change`` on the grid's default preset. A grid that ships no
-scenarios (``small6``) gets a generated load step (:func:`generated_load_step`).
+scenarios gets a generated load step (:func:`generated_load_step`; every shipped grid has its own).
 
 :func:`grid_results_section` returns the report section as plain data (title, Markdown lines,
 figure links, numbers), so :mod:`baselines.reproduce` adds it with one call; the figures and

@@ -36,8 +36,10 @@ items it would only scatter the report over files.
 from __future__ import annotations
 
 import datetime as _dt
-import os
 import math
+import os
+import re
+import sys
 import time
 from collections.abc import Callable
 from dataclasses import asdict, dataclass, field
@@ -722,6 +724,53 @@ def _write_report(ctx: _Ctx, sections: list[Section], elapsed_s: float) -> Path:
     return path
 
 
+#: The stages of :func:`reproduce`, in order, with what each line of progress calls them.
+STAGES = {
+    "identification": "identification data and Koopman fits", "a": "(a) identification data",
+    "b": "(b) Koopman fit per inverter", "c": "(c) eigenvalues", "d": "(d) prediction error",
+    "e": "(e) load step", "f": "(f) line switching", "g": "(g) communication-graph change",
+    "h": "(h) Koopman-DMPC vs NMPC", "i": "(i) horizon sweep", "j": "(j) every shipped grid",
+    "k": "(k) faults",
+}
+
+
+class _Progress:
+    """The reproduction's progress on stderr: a bar over :data:`STAGES` whose postfix shows the
+    stage running and its latest step (the long sections (j) and (k) report each grid, policy
+    and scenario there), and one line per finished stage with its time. Silent with
+    ``progress=False``."""
+
+    def __init__(self, progress: bool, log: Callable[[str], None]):
+        self.bar = None
+        self.log = log
+        self.current = ""
+        if progress:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=len(STAGES), desc="reproduce", unit="section", dynamic_ncols=True)
+
+    def start(self, key: str) -> None:
+        self.current = STAGES[key]
+        self.status("")
+
+    def status(self, message: str) -> None:
+        """Show ``message`` (a step of the running stage) beside the bar."""
+        if self.bar is not None:
+            message = re.sub(r"^\w+ results: ", "", message)  # the sections' own prefix
+            text = f"{self.current}: {message}" if message else self.current
+            self.bar.set_postfix_str(text if len(text) <= 70 else text[:67] + "...")
+
+    def done(self, key: str, seconds: float) -> None:
+        if self.bar is None:
+            return
+        self.bar.write(f"reproduce: {STAGES[key]} done ({seconds:.1f} s)", file=sys.stderr)
+        self.bar.update(1)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
 def reproduce(out, settings: ReproduceSettings | None = None, *, progress: bool = True,
               log: Callable[[str], None] = print, report: str | Path | None = None, plots: bool = True) -> Path:
     """Run every item of the module docstring into ``out``; returns the path of the report.
@@ -744,68 +793,46 @@ def reproduce(out, settings: ReproduceSettings | None = None, *, progress: bool 
     if plots:
         ctx.figures.mkdir(parents=True, exist_ok=True)
     ctx.runs.mkdir(parents=True, exist_ok=True)
-    stages = ["identification", "a", "b", "c", "d", "e", "f", "g", "h", "i"]
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(stages), desc="reproduce", unit="item")
-
-    def done(name: str):
-        if bar is not None:
-            bar.set_postfix_str(name)
-            bar.update(1)
-
+    progress_ = _Progress(progress, log)
     sections: list[Section] = []
     timings = {}
-    try:
+
+    def stage(key: str, run: Callable[[], object]):
         t = time.perf_counter()
-        data, bundles, amp, nmpc_dt = _identify(ctx)
-        timings["identification_and_fits_s"] = time.perf_counter() - t
+        progress_.start(key)
+        value = run()
+        timings[key + "_s" if key != "identification" else "identification_and_fits_s"] = time.perf_counter() - t
+        progress_.done(key, time.perf_counter() - t)
+        return value
+
+    try:
+        data, bundles, amp, nmpc_dt = stage("identification", lambda: _identify(ctx))
         ctx.results["fits"] = {_fit_label(*k): {"observables": k[0], "control_period_s": k[1],
                                                 "validation": b.validation} for k, b in bundles.items()}
-        done("identification")
         for name, fn in (("a", lambda: section_identification(ctx, data, amp)),
                          ("b", lambda: section_fit(ctx, data, bundles)),
                          ("c", lambda: section_eigenvalues(ctx, bundles)),
                          ("d", lambda: section_prediction_error(ctx, data, bundles))):
-            t = time.perf_counter()
-            sections.append(fn())
-            timings[name + "_s"] = time.perf_counter() - t
-            done(name)
+            sections.append(stage(name, fn))
         closed_loop = bundles[("paper+const", CLOSED_LOOP_PERIOD_S)]
         for scenario in SCENARIO_ITEMS:
-            t = time.perf_counter()
-            sections.append(section_scenario(ctx, scenario, closed_loop))
-            timings[SCENARIO_ITEMS[scenario][0] + "_s"] = time.perf_counter() - t
-            done(SCENARIO_ITEMS[scenario][0])
-        t = time.perf_counter()
-        sections.append(section_nmpc(ctx, bundles[("paper+const", nmpc_dt)], nmpc_dt))
-        timings["h_s"] = time.perf_counter() - t
-        done("h")
-        t = time.perf_counter()
-        sections.append(section_horizons(ctx, closed_loop))
-        timings["i_s"] = time.perf_counter() - t
-        done("i")
+            sections.append(stage(SCENARIO_ITEMS[scenario][0], lambda sc=scenario: section_scenario(ctx, sc, closed_loop)))
+        sections.append(stage("h", lambda: section_nmpc(ctx, bundles[("paper+const", nmpc_dt)], nmpc_dt)))
+        sections.append(stage("i", lambda: section_horizons(ctx, closed_loop)))
         from baselines.grid_results import grid_results_section  # (j): every shipped grid
 
-        t = time.perf_counter()
-        grids = grid_results_section(ctx.figures, ctx.runs, ctx.report.parent, seed=settings.seed, quick=settings.quick,
-                                     plots=plots)
+        grids = stage("j", lambda: grid_results_section(ctx.figures, ctx.runs, ctx.report.parent, seed=settings.seed,
+                                                        quick=settings.quick, plots=plots, log=progress_.status))
         ctx.results["j_grids"] = grids.pop("results")
         sections.append(Section(**grids))
-        timings["j_s"] = time.perf_counter() - t
         from baselines.fault_results import fault_results_section  # (k): faults
 
-        t = time.perf_counter()
-        faults = fault_results_section(ctx.figures, ctx.runs, ctx.report.parent, seed=settings.seed,
-                                       quick=settings.quick, plots=plots)
+        faults = stage("k", lambda: fault_results_section(ctx.figures, ctx.runs, ctx.report.parent, seed=settings.seed,
+                                                          quick=settings.quick, plots=plots, log=progress_.status))
         ctx.results["k_faults"] = faults.pop("results")
         sections.append(Section(**faults))
-        timings["k_s"] = time.perf_counter() - t
     finally:
-        if bar is not None:
-            bar.close()
+        progress_.close()
     elapsed = time.perf_counter() - t0
     ctx.results["settings"] = asdict(settings)
     ctx.results["timings_s"] = {**timings, "total_s": elapsed}

@@ -1,5 +1,6 @@
 """Packaging and CLI details users hit on a fresh install: licence metadata, --version, strict JSON
-for settling times that never come, ``mg-eval reproduce --no-plots`` without matplotlib."""
+for settling times that never come, ``mg-eval reproduce --no-plots`` without matplotlib or torch
+(and its numbers against the committed quick run), pinned constraints, generated CI times."""
 
 from __future__ import annotations
 
@@ -70,14 +71,27 @@ def test_a_settling_time_that_never_comes_is_null_and_flagged(tmp_path):
     assert record["metrics"]["settling_time_s"] == [0.0] and record["never_settled"] is False
 
 
-def test_reproduce_no_plots_runs_without_matplotlib(tmp_path):
+def test_reproduce_no_plots_without_matplotlib_or_torch_gives_the_committed_quick_numbers(tmp_path):
+    """The quick reproduction with neither matplotlib nor torch (nor stable-baselines3) installed:
+    the PPO columns run from the shipped actor files, and every number equals the committed
+    tests/data/reproduce_quick_results.json (``python -m baselines.reproduce_check --write-quick``
+    writes it) within baselines.reproduce_check's tolerances: timings aside, floats to a relative
+    1e-6, everything else exactly. The full main job takes minutes; it checks itself against
+    docs/results/results.json with the same comparison (bash .ci/reproduce)."""
     out = tmp_path / "rep"
-    code = ("import sys; sys.modules['matplotlib'] = None\n"
+    code = ("import sys\n"
+            "for name in ('matplotlib', 'torch', 'stable_baselines3'): sys.modules[name] = None\n"
             "from mg_envs.evaluation.cli import main\n"
             f"raise SystemExit(main(['reproduce', '--quick', '--no-plots', '--quiet', '--out', {str(out)!r}]))\n")
-    done = run_python(code, timeout=1200)
+    done = run_python(code, timeout=1800)
     assert done.returncode == 0, done.stderr
     assert not (out / "figures").exists() and any((out / "runs").glob("*.csv"))
+    from baselines.reproduce_check import QUICK_FILE, compare_results
+
+    fresh = strict_json(out / "results.json")
+    assert fresh["k_faults"]["numbers"]["skipped"] == {}  # every PPO column ran without torch
+    assert "ppo-shared-faults" in fresh["k_faults"]["numbers"]["stressed"]["faults/trip"]
+    assert compare_results(fresh, strict_json(QUICK_FILE)) == []
     report = (out / "report.md").read_text()
     assert "![" not in report and "## (e) Load step" in report
     results = strict_json(out / "results.json")
@@ -98,3 +112,84 @@ def test_reproduce_without_matplotlib_names_no_plots(tmp_path):
     done = run_python(code)
     assert done.returncode == 1
     assert "reproduce writes figures" in done.stderr and "--no-plots" in done.stderr
+
+
+# ------------------------------------------------------------------ what the reproduction check compares
+def test_the_results_comparison_skips_timings_and_holds_numbers_to_1e_6():
+    from baselines.reproduce_check import compare_results
+
+    committed = {"h": {"stats": {"nmpc": {"solver": "CasADi sqpmethod", "cycle_median_s": 1.4e-4,
+                                          "episode_cost": 353.0, "metrics": {"cycle_time_per_inverter_us_p99": 3.0,
+                                                                             "settling_time_s": [0.3]}}},
+                       "ratios": {"nmpc/koopman-dmpc": {"cycle_median_s": 4.1}}},
+                 "timings_s": {"total_s": 57.0}, "runs": {"signals": "docs/results/runs/a.csv"}, "n": 3}
+    same = json.loads(json.dumps(committed))
+    same["h"]["stats"]["nmpc"]["cycle_median_s"] = 1.4e-2  # a timing: not compared
+    same["h"]["stats"]["nmpc"]["metrics"]["cycle_time_per_inverter_us_p99"] = 300.0
+    same["h"]["ratios"]["nmpc/koopman-dmpc"]["cycle_median_s"] = 278.0
+    same["timings_s"]["total_s"] = 1140.0
+    same["runs"]["signals"] = "results/runs/a.csv"  # the same file under another --out
+    same["h"]["stats"]["nmpc"]["episode_cost"] = 353.0 * (1 + 5e-7)  # rounding
+    assert compare_results(same, committed) == []
+    other = json.loads(json.dumps(same))
+    other["h"]["stats"]["nmpc"]["solver"] = "SciPy SLSQP"
+    other["h"]["stats"]["nmpc"]["episode_cost"] = 353.0 * (1 + 2e-6)
+    other["h"]["stats"]["nmpc"]["metrics"]["settling_time_s"] = [0.4]  # a time of the physics: compared
+    other["n"] = 4
+    del other["runs"]
+    diffs = compare_results(other, committed)
+    assert diffs == ["h.stats.nmpc.episode_cost: 353.0007060000001 vs 353.0 (relative difference 2e-06)",
+                     "h.stats.nmpc.metrics.settling_time_s[0]: 0.4 vs 0.3 (relative difference 0.25)",
+                     "h.stats.nmpc.solver: 'SciPy SLSQP' vs 'CasADi sqpmethod'", "n: 4 vs 3",
+                     "runs: missing in the new results"]
+
+
+# ------------------------------------------------------------------ installs pinned by constraints files
+def _pins(path: Path) -> dict[str, str]:
+    pins = {}
+    for line in path.read_text().splitlines():
+        line = line.strip()
+        if line and not line.startswith("#"):
+            name, _, version = line.partition("==")
+            assert version, f"{path}: {line!r} is not pinned with =="
+            pins[re.sub(r"[-_.]+", "-", name).lower()] = version
+    return pins
+
+
+@pytest.mark.parametrize("constraints, extras", [("test.txt", ("all", "plot", "nmpc")),
+                                                 ("rllib.txt", ("test", "rllib"))])
+def test_every_dependency_is_pinned_by_the_constraints_files_within_pyproject(constraints, extras):
+    from packaging.requirements import Requirement
+    from packaging.version import Version
+
+    project = tomllib.loads((REPO / "pyproject.toml").read_text())["project"]
+    pins = _pins(REPO / "constraints" / constraints)
+    reqs = [Requirement(r) for r in project["dependencies"]]
+    reqs += [Requirement(r) for extra in extras for r in project["optional-dependencies"][extra]]
+    for req in reqs:
+        name = re.sub(r"[-_.]+", "-", req.name).lower()
+        assert name in pins, f"constraints/{constraints} pins no {req.name}; run bash .ci/refresh-constraints"
+        assert req.specifier.contains(Version(pins[name]), prereleases=True), (
+            f"constraints/{constraints} pins {req.name}=={pins[name]}, outside pyproject's {req}; run "
+            "bash .ci/refresh-constraints")
+    assert Version(pins["torch"]).base_version == "2.13.0" and "pip" in pins
+    if constraints == "rllib.txt":
+        assert pins["gymnasium"] == "1.2.2"
+
+
+def test_the_ci_scripts_install_from_the_constraints_files():
+    for script, constraints in (("setup", "constraints/test.txt"), ("test", "constraints/rllib.txt")):
+        text = (REPO / ".ci" / script).read_text()
+        installs = [line for line in text.splitlines() if " install " in line and not line.lstrip().startswith("#")]
+        assert installs and all(constraints in line for line in installs), (script, installs)
+    assert "--constraint" in (REPO / ".ci" / "lib.sh").read_text()
+
+
+def test_the_readme_carries_the_ci_times_of_the_results_file():
+    """README.md's ci-times block is what benchmarks/ci_times.py writes from benchmarks/results_ci.json."""
+    done = subprocess.run([sys.executable, str(REPO / "benchmarks" / "ci_times.py"), "--check"], capture_output=True,
+                          text=True, cwd=str(REPO))
+    assert done.returncode == 0, done.stderr
+    results = json.loads((REPO / "benchmarks" / "results_ci.json").read_text())
+    parts = {p["part"] for p in results["parts"]}
+    assert {"test job: test suite", "main job: mg-eval reproduce", "main job: install (plot, nmpc extras)"} <= parts
