@@ -155,6 +155,38 @@ def test_help_of_every_subcommand(capsys):
     assert "--max-cycles" in capsys.readouterr().out
 
 
+def test_help_and_the_unknown_scenario_error_list_every_scenario_faults_included(tmp_path, capsys):
+    from mg_envs.scenarios import shipped_scenarios
+
+    assert main(["run", "--help"]) == 0
+    text = " ".join(capsys.readouterr().out.split())
+    listed = text.split("shipped: ", 1)[1]
+    for name in shipped_scenarios():
+        assert name in listed, name
+    assert "faults/trip" in listed and "faults/random_test" in listed
+    assert main(["run", "droop", "--scenario", "faults/trap", "--out", str(tmp_path)]) == 2
+    err = capsys.readouterr().err
+    assert "did you mean 'faults/trip'" in err and "'faults/no_spanning_tree'" in err and "'load_step'" in err
+    assert main(["run", "droop", "--grid", "ieee33", "--scenario", "nmpc_compare", "--out", str(tmp_path)]) == 2
+    assert "'faults/link_loss'" in capsys.readouterr().err  # the grid's own list, its faults included
+
+
+@pytest.mark.parametrize("argv", [["--grid", "small6"], ["--grid", "small6", "--scenario", "faults/link_loss"],
+                                  ["--grid", "ieee33", "--scenario", "faults/trip", "faults/packet_drop"]])
+def test_every_grid_runs_the_default_and_the_fault_scenarios(argv, tmp_path, capsys):
+    """The default scenario (load_step) and the fault scenarios exist on every shipped grid."""
+    assert main(["run", "koopman-dmpc", *argv, "--max-cycles", "35", "--no-plots", "--quiet",
+                 "--out", str(tmp_path)]) == 0
+    grid = argv[1]
+    records = sorted((tmp_path / "koopman-dmpc").glob(f"{grid}_*_seed0.json"))
+    assert len(records) == max(1, len(argv) - 3)
+    for path in records:
+        record = json.loads(path.read_text())
+        assert record["grid"] == grid and record["failure"] is None and record["n_steps"] == 35
+        if record["scenario"] == "faults/trip":  # inverter 2 has tripped at 3 s and its agent left
+            assert any("inverters [2] tripped" in e["label"] for e in record["events"])
+
+
 def test_bad_argument_values_are_exit_2(tmp_path, capsys):
     assert main(["run", "droop", "--max-cycles", "0", "--out", str(tmp_path)]) == 2
     assert main(["run", "droop", "--physics", "phasr", "--out", str(tmp_path)]) == 2
