@@ -577,6 +577,17 @@ def _is_file(text: str) -> bool:
         return False
 
 
+def is_file_argument(scenario: "str | Path", grid=None) -> bool:
+    """Whether :func:`load_scenario` reads ``scenario`` as a file: a :class:`~pathlib.Path`, or a
+    string that is no shipped name (on ``grid``) and ends with ``.json`` or names an existing file."""
+    if isinstance(scenario, Path):
+        return True
+    text = str(scenario)
+    if ALIASES.get(text, text) in _available(grid):
+        return False
+    return text.endswith(".json") or _is_file(text)
+
+
 def load_scenario(scenario: "str | Path | Scenario | dict", grid=None) -> Scenario:
     """A :class:`Scenario` from a shipped name, a JSON file path, a dict, or as given.
 
@@ -592,8 +603,7 @@ def load_scenario(scenario: "str | Path | Scenario | dict", grid=None) -> Scenar
         raise ScenarioError(f"scenario={scenario!r}; expected a shipped scenario name, a path to a JSON file, "
                             "a dict or a Scenario")
     text = str(scenario)
-    shipped = isinstance(scenario, str) and ALIASES.get(text, text) in _available(grid)
-    if isinstance(scenario, Path) or (not shipped and (text.endswith(".json") or _is_file(text))):
+    if is_file_argument(scenario, grid):
         path = Path(text)
         try:
             data = check.read_json(path, "scenario file", ScenarioError)

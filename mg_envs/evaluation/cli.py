@@ -105,9 +105,9 @@ def _load_grid(name: str | None):
 
 def _scenario_source(name: str, grid) -> str:
     """Where scenario argument ``name`` is read from: its resolved file path (or the name itself)."""
-    from mg_envs.scenarios import scenario_path
+    from mg_envs.scenarios import is_file_argument, scenario_path
 
-    if name.endswith(".json") or Path(name).exists():
+    if is_file_argument(name, grid):
         return str(Path(name).resolve())
     try:
         return str(Path(scenario_path(name, grid)).resolve())
