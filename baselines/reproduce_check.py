@@ -18,10 +18,16 @@ What is compared, and how closely (:func:`compare_results`):
 * **everything else exactly, up to float rounding**: every other number is computed from seeded
   data by deterministic code (identification, least squares, OSQP, CasADi and SLSQP solves with
   iteration limits and no time limits, the numpy PPO actor), so the same image on the same CPU
-  type gives the same bits; numbers are held to ``rel_tol`` = 1e-6 (``abs_tol`` = 1e-9 near zero)
-  so that a different BLAS kernel's last-bit rounding passes while any change of method, data,
-  settings or a policy's output fails. Strings, booleans, integers, nulls and the structure
-  (keys, list lengths, which policies ran or were skipped) must be equal.
+  gives the same bits (two runs here: identical). Another CPU or BLAS build rounds differently:
+  against the committed run of docs/results (made earlier on another machine or with other BLAS
+  threads), 16,615 of 17,760 numbers differed in
+  their last bits, by at most 2.6e-9 (relative) for every controller but PPO and 5.9e-7 for
+  PPO, whose actor computes in float32 (epsilon 1.2e-7) inside a closed loop. Numbers are held
+  to ``REL_TOL`` = 1e-5 (``ABS_TOL`` = 1e-9 near zero), a margin of 17 over that, while any
+  change of method, data, settings or a policy's output moves them by far more. A spread over
+  seeds (``*_ci95``), the difference of nearly equal costs, is held to 1e-5 of its mean (the
+  key without ``_ci95``) instead. Strings, booleans, integers, nulls and the structure (keys,
+  list lengths, which policies ran or were skipped) must be equal.
 """
 
 from __future__ import annotations
@@ -35,7 +41,7 @@ import tempfile
 from pathlib import Path
 
 #: Relative and absolute tolerance on every compared float (see the module docstring).
-REL_TOL, ABS_TOL = 1e-6, 1e-9
+REL_TOL, ABS_TOL = 1e-5, 1e-9
 #: Keys whose whole subtree is measured time.
 TIMING_SUBTREES = ("timings_s", "ratios")
 #: Leaf keys that are measured times.
@@ -54,7 +60,7 @@ def compare_results(new, committed, *, rel_tol: float = REL_TOL, abs_tol: float 
     (empty when they agree; the rules are in the module docstring)."""
     out: list[str] = []
 
-    def walk(a, b, path: str, key: str) -> None:
+    def walk(a, b, path: str, key: str, scale: float = 0.0) -> None:
         if key in TIMING_SUBTREES or (key and TIMING_KEY.search(key)):
             return
         if key in FILE_KEYS and isinstance(a, str) and isinstance(b, str):
@@ -69,7 +75,8 @@ def compare_results(new, committed, *, rel_tol: float = REL_TOL, abs_tol: float 
                 elif k not in b:
                     out.append(f"{where}: not in the committed results")
                 else:
-                    walk(a[k], b[k], where, str(k))
+                    mean = b.get(str(k)[:-5]) if str(k).endswith("_ci95") else None
+                    walk(a[k], b[k], where, str(k), abs(mean) * rel_tol if _is_number(mean) else 0.0)
             return
         if isinstance(a, list) and isinstance(b, list):
             if len(a) != len(b):
@@ -82,7 +89,7 @@ def compare_results(new, committed, *, rel_tol: float = REL_TOL, abs_tol: float 
             if isinstance(a, int) and isinstance(b, int):
                 if a != b:
                     out.append(f"{path}: {a} vs {b}")
-            elif not math.isclose(float(a), float(b), rel_tol=rel_tol, abs_tol=abs_tol):
+            elif not math.isclose(float(a), float(b), rel_tol=rel_tol, abs_tol=max(abs_tol, scale)):
                 out.append(f"{path}: {a!r} vs {b!r} (relative difference "
                            f"{abs(a - b) / max(abs(a), abs(b)):.3g})")
             return

@@ -76,7 +76,7 @@ def test_reproduce_no_plots_without_matplotlib_or_torch_gives_the_committed_quic
     the PPO columns run from the shipped actor files, and every number equals the committed
     tests/data/reproduce_quick_results.json (``python -m baselines.reproduce_check --write-quick``
     writes it) within baselines.reproduce_check's tolerances: timings aside, floats to a relative
-    1e-6, everything else exactly. The full main job takes minutes; it checks itself against
+    1e-5, everything else exactly. The full main job takes minutes; it checks itself against
     docs/results/results.json with the same comparison (bash .ci/reproduce)."""
     out = tmp_path / "rep"
     code = ("import sys\n"
@@ -115,7 +115,7 @@ def test_reproduce_without_matplotlib_names_no_plots(tmp_path):
 
 
 # ------------------------------------------------------------------ what the reproduction check compares
-def test_the_results_comparison_skips_timings_and_holds_numbers_to_1e_6():
+def test_the_results_comparison_skips_timings_and_holds_numbers_to_1e_5():
     from baselines.reproduce_check import compare_results
 
     committed = {"h": {"stats": {"nmpc": {"solver": "CasADi sqpmethod", "cycle_median_s": 1.4e-4,
@@ -129,16 +129,16 @@ def test_the_results_comparison_skips_timings_and_holds_numbers_to_1e_6():
     same["h"]["ratios"]["nmpc/koopman-dmpc"]["cycle_median_s"] = 278.0
     same["timings_s"]["total_s"] = 1140.0
     same["runs"]["signals"] = "results/runs/a.csv"  # the same file under another --out
-    same["h"]["stats"]["nmpc"]["episode_cost"] = 353.0 * (1 + 5e-7)  # rounding
+    same["h"]["stats"]["nmpc"]["episode_cost"] = 353.0 * (1 + 5e-6)  # rounding (PPO's float32 on another CPU)
     assert compare_results(same, committed) == []
     other = json.loads(json.dumps(same))
     other["h"]["stats"]["nmpc"]["solver"] = "SciPy SLSQP"
-    other["h"]["stats"]["nmpc"]["episode_cost"] = 353.0 * (1 + 2e-6)
+    other["h"]["stats"]["nmpc"]["episode_cost"] = 353.01
     other["h"]["stats"]["nmpc"]["metrics"]["settling_time_s"] = [0.4]  # a time of the physics: compared
     other["n"] = 4
     del other["runs"]
     diffs = compare_results(other, committed)
-    assert diffs == ["h.stats.nmpc.episode_cost: 353.0007060000001 vs 353.0 (relative difference 2e-06)",
+    assert diffs == ["h.stats.nmpc.episode_cost: 353.01 vs 353.0 (relative difference 2.83e-05)",
                      "h.stats.nmpc.metrics.settling_time_s[0]: 0.4 vs 0.3 (relative difference 0.25)",
                      "h.stats.nmpc.solver: 'SciPy SLSQP' vs 'CasADi sqpmethod'", "n: 4 vs 3",
                      "runs: missing in the new results"]
@@ -178,11 +178,14 @@ def test_every_dependency_is_pinned_by_the_constraints_files_within_pyproject(co
 
 
 def test_the_ci_scripts_install_from_the_constraints_files():
-    for script, constraints in (("setup", "constraints/test.txt"), ("test", "constraints/rllib.txt")):
+    calls = {}
+    for script in ("setup", "test"):
         text = (REPO / ".ci" / script).read_text()
-        installs = [line for line in text.splitlines() if " install " in line and not line.lstrip().startswith("#")]
-        assert installs and all(constraints in line for line in installs), (script, installs)
-    assert "--constraint" in (REPO / ".ci" / "lib.sh").read_text()
+        assert "pip install" not in text, f".ci/{script} calls pip directly; use install (.ci/lib.sh) with constraints"
+        calls[script] = re.findall(r'\binstall "\$\w+" (\S+)', text)
+    assert calls == {"setup": ["constraints/test.txt", "constraints/test.txt"], "test": ["constraints/rllib.txt"]}
+    lib = (REPO / ".ci" / "lib.sh").read_text()
+    assert lib.count('--constraint "$constraints"') == 2
 
 
 def test_the_readme_carries_the_ci_times_of_the_results_file():
