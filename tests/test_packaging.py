@@ -193,6 +193,13 @@ def test_the_readme_carries_the_ci_times_of_the_results_file():
     done = subprocess.run([sys.executable, str(REPO / "benchmarks" / "ci_times.py"), "--check"], capture_output=True,
                           text=True, cwd=str(REPO))
     assert done.returncode == 0, done.stderr
-    results = json.loads((REPO / "benchmarks" / "results_ci.json").read_text())
-    parts = {p["part"] for p in results["parts"]}
-    assert {"test job: test suite", "main job: mg-eval reproduce", "main job: install (plot, nmpc extras)"} <= parts
+    path = REPO / "benchmarks" / "results_ci.json"
+    readme = (REPO / "README.md").read_text()
+    if not path.is_file():  # not measured yet: the block says so and how
+        assert "Not measured yet: `benchmarks/results_ci.json` does not exist." in readme
+        return
+    results = json.loads(path.read_text())
+    parts = [p["part"] for p in results["parts"]]
+    assert {"test job: test suite", "main job: mg-eval reproduce", "main job: install (plot, nmpc extras)"} <= set(parts)
+    for p in results["parts"]:
+        assert p["exit_status"] == 0 and p["wall_s"] > 0 and f"| {p['part']} |" in readme
