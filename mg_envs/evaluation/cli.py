@@ -298,7 +298,10 @@ def _run_all(sources: list[PolicySource], runs: list[RunSpec], out: Path, *, fmt
 
 
 def policy_identity(spec: str) -> str:
-    """What a POLICY argument is, independent of how it was typed: a file's resolved path, else the spec."""
+    """What a POLICY argument is, independent of how it was typed: a registered name, a checkpoint
+    file's resolved path, else the spec (``module:object``)."""
+    if spec in installed_policies():
+        return spec
     try:
         path = Path(spec)
         if path.exists():
