@@ -60,10 +60,11 @@ def compare_results(new, committed, *, rel_tol: float = REL_TOL, abs_tol: float 
     (empty when they agree; the rules are in the module docstring)."""
     out: list[str] = []
 
-    def walk(a, b, path: str, key: str, scale: float = 0.0) -> None:
+    def walk(a, b, path: str, key: str, scale: float = 0.0, files: bool = False) -> None:
         if key in TIMING_SUBTREES or (key and TIMING_KEY.search(key)):
             return
-        if key in FILE_KEYS and isinstance(a, str) and isinstance(b, str):
+        files = files or key in FILE_KEYS  # links, or a dict / list of links
+        if files and isinstance(a, str) and isinstance(b, str):
             if Path(a).name != Path(b).name:
                 out.append(f"{path}: file {Path(a).name!r} vs {Path(b).name!r}")
             return
@@ -76,14 +77,14 @@ def compare_results(new, committed, *, rel_tol: float = REL_TOL, abs_tol: float 
                     out.append(f"{where}: not in the committed results")
                 else:
                     mean = b.get(str(k)[:-5]) if str(k).endswith("_ci95") else None
-                    walk(a[k], b[k], where, str(k), abs(mean) * rel_tol if _is_number(mean) else 0.0)
+                    walk(a[k], b[k], where, str(k), abs(mean) * rel_tol if _is_number(mean) else 0.0, files)
             return
         if isinstance(a, list) and isinstance(b, list):
             if len(a) != len(b):
                 out.append(f"{path}: {len(a)} entries vs {len(b)}")
                 return
             for i, (x, y) in enumerate(zip(a, b)):
-                walk(x, y, f"{path}[{i}]", key)
+                walk(x, y, f"{path}[{i}]", key, files=files)
             return
         if _is_number(a) and _is_number(b):
             if isinstance(a, int) and isinstance(b, int):

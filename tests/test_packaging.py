@@ -122,13 +122,15 @@ def test_the_results_comparison_skips_timings_and_holds_numbers_to_1e_5():
                                           "episode_cost": 353.0, "metrics": {"cycle_time_per_inverter_us_p99": 3.0,
                                                                              "settling_time_s": [0.3]}}},
                        "ratios": {"nmpc/koopman-dmpc": {"cycle_median_s": 4.1}}},
-                 "timings_s": {"total_s": 57.0}, "runs": {"signals": "docs/results/runs/a.csv"}, "n": 3}
+                 "timings_s": {"total_s": 57.0}, "runs": {"signals": "docs/results/runs/a.csv"}, "n": 3,
+                 "e": {"signals": {"droop": "results/runs/e_droop.csv"}}}
     same = json.loads(json.dumps(committed))
     same["h"]["stats"]["nmpc"]["cycle_median_s"] = 1.4e-2  # a timing: not compared
     same["h"]["stats"]["nmpc"]["metrics"]["cycle_time_per_inverter_us_p99"] = 300.0
     same["h"]["ratios"]["nmpc/koopman-dmpc"]["cycle_median_s"] = 278.0
     same["timings_s"]["total_s"] = 1140.0
     same["runs"]["signals"] = "results/runs/a.csv"  # the same file under another --out
+    same["e"]["signals"]["droop"] = "runs/e_droop.csv"
     same["h"]["stats"]["nmpc"]["episode_cost"] = 353.0 * (1 + 5e-6)  # rounding (PPO's float32 on another CPU)
     assert compare_results(same, committed) == []
     other = json.loads(json.dumps(same))
@@ -136,9 +138,11 @@ def test_the_results_comparison_skips_timings_and_holds_numbers_to_1e_5():
     other["h"]["stats"]["nmpc"]["episode_cost"] = 353.01
     other["h"]["stats"]["nmpc"]["metrics"]["settling_time_s"] = [0.4]  # a time of the physics: compared
     other["n"] = 4
+    other["e"]["signals"]["droop"] = "runs/e_other.csv"
     del other["runs"]
     diffs = compare_results(other, committed)
-    assert diffs == ["h.stats.nmpc.episode_cost: 353.01 vs 353.0 (relative difference 2.83e-05)",
+    assert diffs == ["e.signals.droop: file 'e_other.csv' vs 'e_droop.csv'",
+                     "h.stats.nmpc.episode_cost: 353.01 vs 353.0 (relative difference 2.83e-05)",
                      "h.stats.nmpc.metrics.settling_time_s[0]: 0.4 vs 0.3 (relative difference 0.25)",
                      "h.stats.nmpc.solver: 'SciPy SLSQP' vs 'CasADi sqpmethod'", "n: 4 vs 3",
                      "runs: missing in the new results"]
