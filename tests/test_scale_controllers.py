@@ -194,10 +194,22 @@ def test_the_central_mpc_rejects_bad_settings():
 def test_each_grid_runs_its_own_scenarios_or_a_generated_load_step():
     from baselines.grid_results import grid_scenarios
 
+    from dataclasses import replace
+
+    from mg_envs.scenarios import load_scenario, scenario_from_dict
+
     assert grid_scenarios(load_grid("ieee33")) == ["load_step", "line_switch", "comm_change"]
-    (step,) = grid_scenarios(load_grid("small6"))
-    assert step["events"][0]["buses"] == [2]  # the first of every three load buses (small6: 2, 4, 6)
+    assert grid_scenarios(load_grid("small6")) == ["load_step", "line_switch", "comm_change"]
+    # a grid without scenarios of its own (a synthetic one) gets the generated load step
+    (step,) = grid_scenarios(load_grid("synthetic_ring_6"))
+    assert step["events"][0]["buses"] == [1, 4]  # the first of every three load buses (1, ..., 6)
     assert step["events"][0]["t_s"] == 5.0 and step["duration_s"] == 10.0
+    # small6 ships exactly the load step it used to be generated
+    from baselines.grid_results import generated_load_step
+
+    shipped = load_scenario("load_step", "small6")
+    assert replace(shipped, description="", grid=None) == replace(
+        scenario_from_dict(generated_load_step(load_grid("small6"))), description="")
 
 
 def test_the_identification_command_rejects_an_unknown_grid_with_a_suggestion(tmp_path, capsys):

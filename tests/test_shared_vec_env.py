@@ -193,7 +193,8 @@ def test_checkpoints_carry_their_own_name_and_summary(tmp_path, critic):
     for path, preset in zip(paths, ("paper", "stressed")):
         with zipfile.ZipFile(path) as zf:
             meta = json.loads(zf.read("mg_envs.json"))
-        assert meta["name"] == f"ppo-{critic}-{preset}" and meta["critic"] == critic
+        # named by the file, the settings kept apart (never a shipped name)
+        assert meta["name"] == preset and meta["settings"] == f"ppo-{critic}-{preset}" and meta["critic"] == critic
         summary = json.loads(path.with_suffix(".train.json").read_text())
         assert summary["name"] == meta["name"] and summary["agent_steps"] == 160
         assert summary["train"]["preset"] == preset
@@ -240,7 +241,7 @@ def test_shipped_central_critic_checkpoints_restore_the_voltage_better_than_droo
     from mg_envs.policy import rollout
 
     policy = load_policy(Path(agents.__file__).parent / "checkpoints" / f"ppo_central_{preset}.zip")
-    assert policy.name == f"ppo-central-{preset}" and policy.inference == "numpy"
+    assert policy.name == f"ppo_central_{preset}" and policy.inference == "numpy"  # named by its file
     traj = rollout(policy, scenario="load_step", preset=preset, seed=0)
     assert np.abs(traj.v[-1] / traj.v_ref_v - 1).max() * 100 < bound_pct
     assert np.all(np.abs(traj.v / traj.v_ref_v - 1) < 0.05)
