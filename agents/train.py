@@ -14,8 +14,9 @@ return over training). The policy is named by its file (``my_ppo.zip`` runs as `
 a checkpoint you train never takes the name of a shipped one (``ppo-shared-paper``), whose runs
 ``mg-eval`` keeps apart. A progress bar on stderr shows agent-steps, agent-steps per second and
 the mean episode return (``--no-progress`` hides it). Torch runs on ``--torch-threads`` threads
-(default 1: the networks are small and the simulator shares the cores; measured faster than
-torch's default on a 2-core machine). A centralised-critic run saves
+(default 1: the networks are small, so more threads gain little on an idle machine, and torch's
+default of one per core slowed training down many times over on a 2-core machine that other
+processes shared). A centralised-critic run saves
 its trained actor as a plain shared-PPO checkpoint (:func:`deployable_actor`): deployed, each
 inverter has only its own observation, so the critic is not part of the policy.
 
