@@ -56,7 +56,7 @@ class TrainArgs:
     seed: int = field(default=0, metadata={"help": "seed of the env generators and of the network initialisation"})
     r_weight: float = field(default=0.2, metadata={"help": "weight R of the (u_k - u_{k-1})^2 term of the training reward (the env default is 5: with exploration noise that large a penalty teaches PPO to park u at a bound, where clipping makes u constant; evaluation always reports the common metrics)"})
     log_std_init: float = field(default=-1.5, metadata={"help": "initial log standard deviation of PPO's Gaussian actions (exp(-1.5) = 0.22, about 3.8 V)"})
-    torch_threads: int = field(default=1, metadata={"help": "torch's intra-op threads (torch.set_num_threads); 1 is fastest for these small networks on a few cores"})
+    torch_threads: int = field(default=1, metadata={"help": "torch's intra-op threads (torch.set_num_threads); 1: more gain little for these small networks and slow training down badly when other processes share the cores"})
     out: str = field(default="", metadata={"help": "checkpoint path (empty: checkpoints/<algo>_<critic>[_<scenario>]_<preset>.zip in the current directory); the policy is named by the file"})
 
     @property
