@@ -8,8 +8,10 @@ its check) appends its wall time and the load average before and after it to ``.
     python benchmarks/ci_times.py --from /tmp/mg-clone/.ci-times.jsonl
 
 writes ``benchmarks/results_ci.json`` (the last record of each part) and the README's block
-``<!-- generated:ci-times -->`` from it; ``python benchmarks/ci_times.py`` (no ``--from``)
-rewrites the block from the results file, ``--check`` only says whether it is current.
+``<!-- generated:ci-times -->`` from it; ``python benchmarks/ci_times.py --run`` does all three
+steps itself (a fresh clone of the committed ``HEAD`` in a temporary folder, both jobs, the
+results file; ``benchmarks/run_all.py`` runs it so); ``python benchmarks/ci_times.py`` (no
+``--from``) rewrites the block from the results file, ``--check`` only says whether it is current.
 """
 
 from __future__ import annotations
@@ -17,8 +19,11 @@ from __future__ import annotations
 import argparse
 import datetime as _dt
 import json
+import os
 import platform
+import subprocess
 import sys
+import tempfile
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -53,6 +58,21 @@ def collect(jsonl: Path) -> dict:
         raise SystemExit(f"{jsonl}: these parts failed, their times mean nothing: {', '.join(failed)}")
     return {"generated": _dt.datetime.now().isoformat(timespec="seconds"), "source": str(jsonl),
             "cpu": _cpu(), "n_cpus": parts[0].get("n_cpus"), "parts": parts}
+
+
+def run_jobs() -> dict:
+    """Both CI jobs in a fresh clone of the committed ``HEAD``; their results (see :func:`collect`)."""
+    env = {k: v for k, v in os.environ.items() if not k.startswith(("MG_ENVS_", "VIRTUAL_ENV"))}
+    with tempfile.TemporaryDirectory(prefix="mg-envs-ci-") as tmp:
+        clone = Path(tmp) / "clone"
+        subprocess.run(["git", "clone", "--quiet", str(ROOT), str(clone)], check=True)
+        for job in (".ci/test", ".ci/reproduce"):
+            print(f"ci_times: bash {job} in a fresh clone ({clone})", file=sys.stderr, flush=True)
+            done = subprocess.run(["bash", job], cwd=clone, env=env)
+            if done.returncode != 0:
+                raise SystemExit(f"bash {job} failed in the fresh clone {clone} (exit {done.returncode}); "
+                                 "its times mean nothing")
+        return collect(clone / ".ci-times.jsonl")
 
 
 def _minutes(seconds: float) -> str:
@@ -92,13 +112,20 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python benchmarks/ci_times.py", description=__doc__.splitlines()[0])
     parser.add_argument("--from", dest="source", type=Path, default=None,
                         help="a .ci-times.jsonl to read (else the README block is rewritten from results_ci.json)")
+    parser.add_argument("--run", action="store_true",
+                        help="run both jobs in a fresh clone of HEAD first and write results_ci.json from them")
+    parser.add_argument("--out", type=Path, default=RESULTS, help=f"the results file (default {RESULTS.name})")
     parser.add_argument("--check", action="store_true", help="write nothing; exit 1 if README.md is not current")
     args = parser.parse_args(argv)
-    if args.source is not None:
-        if args.check:
-            parser.error("--check compares README.md with results_ci.json; it takes no --from")
-        RESULTS.write_text(json.dumps(collect(args.source), indent=1) + "\n")
-    results = json.loads(RESULTS.read_text()) if RESULTS.is_file() else None
+    out = args.out if args.out.is_absolute() else ROOT / args.out
+    if args.check and (args.source is not None or args.run):
+        parser.error("--check compares README.md with results_ci.json; it takes no --from or --run")
+    if args.source is not None and args.run:
+        parser.error("give --from FILE or --run, not both")
+    if args.source is not None or args.run:
+        results = run_jobs() if args.run else collect(args.source)
+        out.write_text(json.dumps(results, indent=1) + "\n")
+    results = json.loads(out.read_text()) if out.is_file() else None
     text = README.read_text()
     new = replace_block(text, block(results))
     if args.check:
@@ -108,7 +135,7 @@ def main(argv=None) -> int:
             return 1
         return 0
     README.write_text(new)
-    print(f"README.md: ci-times block from {RESULTS.name}")
+    print(f"README.md: ci-times block from {out.name}")
     return 0
 
 

@@ -100,6 +100,10 @@ STEPS = (
     # mg-eval reproduce rewrites docs/results.md; update_docs.py then writes every generated block
     Step("reproduce", ("-m", "mg_envs.evaluation.cli", "reproduce", "--out", "docs/results", "--report",
                        "docs/results.md", "--quiet"), None, doc=True),
+    # the quick-mode results the test suite compares a quick reproduction with
+    Step("reproduce-quick", ("-m", "baselines.reproduce_check", "--write-quick"), None, doc=True),
+    # both CI jobs in a fresh clone of HEAD, timed part by part (the README's CI table)
+    Step("ci", (f"{B}/ci_times.py", "--run", "--out", _r("ci")), None, doc=True),
     Step("update-docs", (f"{B}/update_docs.py",), None, doc=True),
     Step("check-docs", ("-m", "pytest", "-q", "-p", "no:cacheprovider", "tests/test_generated_docs.py",
                         "tests/test_hand_typed_figures.py",

@@ -51,6 +51,7 @@ SOURCES = {
     "scale_controllers": "benchmarks/results_scale_controllers.json", "soak": "benchmarks/results_soak.json",
     "rllib": "benchmarks/results_rllib.json", "training": "benchmarks/results_training.json",
     "agents": "benchmarks/results_agents.json", "baselines": "benchmarks/results_baselines.json",
+    "ci": "benchmarks/results_ci.json",
 }
 
 
@@ -266,6 +267,12 @@ def _rllib(res: dict, training: dict) -> list[str]:
     return bench_rllib.table(res, training).splitlines()
 
 
+def _ci_times(res: dict) -> list[str]:
+    from benchmarks import ci_times
+
+    return ci_times.block(res)
+
+
 def _rl_results(res: dict) -> list[str]:
     from benchmarks import agents_results
 
@@ -286,6 +293,7 @@ BLOCKS: tuple[Block, ...] = (
     Block("README.md", SUMMARY, ("reproduce",), _reproduce_summary),
     Block("README.md", TIMING, ("controllers",), lambda r: timing_markdown(r)),
     Block("README.md", "scale-headline", ("scale_controllers",), _scale_headline),
+    Block("README.md", "ci-times", ("ci",), _ci_times),
     Block("docs/results.md", TIMING, ("controllers",), lambda r: timing_markdown(r)),
     *(Block("docs/performance.md", k, ("envs", "scale"), _envs(k)) for k in ENVS_KEYS),
     Block("docs/performance.md", "dmpc-cycle", ("dmpc",), _dmpc),
