@@ -115,8 +115,15 @@ def test_names_are_never_paths(tmp_path):
     (evil / "random_train.json").write_text(json.dumps({**data, "name": "random_train"}))
     grid = load_grid()
     from dataclasses import replace
+    from types import SimpleNamespace
 
-    impostor = replace(grid, name=str(evil))
+    from mg_envs.errors import GridError
+
+    # a Grid refuses such a name outright ...
+    with pytest.raises(GridError, match="is not an identifier.*a grid's name is never a path"):
+        replace(grid, name=str(evil))
+    # ... and the scenario lookup never turns a name into a path either (an object with that name)
+    impostor = SimpleNamespace(name=str(evil))
     assert load_scenario("random_train", impostor).duration_s == 10.0
     assert scenario_path("random_train", impostor) == scenario_path("random_train")
     with pytest.raises(ScenarioError, match="written for grid 'ieee14_paper'; grid '.*evil' has no scenario"):
