@@ -10,16 +10,25 @@ kernel hands blocks to threads. Every row sees exactly the same arithmetic in ei
 serial and parallel results are bit-identical.
 """
 
+from functools import partial
+
 import numba
 import numpy as np
 
 from mg_envs.droop_law import frequency_law, voltage_law
 from mg_envs.reward import quadratic_cost, scaled_reward
 
-_cost = numba.njit(inline="always")(quadratic_cost)
-_reward = numba.njit(inline="always")(scaled_reward)
-_dv = numba.njit(inline="always")(voltage_law)
-_domega = numba.njit(inline="always")(frequency_law)
+#: The decorator of a function that only other kernels call: compiled without the wrappers that
+#: would let Python call it, and marked for LLVM to inline into every caller. numba's own
+#: ``inline="always"`` pastes the callee's numba IR into each caller and types the caller again,
+#: which made the first call of the sparse kernels cost a minute of compilation; LLVM inlines the
+#: compiled callee, so the arithmetic and its rounding are the same either way.
+HELPER = partial(numba.njit, cache=True, nogil=True, error_model="numpy", forceinline=True,
+                 no_cpython_wrapper=True, no_cfunc_wrapper=True)
+_cost = HELPER(quadratic_cost)
+_reward = HELPER(scaled_reward)
+_dv = HELPER(voltage_law)
+_domega = HELPER(frequency_law)
 
 BLOCK = 64
 

@@ -10,21 +10,32 @@ that share the network. Those rows are copied to local buffers with rows innermo
 that every sparse loop runs over w rows with unit stride (SIMD over environments); chunks of
 rows go to threads in the parallel kernel. Each row's arithmetic does not depend on the chunk
 it is in, so serial and parallel results are bit-identical.
+
+Compile time: numba compiles a kernel together with everything it calls. The helpers here are
+compiled once each (one signature) and marked for LLVM to inline (:data:`mg_envs._kernel.HELPER`),
+and each variant of the RK4 kernel (chunk width, serial or parallel) is a closure of its own,
+compiled and cached on its first call (:func:`_rk4_kernel`), so a run compiles only what it
+uses: a single env the serial kernel of width 1.
 """
 
 import numba
 import numpy as np
+from numba import types as nt
 
-from mg_envs.droop_law import frequency_law, voltage_law
-
-_dv = numba.njit(inline="always")(voltage_law)
-_domega = numba.njit(inline="always")(frequency_law)
+from mg_envs._kernel import HELPER, _domega, _dv
 
 #: At most this many rows share one chunk of local buffers.
 CHUNK = 32
+#: Chunk widths compiled with a literal width (LLVM unrolls their row loops): one row runs at
+#: 31 ns per inverter and evaluation against 120 ns with a run-time width of 1, two rows 25 ns
+#: against 42, four 21 against 28; from 8 rows on a run-time width vectorises well (13 ns at 32).
+LITERAL_WIDTHS = (4, 2, 1)
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+_I1, _F1, _I2, _F2, _F3 = nt.int64[::1], nt.float64[::1], nt.int64[:, ::1], nt.float64[:, ::1], nt.float64[:, :, ::1]
+
+
+@HELPER(nt.void(_I1, _F1, _I2, nt.int64, nt.int64, _F2, _F2, _F2, _F2, nt.int64, nt.int64))
 def _spmv(ints, vals, meta, blk, n_out, xr, xi, outr, outi, w, sign):
     """out (+)= sign * M x for the CSR block ``blk``; out is overwritten when sign is 0."""
     po, io, ro, im = meta[blk, 0], meta[blk, 1], meta[blk, 2], meta[blk, 3]
@@ -45,7 +56,7 @@ def _spmv(ints, vals, meta, blk, n_out, xr, xi, outr, outi, w, sign):
                 outi[i, r] += a * xi[j, r] + b * xr[j, r]
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
+@HELPER(nt.void(_F3, nt.int64, _I1, _F1, _I2, _F2, _F2, _F2, _F2, _F2, _F2, _F2, _F2))
 def _powers(x, w, ints, vals, meta, er, ei, cr, ci, ir, ii, p, q):
     """P and Q (n, w) of the chunk state ``x`` (4, n, w) on the factored network."""
     n = er.shape[0]
@@ -89,141 +100,129 @@ def _powers(x, w, ints, vals, meta, er, ei, cr, ci, ir, ii, p, q):
             q[i, r] = ei[i, r] * ir[i, r] - er[i, r] * ii[i, r]
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def _chunk(rows, c0, c1, zr, zi, om, v, u, ints, vals, meta, m, par, h, n_sub, phasor, p_out, q_out):
-    # few rows are the common case at scale (few rows of many inverters): a literal width lets
-    # LLVM unroll the row loops (one row: 31 ns per inverter and evaluation against 120 ns with a
-    # run-time width of 1; two rows 25 ns against 42; four 21 against 28)
-    if c1 - c0 == 1:
-        _chunk_body(rows, c0, 1, zr, zi, om, v, u, ints, vals, meta, m, par, h, n_sub, phasor, p_out, q_out)
-    elif c1 - c0 == 2:
-        _chunk_body(rows, c0, 2, zr, zi, om, v, u, ints, vals, meta, m, par, h, n_sub, phasor, p_out, q_out)
-    elif c1 - c0 == 4:
-        _chunk_body(rows, c0, 4, zr, zi, om, v, u, ints, vals, meta, m, par, h, n_sub, phasor, p_out, q_out)
-    else:
-        _chunk_body(rows, c0, c1 - c0, zr, zi, om, v, u, ints, vals, meta, m, par, h, n_sub, phasor, p_out, q_out)
+def _rk4_kernel(width: int, parallel: bool):
+    """The sparse RK4 kernel in chunks of ``width`` rows, ``width`` a compile-time constant
+    (1, 2 or 4: LLVM unrolls the row loops; the number of rows must be a multiple of it), or
+    of ``chunk`` rows, a run-time width, when ``width`` is 0 (the last chunk may be narrower);
+    ``parallel``: the chunks are shared among threads.
 
-
-@numba.njit(cache=True, nogil=True, error_model="numpy", inline="always")
-def _chunk_body(rows, c0, w, zr, zi, om, v, u, ints, vals, meta, m, par, h, n_sub, phasor, p_out, q_out):
-    p_ref, q_ref, mp, nq, v_ref, tau = par[0], par[1], par[2], par[3], par[4], par[5]
-    n = v.shape[1]
-    s0 = np.empty((4, n, w))
-    x = np.empty((4, n, w))
-    k = np.empty((4, 4, n, w))
-    er = np.empty((n, w))
-    ei = np.empty((n, w))
-    ir = np.empty((n, w))
-    ii = np.empty((n, w))
-    cr = np.empty((m, w))
-    ci = np.empty((m, w))
-    p = np.empty((n, w))
-    q = np.empty((n, w))
-    uu = np.empty((n, w))
-    for r in range(w):
-        row = rows[c0 + r]
-        for i in range(n):
-            s0[0, i, r] = zr[row, i]
-            s0[1, i, r] = zi[row, i]
-            s0[2, i, r] = om[row, i]
-            s0[3, i, r] = v[row, i]
-            uu[i, r] = u[row, i]
-    sixth = h / 6.0
-    for _ in range(n_sub):
-        for s in range(4):
-            c = 0.0 if s == 0 else (h if s == 3 else 0.5 * h)
-            for f in range(4):
-                for i in range(n):
-                    for r in range(w):
-                        x[f, i, r] = s0[f, i, r] if s == 0 else s0[f, i, r] + c * k[s - 1, f, i, r]
-            _powers(x, w, ints, vals, meta, er, ei, cr, ci, ir, ii, p, q)
-            for i in range(n):
-                for r in range(w):
-                    k[s, 3, i, r] = _dv(x[3, i, r], v_ref[i], uu[i, r], nq[i], q[i, r], q_ref[i], tau[i])
-                    if phasor:
-                        k[s, 0, i, r] = -x[2, i, r] * x[1, i, r]
-                        k[s, 1, i, r] = x[2, i, r] * x[0, i, r]
-                        k[s, 2, i, r] = _domega(x[2, i, r], mp[i], p[i, r], p_ref[i], tau[i])
-                    else:
-                        k[s, 0, i, r] = 0.0
-                        k[s, 1, i, r] = 0.0
-                        k[s, 2, i, r] = 0.0
-        for f in range(4):
-            for i in range(n):
-                for r in range(w):
-                    s0[f, i, r] = s0[f, i, r] + sixth * (k[0, f, i, r] + 2.0 * k[1, f, i, r] + 2.0 * k[2, f, i, r] + k[3, f, i, r])
-    for i in range(n):
-        for r in range(w):
-            norm = np.sqrt(s0[0, i, r] * s0[0, i, r] + s0[1, i, r] * s0[1, i, r])
-            s0[0, i, r] = s0[0, i, r] / norm
-            s0[1, i, r] = s0[1, i, r] / norm
-    _powers(s0, w, ints, vals, meta, er, ei, cr, ci, ir, ii, p, q)
-    for r in range(w):
-        row = rows[c0 + r]
-        for i in range(n):
-            zr[row, i] = s0[0, i, r]
-            zi[row, i] = s0[1, i, r]
-            om[row, i] = s0[2, i, r]
-            v[row, i] = s0[3, i, r]
-            p_out[row, i] = p[i, r]
-            q_out[row, i] = q[i, r]
-
-
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def rk4_sparse(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, chunk):
-    """In place: advance ``rows`` of the state (n_envs, n_inv) by ``dt`` with ``n_sub`` RK4
-    substeps on the network (``ints``, ``vals``, ``meta``, ``m`` internal buses); P and Q at
-    the end into ``p_out``, ``q_out``. ``par`` (6, n_inv) as :func:`mg_envs.physics.pack_params`.
+    The returned kernel ``(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor,
+    p_out, q_out, chunk)`` advances, in place, ``rows`` of the state (n_envs, n_inv) by ``dt``
+    with ``n_sub`` RK4 substeps on the network (``ints``, ``vals``, ``meta``, ``m`` internal
+    buses); P and Q at the end go to ``p_out``, ``q_out``; ``par`` (6, n_inv) as
+    :func:`mg_envs.physics.pack_params`. Each variant is a closure that numba compiles (and
+    caches) on its first call; the chunk's arithmetic is written once, here, and compiled into
+    the one function that runs it.
     """
-    h = dt / n_sub
-    nr = rows.shape[0]
-    for c0 in range(0, nr, chunk):
-        _chunk(rows, c0, min(nr, c0 + chunk), zr, zi, om, v, u, ints, vals, meta, m, par, h, n_sub,
-               phasor, p_out, q_out)
+    variant = (width, parallel)  # both in the closure: numba's cache keys on the closure's values
+
+    @numba.njit(cache=True, nogil=True, parallel=parallel, error_model="numpy")
+    def kernel(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, chunk):
+        fixed = variant[0]
+        step = fixed if fixed else chunk
+        h = dt / n_sub
+        sixth = h / 6.0
+        p_ref, q_ref, mp, nq, v_ref, tau = par[0], par[1], par[2], par[3], par[4], par[5]
+        nr, n = rows.shape[0], v.shape[1]
+        for chunk_index in numba.prange((nr + step - 1) // step):
+            c0 = chunk_index * step
+            w = fixed if fixed else min(nr, c0 + step) - c0
+            s0 = np.empty((4, n, w))
+            x = np.empty((4, n, w))
+            k = np.empty((4, 4, n, w))
+            er = np.empty((n, w))
+            ei = np.empty((n, w))
+            ir = np.empty((n, w))
+            ii = np.empty((n, w))
+            cr = np.empty((m, w))
+            ci = np.empty((m, w))
+            p = np.empty((n, w))
+            q = np.empty((n, w))
+            uu = np.empty((n, w))
+            for r in range(w):
+                row = rows[c0 + r]
+                for i in range(n):
+                    s0[0, i, r] = zr[row, i]
+                    s0[1, i, r] = zi[row, i]
+                    s0[2, i, r] = om[row, i]
+                    s0[3, i, r] = v[row, i]
+                    uu[i, r] = u[row, i]
+            for _ in range(n_sub):
+                for s in range(4):
+                    c = 0.0 if s == 0 else (h if s == 3 else 0.5 * h)
+                    for f in range(4):
+                        for i in range(n):
+                            for r in range(w):
+                                x[f, i, r] = s0[f, i, r] if s == 0 else s0[f, i, r] + c * k[s - 1, f, i, r]
+                    _powers(x, w, ints, vals, meta, er, ei, cr, ci, ir, ii, p, q)
+                    for i in range(n):
+                        for r in range(w):
+                            k[s, 3, i, r] = _dv(x[3, i, r], v_ref[i], uu[i, r], nq[i], q[i, r], q_ref[i], tau[i])
+                            if phasor:
+                                k[s, 0, i, r] = -x[2, i, r] * x[1, i, r]
+                                k[s, 1, i, r] = x[2, i, r] * x[0, i, r]
+                                k[s, 2, i, r] = _domega(x[2, i, r], mp[i], p[i, r], p_ref[i], tau[i])
+                            else:
+                                k[s, 0, i, r] = 0.0
+                                k[s, 1, i, r] = 0.0
+                                k[s, 2, i, r] = 0.0
+                for f in range(4):
+                    for i in range(n):
+                        for r in range(w):
+                            s0[f, i, r] = s0[f, i, r] + sixth * (k[0, f, i, r] + 2.0 * k[1, f, i, r] + 2.0 * k[2, f, i, r] + k[3, f, i, r])
+            for i in range(n):
+                for r in range(w):
+                    norm = np.sqrt(s0[0, i, r] * s0[0, i, r] + s0[1, i, r] * s0[1, i, r])
+                    s0[0, i, r] = s0[0, i, r] / norm
+                    s0[1, i, r] = s0[1, i, r] / norm
+            _powers(s0, w, ints, vals, meta, er, ei, cr, ci, ir, ii, p, q)
+            for r in range(w):
+                row = rows[c0 + r]
+                for i in range(n):
+                    zr[row, i] = s0[0, i, r]
+                    zi[row, i] = s0[1, i, r]
+                    om[row, i] = s0[2, i, r]
+                    v[row, i] = s0[3, i, r]
+                    p_out[row, i] = p[i, r]
+                    q_out[row, i] = q[i, r]
+
+    return kernel
 
 
-@numba.njit(cache=True, nogil=True, parallel=True, error_model="numpy")
-def rk4_sparse_parallel(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, chunk):
-    """:func:`rk4_sparse` with the chunks of rows shared among threads."""
-    h = dt / n_sub
-    nr = rows.shape[0]
-    n_chunks = (nr + chunk - 1) // chunk
-    for c in numba.prange(n_chunks):
-        c0 = c * chunk
-        _chunk(rows, c0, min(nr, c0 + chunk), zr, zi, om, v, u, ints, vals, meta, m, par, h, n_sub,
-               phasor, p_out, q_out)
+#: (width, parallel) -> the kernel of :func:`_rk4_kernel`; each compiles on its first call
+KERNELS = {(w, par): _rk4_kernel(w, par) for w in (0, *LITERAL_WIDTHS) for par in (False, True)}
+#: the kernels of a run-time chunk width, serial and parallel
+rk4_sparse, rk4_sparse_parallel = KERNELS[0, False], KERNELS[0, True]
+
+
+def step_rows(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, chunk,
+              parallel):
+    """Advance ``rows`` (int64 (n_rows,)) in chunks of ``chunk`` rows, the chunks shared among
+    threads when ``parallel``; the other arguments as the kernels of :func:`_rk4_kernel` take them.
+
+    A chunk of 1, 2 or 4 rows runs the kernel of that literal width; the rows beyond a multiple
+    of it run in literal chunks of 2 and 1 (serially: fewer than 4 rows), except in parallel,
+    where all rows then run the run-time width. Wider chunks run the run-time width. A row's
+    arithmetic is the same in every kernel and chunk, so the split changes no bit.
+    """
+    n_rows = rows.shape[0]
+    if chunk not in LITERAL_WIDTHS or (parallel and n_rows % chunk):
+        KERNELS[0, parallel](zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, chunk)
+        return
+    start = 0
+    for width in LITERAL_WIDTHS:
+        full = (n_rows - start) // width * width if width <= chunk else 0
+        if full:
+            KERNELS[width, parallel](zr, zi, om, v, u, rows[start:start + full], ints, vals, meta, m, par, dt,
+                                     n_sub, phasor, p_out, q_out, width)
+            start += full
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def powers_sparse(zr, zi, v, rows, ints, vals, meta, m, p_out, q_out):
-    """P and Q of ``rows`` of the state (n_envs, n_inv) on the factored network, into p_out, q_out."""
-    n = v.shape[1]
-    w = 1
-    x = np.empty((4, n, 1))
-    er = np.empty((n, 1))
-    ei = np.empty((n, 1))
-    ir = np.empty((n, 1))
-    ii = np.empty((n, 1))
-    cr = np.empty((m, 1))
-    ci = np.empty((m, 1))
-    p = np.empty((n, 1))
-    q = np.empty((n, 1))
-    for row in rows:
-        for i in range(n):
-            x[0, i, 0] = zr[row, i]
-            x[1, i, 0] = zi[row, i]
-            x[3, i, 0] = v[row, i]
-        _powers(x, w, ints, vals, meta, er, ei, cr, ci, ir, ii, p, q)
-        for i in range(n):
-            p_out[row, i] = p[i, 0]
-            q_out[row, i] = q[i, 0]
-
-
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def rhs_sparse(zr, zi, om, v, u, ints, vals, meta, m, par, phasor, out):
-    """The droop right-hand side of one state (n_inv,) in angle coordinates: ``out`` (3, n_inv)
-    receives d(theta)/dt, d(omega)/dt, dV/dt (the RK4 stage of :func:`_chunk`, for the
-    stiffness estimate)."""
+def evaluate_sparse(zr, zi, om, v, u, ints, vals, meta, m, par, phasor, p_out, q_out, rhs_out):
+    """P and Q (into ``p_out``, ``q_out``, (n_inv,)) of one state (n_inv,) on the factored
+    network, and the droop right-hand side in angle coordinates: ``rhs_out`` (3, n_inv) receives
+    d(theta)/dt, d(omega)/dt, dV/dt (an RK4 stage of :func:`_rk4_kernel`; the stiffness estimate)."""
     p_ref, q_ref, mp, nq, v_ref, tau = par[0], par[1], par[2], par[3], par[4], par[5]
     n = v.shape[0]
     x = np.empty((4, n, 1))
@@ -241,10 +240,12 @@ def rhs_sparse(zr, zi, om, v, u, ints, vals, meta, m, par, phasor, out):
         x[3, i, 0] = v[i]
     _powers(x, 1, ints, vals, meta, er, ei, cr, ci, ir, ii, p, q)
     for i in range(n):
-        out[2, i] = _dv(v[i], v_ref[i], u[i], nq[i], q[i, 0], q_ref[i], tau[i])
+        p_out[i] = p[i, 0]
+        q_out[i] = q[i, 0]
+        rhs_out[2, i] = _dv(v[i], v_ref[i], u[i], nq[i], q[i, 0], q_ref[i], tau[i])
         if phasor:
-            out[0, i] = om[i]
-            out[1, i] = _domega(om[i], mp[i], p[i, 0], p_ref[i], tau[i])
+            rhs_out[0, i] = om[i]
+            rhs_out[1, i] = _domega(om[i], mp[i], p[i, 0], p_ref[i], tau[i])
         else:
-            out[0, i] = 0.0
-            out[1, i] = 0.0
+            rhs_out[0, i] = 0.0
+            rhs_out[1, i] = 0.0

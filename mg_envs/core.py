@@ -43,7 +43,8 @@ SPARSE_PARALLEL_MIN_WORK = 2048
 def chunk_width(rows: int, widest: int) -> int:
     """Rows per chunk of the sparse kernel for ``rows`` rows per thread: widths 1, 2 and 4 are
     compiled with a literal width (31, 25 and 21 ns per inverter and evaluation), wider chunks
-    vectorise better still (13 ns at 32 rows); 3, 5-7 rows would run a slower run-time width."""
+    vectorise better still (13 ns at 32 rows); the rows beyond a multiple of 4 or 2 run in
+    narrower literal chunks (:func:`mg_envs._sparse_kernel.step_rows`)."""
     if rows >= 8:
         return min(widest, rows)
     return 4 if rows >= 4 else (2 if rows >= 2 else 1)
@@ -305,7 +306,7 @@ class MicrogridCore:
 
     def _rk4_sparse(self, only: np.ndarray | None = None, n_sub: int | None = None) -> None:
         """Sparse RK4 of every row (or of the rows ``only``, with ``n_sub`` substeps)."""
-        from mg_envs._sparse_kernel import CHUNK, rk4_sparse, rk4_sparse_parallel
+        from mg_envs._sparse_kernel import CHUNK, step_rows
 
         threads = max(1, numba_threads())
         for net, rows in self.network_groups():
@@ -315,10 +316,9 @@ class MicrogridCore:
                     continue
             parallel = rows.size >= 2 and rows.size * self.n_inv >= SPARSE_PARALLEL_MIN_WORK and threads > 1
             share = -(-rows.size // threads) if parallel else rows.size
-            chunk = chunk_width(share, CHUNK)
-            kernel = rk4_sparse_parallel if parallel else rk4_sparse
-            kernel(self.zr, self.zi, self.omega, self.v, self.u, rows, net.ints, net.vals, net.meta, net.n_int,
-                   self._par, self.dt, self.n_sub if n_sub is None else n_sub, self.phasor, self.p, self.q, chunk)
+            step_rows(self.zr, self.zi, self.omega, self.v, self.u, rows, net.ints, net.vals, net.meta, net.n_int,
+                      self._par, self.dt, self.n_sub if n_sub is None else n_sub, self.phasor, self.p, self.q,
+                      chunk_width(share, CHUNK), parallel)
 
     # ------------------------------------------------------------------ reset / step
     def seed_row(self, r: int, seed) -> None:
@@ -379,12 +379,13 @@ class MicrogridCore:
         self.clip_total[rows] = 0
         self.needs_reset[rows] = False
         if self.sparse:
-            from mg_envs._sparse_kernel import powers_sparse
+            from mg_envs._sparse_kernel import evaluate_sparse
 
+            rhs = np.empty((3, self.n_inv))
             for r in rows.tolist():
                 net = self.nets[r]
-                powers_sparse(self.zr, self.zi, self.v, np.array([r]), net.ints, net.vals, net.meta, net.n_int,
-                              self.p, self.q)
+                evaluate_sparse(self.zr[r], self.zi[r], self.omega[r], self.v[r], self.u[r], net.ints, net.vals,
+                                net.meta, net.n_int, self._par, self.phasor, self.p[r], self.q[r], rhs)
         else:
             p, q = bus_powers(self.zr[rows], self.zi[rows], self.v[rows], self.g[rows], self.b[rows])
             self.p[rows] = p

@@ -3,9 +3,9 @@
 Elementwise arithmetic only, so the same two functions serve numpy arrays (the reference in
 :mod:`mg_envs.physics`), CasADi columns (the NMPC's prediction model, through
 :func:`mg_envs.physics.voltage_rate`) and scalars inside the numba kernels
-(:mod:`mg_envs._kernel`, :mod:`mg_envs._sparse_kernel`, which compile them with
-``numba.njit(inline="always")``, as they do the stage cost). The operation order is fixed here,
-so every evaluator computes the same rounding.
+(:mod:`mg_envs._kernel`, :mod:`mg_envs._sparse_kernel`, which compile them, as they do the
+stage cost, into helpers that LLVM inlines into every kernel). The operation order is fixed
+here, so every evaluator computes the same rounding.
 """
 
 

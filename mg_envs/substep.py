@@ -168,7 +168,7 @@ def fastest_eigenvalue_sparse(net: SparseNetwork, params: DroopParams, phasor: b
     """
     from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs
 
-    from mg_envs._sparse_kernel import rhs_sparse
+    from mg_envs._sparse_kernel import evaluate_sparse
 
     n = net.n_inv
     par = pack_params(params)
@@ -176,11 +176,12 @@ def fastest_eigenvalue_sparse(net: SparseNetwork, params: DroopParams, phasor: b
     scale = np.maximum(1.0, np.abs(x0))
     zeros = np.zeros(n)
     out = np.empty((3, n))
+    p, q = np.empty(n), np.empty(n)
 
     def rhs(x):
         th = x[:n]
-        rhs_sparse(np.cos(th), np.sin(th), np.ascontiguousarray(x[n:2 * n]), np.ascontiguousarray(x[2 * n:]),
-                   zeros, net.ints, net.vals, net.meta, net.n_int, par, phasor, out)
+        evaluate_sparse(np.cos(th), np.sin(th), np.ascontiguousarray(x[n:2 * n]), np.ascontiguousarray(x[2 * n:]),
+                        zeros, net.ints, net.vals, net.meta, net.n_int, par, phasor, p, q, out)
         return out.reshape(-1).copy()
 
     def matvec(d):
