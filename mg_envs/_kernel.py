@@ -101,7 +101,7 @@ def _block(r0, r1, zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, h, n
             q_out[i, r0 + r] = q[i, r]
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
+@HELPER
 def _powers(x, g, b, r0, w, er, ei, ir, ii, p, q):
     n = x.shape[1]
     for i in range(n):
@@ -213,7 +213,7 @@ def rk4_kernel_rows(zr, zi, om, v, u, g, b, par, dt, n_sub, phasor, p_out, q_out
             q_out[r, i] = q[i]
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
+@HELPER
 def _row_powers(x, g, b, er, ei, p, q):
     n = x.shape[1]
     for i in range(n):
@@ -230,10 +230,45 @@ def _row_powers(x, g, b, er, ei, p, q):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _post_tail(v, p, q, om, u, u_prev, sum_v, sum_nq, deg, nq, v_ref, u_max, consts, band_lo, band_hi,
-               obs, rew, lv_out, bad):
-    """The body of :func:`post_step` with the neighbour sums sum_j a_ij V_j and
-    sum_j a_ij n_j Q_j given (n_rows, n_inv)."""
+def post_step(v, p, q, om, u, u_prev, adj, nbr, deg, nq, v_ref, u_max, consts, band_lo, band_hi,
+              obs, rew, lv_out, bad):
+    """Everything after the integration, for every row, in one call. Its numpy twins are
+    ``MicrogridCore.observations_numpy``, ``mg_envs.reward.reward`` and
+    ``MicrogridCore.failures`` (tests/test_post_step.py compares them).
+
+    The communication graph is the adjacency ``adj`` (n_rows, n_inv, n_inv), or, when the last
+    axis of ``nbr`` is not empty, the neighbour lists ``nbr`` int64 (n_rows, n_inv, max_degree),
+    padded with -1, in increasing order (``adj`` is then not read): O(edges) instead of
+    O(n_inv^2) per row, for the sparse network. The list sums skip only zero terms, so their
+    finite results equal the adjacency's. One kernel for both, so that it compiles once.
+
+    Writes ``obs`` (n_rows, n_inv, 9) float32 (fields of :mod:`mg_envs.observation`, non-finite
+    values set to 0 / +-clip, then clipped), ``rew`` (n_rows, n_inv) (non-finite -> -1e6),
+    ``lv_out`` = (L V)_i and ``bad`` per row: 0 fine, 1 non-finite state, 2 voltage outside
+    [band_lo, band_hi] x V_ref. ``consts`` packs p_scale, q_scale, omega_scale, degree_scale,
+    clip, Q, R, S, delta_u (1.0 or 0.0), band_frac, band_penalty, cost_scale.
+    """
+    nb, n = v.shape
+    dmax = nbr.shape[2]
+    sum_v = np.empty((nb, n))
+    sum_nq = np.empty((nb, n))
+    for r in range(nb):
+        for i in range(n):
+            nbr_v = 0.0
+            nbr_nq = 0.0
+            if dmax > 0:
+                for t in range(dmax):
+                    j = nbr[r, i, t]
+                    if j < 0:
+                        break
+                    nbr_v += v[r, j]
+                    nbr_nq += nq[j] * q[r, j]
+            else:
+                for j in range(n):
+                    nbr_v += adj[r, i, j] * v[r, j]
+                    nbr_nq += adj[r, i, j] * (nq[j] * q[r, j])
+            sum_v[r, i] = nbr_v
+            sum_nq[r, i] = nbr_nq
     p_scale, q_scale, w_scale, deg_scale, clip = consts[0], consts[1], consts[2], consts[3], consts[4]
     wq, wr, ws, delta_u = consts[5], consts[6], consts[7], consts[8] != 0.0
     band_frac, band_penalty, cost_scale = consts[9], consts[10], consts[11]
@@ -280,58 +315,3 @@ def _post_tail(v, p, q, om, u, u_prev, sum_v, sum_nq, deg, nq, v_ref, u_max, con
             value = _reward(_cost(dv, inp, lv, wq, wr, ws), outside, cost_scale, band_penalty)
             rew[r, i] = value if np.isfinite(value) else -1e6
         bad[r] = code
-
-
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def post_step(v, p, q, om, u, u_prev, adj, deg, nq, v_ref, u_max, consts, band_lo, band_hi,
-              obs, rew, lv_out, bad):
-    """Everything after the integration, for every row, in one call. Its numpy twins are
-    ``MicrogridCore.observations_numpy``, ``mg_envs.reward.reward`` and
-    ``MicrogridCore.failures`` (tests/test_post_step.py compares them).
-
-    Writes ``obs`` (n_rows, n_inv, 9) float32 (fields of :mod:`mg_envs.observation`, non-finite
-    values set to 0 / +-clip, then clipped), ``rew`` (n_rows, n_inv) (non-finite -> -1e6),
-    ``lv_out`` = (L V)_i and ``bad`` per row: 0 fine, 1 non-finite state, 2 voltage outside
-    [band_lo, band_hi] x V_ref. ``consts`` packs p_scale, q_scale, omega_scale, degree_scale,
-    clip, Q, R, S, delta_u (1.0 or 0.0), band_frac, band_penalty, cost_scale.
-    """
-    nb, n = v.shape
-    sum_v = np.empty((nb, n))
-    sum_nq = np.empty((nb, n))
-    for r in range(nb):
-        for i in range(n):
-            nbr_v = 0.0
-            nbr_nq = 0.0
-            for j in range(n):
-                nbr_v += adj[r, i, j] * v[r, j]
-                nbr_nq += adj[r, i, j] * (nq[j] * q[r, j])
-            sum_v[r, i] = nbr_v
-            sum_nq[r, i] = nbr_nq
-    _post_tail(v, p, q, om, u, u_prev, sum_v, sum_nq, deg, nq, v_ref, u_max, consts, band_lo, band_hi,
-               obs, rew, lv_out, bad)
-
-
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def post_step_lists(v, p, q, om, u, u_prev, nbr, deg, nq, v_ref, u_max, consts, band_lo, band_hi,
-                    obs, rew, lv_out, bad):
-    """:func:`post_step` with the communication graph as neighbour lists: ``nbr`` int64
-    (n_rows, n_inv, max_degree), padded with -1, in increasing order. O(edges) instead of
-    O(n_inv^2) per row; the sums skip only zero terms, so finite results equal post_step's."""
-    nb, n = v.shape
-    dmax = nbr.shape[2]
-    sum_v = np.empty((nb, n))
-    sum_nq = np.empty((nb, n))
-    for r in range(nb):
-        for i in range(n):
-            nbr_v = 0.0
-            nbr_nq = 0.0
-            for t in range(dmax):
-                j = nbr[r, i, t]
-                if j < 0:
-                    break
-                nbr_v += v[r, j]
-                nbr_nq += nq[j] * q[r, j]
-            sum_v[r, i] = nbr_v
-            sum_nq[r, i] = nbr_nq
-    _post_tail(v, p, q, om, u, u_prev, sum_v, sum_nq, deg, nq, v_ref, u_max, consts, band_lo, band_hi,
-               obs, rew, lv_out, bad)

@@ -147,35 +147,41 @@ def _rk4_kernel(width: int, parallel: bool):
                     s0[2, i, r] = om[row, i]
                     s0[3, i, r] = v[row, i]
                     uu[i, r] = u[row, i]
-            for _ in range(n_sub):
-                for s in range(4):
-                    c = 0.0 if s == 0 else (h if s == 3 else 0.5 * h)
-                    for f in range(4):
-                        for i in range(n):
-                            for r in range(w):
-                                x[f, i, r] = s0[f, i, r] if s == 0 else s0[f, i, r] + c * k[s - 1, f, i, r]
-                    _powers(x, w, ints, vals, meta, er, ei, cr, ci, ir, ii, p, q)
+            # the evaluations of the network in one loop, so that its code is compiled once: four
+            # RK4 stages per substep, then the end of the interval (unit phasor, P and Q there)
+            end = 4 * n_sub
+            for e in range(end + 1):
+                s = e % 4
+                if e == end:
                     for i in range(n):
                         for r in range(w):
-                            k[s, 3, i, r] = _dv(x[3, i, r], v_ref[i], uu[i, r], nq[i], q[i, r], q_ref[i], tau[i])
-                            if phasor:
-                                k[s, 0, i, r] = -x[2, i, r] * x[1, i, r]
-                                k[s, 1, i, r] = x[2, i, r] * x[0, i, r]
-                                k[s, 2, i, r] = _domega(x[2, i, r], mp[i], p[i, r], p_ref[i], tau[i])
-                            else:
-                                k[s, 0, i, r] = 0.0
-                                k[s, 1, i, r] = 0.0
-                                k[s, 2, i, r] = 0.0
+                            norm = np.sqrt(s0[0, i, r] * s0[0, i, r] + s0[1, i, r] * s0[1, i, r])
+                            s0[0, i, r] = s0[0, i, r] / norm
+                            s0[1, i, r] = s0[1, i, r] / norm
+                c = 0.0 if s == 0 else (h if s == 3 else 0.5 * h)
                 for f in range(4):
                     for i in range(n):
                         for r in range(w):
-                            s0[f, i, r] = s0[f, i, r] + sixth * (k[0, f, i, r] + 2.0 * k[1, f, i, r] + 2.0 * k[2, f, i, r] + k[3, f, i, r])
-            for i in range(n):
-                for r in range(w):
-                    norm = np.sqrt(s0[0, i, r] * s0[0, i, r] + s0[1, i, r] * s0[1, i, r])
-                    s0[0, i, r] = s0[0, i, r] / norm
-                    s0[1, i, r] = s0[1, i, r] / norm
-            _powers(s0, w, ints, vals, meta, er, ei, cr, ci, ir, ii, p, q)
+                            x[f, i, r] = s0[f, i, r] if s == 0 else s0[f, i, r] + c * k[s - 1, f, i, r]
+                _powers(x, w, ints, vals, meta, er, ei, cr, ci, ir, ii, p, q)
+                if e == end:
+                    break
+                for i in range(n):
+                    for r in range(w):
+                        k[s, 3, i, r] = _dv(x[3, i, r], v_ref[i], uu[i, r], nq[i], q[i, r], q_ref[i], tau[i])
+                        if phasor:
+                            k[s, 0, i, r] = -x[2, i, r] * x[1, i, r]
+                            k[s, 1, i, r] = x[2, i, r] * x[0, i, r]
+                            k[s, 2, i, r] = _domega(x[2, i, r], mp[i], p[i, r], p_ref[i], tau[i])
+                        else:
+                            k[s, 0, i, r] = 0.0
+                            k[s, 1, i, r] = 0.0
+                            k[s, 2, i, r] = 0.0
+                if s == 3:
+                    for f in range(4):
+                        for i in range(n):
+                            for r in range(w):
+                                s0[f, i, r] = s0[f, i, r] + sixth * (k[0, f, i, r] + 2.0 * k[1, f, i, r] + 2.0 * k[2, f, i, r] + k[3, f, i, r])
             for r in range(w):
                 row = rows[c0 + r]
                 for i in range(n):

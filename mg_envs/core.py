@@ -175,6 +175,7 @@ class MicrogridCore:
         self._groups: list[tuple[SparseNetwork, np.ndarray]] | None = None
         # communication neighbours as padded lists (sparse mode's post-step kernel)
         self.nbr = np.full((self.n_envs, n, 1), -1, dtype=np.int64)
+        self._no_lists = np.empty((self.n_envs, n, 0), dtype=np.int64)
         self.adjacency = np.zeros((self.n_envs, n, n))
         self.lap = np.zeros((self.n_envs, n, n))
         if has_faults(self.scenario):
@@ -540,15 +541,16 @@ class MicrogridCore:
 
     def _post_step_numba(self):
         """(obs, reward, (L V), bad codes) from the numba kernel (see :func:`mg_envs._kernel.post_step`)."""
-        from mg_envs._kernel import post_step, post_step_lists
+        from mg_envs._kernel import post_step
 
         nb, n = self.v.shape
         obs = np.empty((nb, n, OBS_DIM), dtype=np.float32)
         rew = np.empty((nb, n))
         lv = np.empty((nb, n))
         bad = np.empty(nb, dtype=np.int8)
-        kernel, graph = (post_step_lists, self.nbr) if self.sparse else (post_step, self.adjacency)
-        kernel(self.v, self.p, self.q, self.omega, self.u, self.u_prev, graph, self.degree,
+        # the sparse network reads neighbour lists; the dense one the adjacency (empty lists)
+        lists = self.nbr if self.sparse else self._no_lists
+        post_step(self.v, self.p, self.q, self.omega, self.u, self.u_prev, self.adjacency, lists, self.degree,
                   self.params.n_v_per_var, self.v_ref, self.u_max, self._post_consts,
                   self.band_lo, self.band_hi, obs, rew, lv, bad)
         return obs, rew, lv, bad
