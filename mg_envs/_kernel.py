@@ -10,13 +10,43 @@ kernel hands blocks to threads. Every row sees exactly the same arithmetic in ei
 serial and parallel results are bit-identical.
 """
 
+import sys
 from functools import partial
 
 import numba
 import numpy as np
+from numba.core import event
 
 from mg_envs.droop_law import frequency_law, voltage_law
 from mg_envs.reward import quadratic_cost, scaled_reward
+
+#: What a process prints on stderr, once, when numba compiles a kernel of mg_envs.
+COMPILE_NOTICE = ("mg_envs: compiling the numba kernels for this machine, once (a few seconds; later runs "
+                  "load them from numba's cache)...")
+
+
+class _CompileNotice(event.Listener):
+    """Prints :data:`COMPILE_NOTICE` at the first compilation of an mg_envs kernel in the process.
+
+    numba fires its ``numba:compile`` event only when it compiles, not when it loads a kernel
+    from its cache, so a process with a warm cache prints nothing.
+    """
+
+    def __init__(self):
+        self.said = False
+
+    def on_start(self, ev):
+        if not self.said:
+            func = getattr(ev.data.get("dispatcher"), "py_func", None)
+            if (getattr(func, "__module__", None) or "").startswith("mg_envs."):
+                self.said = True
+                print(COMPILE_NOTICE, file=sys.stderr, flush=True)
+
+    def on_end(self, ev):
+        pass
+
+
+event.register("numba:compile", _CompileNotice())
 
 #: The decorator of a function that only other kernels call: compiled without the wrappers that
 #: would let Python call it, and marked for LLVM to inline into every caller. numba's own

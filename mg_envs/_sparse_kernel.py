@@ -11,11 +11,13 @@ that every sparse loop runs over w rows with unit stride (SIMD over environments
 rows go to threads in the parallel kernel. Each row's arithmetic does not depend on the chunk
 it is in, so serial and parallel results are bit-identical.
 
-Compile time: numba compiles a kernel together with everything it calls. The helpers here are
-compiled once each (one signature) and marked for LLVM to inline (:data:`mg_envs._kernel.HELPER`),
-and each variant of the RK4 kernel (chunk width, serial or parallel) is a closure of its own,
-compiled and cached on its first call (:func:`_rk4_kernel`), so a run compiles only what it
-uses: a single env the serial kernel of width 1.
+Compile time: numba compiles a kernel together with everything it calls, so the network's
+products are written once, inside the RK4 kernel, which also evaluates a state (the reset, the
+stiffness estimate); the one helper, :func:`_spmv`, is compiled once (one signature) and marked
+for LLVM to inline (:data:`mg_envs._kernel.HELPER`). Each variant of the kernel (chunk width,
+serial or parallel) is a closure of its own, compiled and cached on its first call
+(:func:`_rk4_kernel`), so a run compiles only what it uses: a single env the serial kernel of
+width 1.
 """
 
 import numba
@@ -32,7 +34,7 @@ CHUNK = 32
 LITERAL_WIDTHS = (4, 2, 1)
 
 
-_I1, _F1, _I2, _F2, _F3 = nt.int64[::1], nt.float64[::1], nt.int64[:, ::1], nt.float64[:, ::1], nt.float64[:, :, ::1]
+_I1, _F1, _I2, _F2 = nt.int64[::1], nt.float64[::1], nt.int64[:, ::1], nt.float64[:, ::1]
 
 
 @HELPER(nt.void(_I1, _F1, _I2, nt.int64, nt.int64, _F2, _F2, _F2, _F2, nt.int64, nt.int64))
@@ -56,77 +58,39 @@ def _spmv(ints, vals, meta, blk, n_out, xr, xi, outr, outi, w, sign):
                 outi[i, r] += a * xi[j, r] + b * xr[j, r]
 
 
-@HELPER(nt.void(_F3, nt.int64, _I1, _F1, _I2, _F2, _F2, _F2, _F2, _F2, _F2, _F2, _F2))
-def _powers(x, w, ints, vals, meta, er, ei, cr, ci, ir, ii, p, q):
-    """P and Q (n, w) of the chunk state ``x`` (4, n, w) on the factored network."""
-    n = er.shape[0]
-    m = cr.shape[0]
-    for i in range(n):
-        for r in range(w):
-            er[i, r] = x[3, i, r] * x[0, i, r]
-            ei[i, r] = x[3, i, r] * x[1, i, r]
-    _spmv(ints, vals, meta, 0, n, er, ei, ir, ii, w, 0)          # I = Y_kk E
-    if m > 0:
-        _spmv(ints, vals, meta, 1, m, er, ei, cr, ci, w, 0)      # c = P_r Y_lk E
-        po, io, ro, im = meta[2, 0], meta[2, 1], meta[2, 2], meta[2, 3]
-        for i in range(m):                                       # L y = c (unit diagonal)
-            for k in range(ints[po + i], ints[po + i + 1]):
-                j = ints[io + k]
-                a = vals[ro + k]
-                b = vals[im + k]
-                for r in range(w):
-                    cr[i, r] -= a * cr[j, r] - b * ci[j, r]
-                    ci[i, r] -= a * ci[j, r] + b * cr[j, r]
-        po, io, ro, im = meta[3, 0], meta[3, 1], meta[3, 2], meta[3, 3]
-        dr, di = meta[5, 0], meta[5, 1]
-        for i in range(m - 1, -1, -1):                           # U x = y
-            for k in range(ints[po + i], ints[po + i + 1]):
-                j = ints[io + k]
-                a = vals[ro + k]
-                b = vals[im + k]
-                for r in range(w):
-                    cr[i, r] -= a * cr[j, r] - b * ci[j, r]
-                    ci[i, r] -= a * ci[j, r] + b * cr[j, r]
-            a = vals[dr + i]
-            b = vals[di + i]
-            for r in range(w):
-                tr = cr[i, r]
-                cr[i, r] = a * tr - b * ci[i, r]
-                ci[i, r] = a * ci[i, r] + b * tr
-        _spmv(ints, vals, meta, 4, n, cr, ci, ir, ii, w, -1)     # I -= (Y_kl P_c) x
-    for i in range(n):
-        for r in range(w):
-            p[i, r] = er[i, r] * ir[i, r] + ei[i, r] * ii[i, r]
-            q[i, r] = ei[i, r] * ir[i, r] - er[i, r] * ii[i, r]
-
-
-def _rk4_kernel(width: int, parallel: bool):
+def _rk4_kernel(width: int):
     """The sparse RK4 kernel in chunks of ``width`` rows, ``width`` a compile-time constant
     (1, 2 or 4: LLVM unrolls the row loops; the number of rows must be a multiple of it), or
-    of ``chunk`` rows, a run-time width, when ``width`` is 0 (the last chunk may be narrower);
-    ``parallel``: the chunks are shared among threads.
+    of ``chunk`` rows, a run-time width, when ``width`` is 0 (the last chunk may be narrower).
 
     The returned kernel ``(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor,
-    p_out, q_out, chunk)`` advances, in place, ``rows`` of the state (n_envs, n_inv) by ``dt``
-    with ``n_sub`` RK4 substeps on the network (``ints``, ``vals``, ``meta``, ``m`` internal
-    buses); P and Q at the end go to ``p_out``, ``q_out``; ``par`` (6, n_inv) as
-    :func:`mg_envs.physics.pack_params`. Each variant is a closure that numba compiles (and
-    caches) on its first call; the chunk's arithmetic is written once, here, and compiled into
-    the one function that runs it.
-    """
-    variant = (width, parallel)  # both in the closure: numba's cache keys on the closure's values
+    p_out, q_out, rates, chunk)`` advances, in place, ``rows`` of the state (n_envs, n_inv) by
+    ``dt`` with ``n_sub`` RK4 substeps on the network (``ints``, ``vals``, ``meta``, ``m``
+    internal buses); P and Q at the end go to ``p_out``, ``q_out``; ``par`` (6, n_inv) as
+    :func:`mg_envs.physics.pack_params`. With ``n_sub = 0`` it only evaluates (:func:`evaluate`):
+    P and Q of the state as it is, and ``rates`` (3, n_envs, n_inv) receives the droop
+    right-hand side there, d(theta)/dt, d(omega)/dt, dV/dt (the first RK4 stage); ``rates`` is
+    not read otherwise (an empty (3, 0, 0) array will do).
 
-    @numba.njit(cache=True, nogil=True, parallel=parallel, error_model="numpy")
-    def kernel(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, chunk):
-        fixed = variant[0]
-        step = fixed if fixed else chunk
+    Each width is a closure that numba compiles (and caches) on its first call. The network's
+    products and solves are written once, at one place in the loop of evaluations, and compiled
+    into the one function that runs them.
+    """
+
+    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    def kernel(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, rates, chunk):
+        step = width if width else chunk
         h = dt / n_sub
         sixth = h / 6.0
         p_ref, q_ref, mp, nq, v_ref, tau = par[0], par[1], par[2], par[3], par[4], par[5]
         nr, n = rows.shape[0], v.shape[1]
-        for chunk_index in numba.prange((nr + step - 1) // step):
+        # the CSR blocks of the network (sparse_network.BLOCKS) and 1 / diag(U)
+        lpo, lio, lro, lim = meta[2, 0], meta[2, 1], meta[2, 2], meta[2, 3]
+        upo, uio, uro, uim = meta[3, 0], meta[3, 1], meta[3, 2], meta[3, 3]
+        dr, di = meta[5, 0], meta[5, 1]
+        for chunk_index in range((nr + step - 1) // step):
             c0 = chunk_index * step
-            w = fixed if fixed else min(nr, c0 + step) - c0
+            w = width if width else min(nr, c0 + step) - c0
             s0 = np.empty((4, n, w))
             x = np.empty((4, n, w))
             k = np.empty((4, 4, n, w))
@@ -147,12 +111,12 @@ def _rk4_kernel(width: int, parallel: bool):
                     s0[2, i, r] = om[row, i]
                     s0[3, i, r] = v[row, i]
                     uu[i, r] = u[row, i]
-            # the evaluations of the network in one loop, so that its code is compiled once: four
-            # RK4 stages per substep, then the end of the interval (unit phasor, P and Q there)
+            # every evaluation of the network in one loop: four RK4 stages per substep, then the
+            # end of the interval (unit phasor, P and Q there); n_sub = 0: the first stage only
             end = 4 * n_sub
             for e in range(end + 1):
                 s = e % 4
-                if e == end:
+                if e == end and n_sub > 0:
                     for i in range(n):
                         for r in range(w):
                             norm = np.sqrt(s0[0, i, r] * s0[0, i, r] + s0[1, i, r] * s0[1, i, r])
@@ -163,8 +127,42 @@ def _rk4_kernel(width: int, parallel: bool):
                     for i in range(n):
                         for r in range(w):
                             x[f, i, r] = s0[f, i, r] if s == 0 else s0[f, i, r] + c * k[s - 1, f, i, r]
-                _powers(x, w, ints, vals, meta, er, ei, cr, ci, ir, ii, p, q)
-                if e == end:
+                # P and Q (n, w) of x on the factored network
+                for i in range(n):
+                    for r in range(w):
+                        er[i, r] = x[3, i, r] * x[0, i, r]
+                        ei[i, r] = x[3, i, r] * x[1, i, r]
+                _spmv(ints, vals, meta, 0, n, er, ei, ir, ii, w, 0)          # I = Y_kk E
+                if m > 0:
+                    _spmv(ints, vals, meta, 1, m, er, ei, cr, ci, w, 0)      # c = P_r Y_lk E
+                    for i in range(m):                                       # L y = c (unit diagonal)
+                        for t in range(ints[lpo + i], ints[lpo + i + 1]):
+                            j = ints[lio + t]
+                            a = vals[lro + t]
+                            b = vals[lim + t]
+                            for r in range(w):
+                                cr[i, r] -= a * cr[j, r] - b * ci[j, r]
+                                ci[i, r] -= a * ci[j, r] + b * cr[j, r]
+                    for i in range(m - 1, -1, -1):                           # U x = y
+                        for t in range(ints[upo + i], ints[upo + i + 1]):
+                            j = ints[uio + t]
+                            a = vals[uro + t]
+                            b = vals[uim + t]
+                            for r in range(w):
+                                cr[i, r] -= a * cr[j, r] - b * ci[j, r]
+                                ci[i, r] -= a * ci[j, r] + b * cr[j, r]
+                        a = vals[dr + i]
+                        b = vals[di + i]
+                        for r in range(w):
+                            tr = cr[i, r]
+                            cr[i, r] = a * tr - b * ci[i, r]
+                            ci[i, r] = a * ci[i, r] + b * tr
+                    _spmv(ints, vals, meta, 4, n, cr, ci, ir, ii, w, -1)     # I -= (Y_kl P_c) x
+                for i in range(n):
+                    for r in range(w):
+                        p[i, r] = er[i, r] * ir[i, r] + ei[i, r] * ii[i, r]
+                        q[i, r] = ei[i, r] * ir[i, r] - er[i, r] * ii[i, r]
+                if e == end and n_sub > 0:
                     break
                 for i in range(n):
                     for r in range(w):
@@ -177,6 +175,14 @@ def _rk4_kernel(width: int, parallel: bool):
                             k[s, 0, i, r] = 0.0
                             k[s, 1, i, r] = 0.0
                             k[s, 2, i, r] = 0.0
+                if n_sub == 0:
+                    for r in range(w):
+                        row = rows[c0 + r]
+                        for i in range(n):
+                            rates[0, row, i] = x[2, i, r] if phasor else 0.0
+                            rates[1, row, i] = k[0, 2, i, r]
+                            rates[2, row, i] = k[0, 3, i, r]
+                    break
                 if s == 3:
                     for f in range(4):
                         for i in range(n):
@@ -195,10 +201,45 @@ def _rk4_kernel(width: int, parallel: bool):
     return kernel
 
 
-#: (width, parallel) -> the kernel of :func:`_rk4_kernel`; each compiles on its first call
-KERNELS = {(w, par): _rk4_kernel(w, par) for w in (0, *LITERAL_WIDTHS) for par in (False, True)}
-#: the kernels of a run-time chunk width, serial and parallel
-rk4_sparse, rk4_sparse_parallel = KERNELS[0, False], KERNELS[0, True]
+#: the serial kernels of :func:`_rk4_kernel`: a run-time chunk width, and literal widths 1, 2, 4
+rk4_sparse, _rk4_sparse_1, _rk4_sparse_2, _rk4_sparse_4 = (_rk4_kernel(w) for w in (0, 1, 2, 4))
+
+
+def _rk4_kernel_parallel(width: int):
+    """The kernel of :func:`_rk4_kernel` of the same ``width`` with the chunks shared among
+    threads: each thread runs the serial kernel on the rows of its chunks, so the parallel
+    kernel compiles only a small loop around it (the branches of the other widths are pruned
+    before numba types them)."""
+
+    @numba.njit(cache=True, nogil=True, parallel=True, error_model="numpy")
+    def kernel(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, rates, chunk):
+        step = width if width else chunk
+        nr = rows.shape[0]
+        for chunk_index in numba.prange((nr + step - 1) // step):
+            c0 = chunk_index * step
+            own = rows[c0:min(nr, c0 + step)]
+            if width == 0:
+                rk4_sparse(zr, zi, om, v, u, own, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, rates,
+                           chunk)
+            elif width == 1:
+                _rk4_sparse_1(zr, zi, om, v, u, own, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out,
+                              rates, chunk)
+            elif width == 2:
+                _rk4_sparse_2(zr, zi, om, v, u, own, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out,
+                              rates, chunk)
+            else:
+                _rk4_sparse_4(zr, zi, om, v, u, own, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out,
+                              rates, chunk)
+
+    return kernel
+
+
+#: (width, parallel) -> the kernel; each compiles on its first call
+KERNELS = {(0, False): rk4_sparse, (1, False): _rk4_sparse_1, (2, False): _rk4_sparse_2, (4, False): _rk4_sparse_4}
+KERNELS.update({(w, True): _rk4_kernel_parallel(w) for w in (0, *LITERAL_WIDTHS)})
+rk4_sparse_parallel = KERNELS[0, True]
+#: ``rates`` for the kernels when they step (read only when they evaluate)
+NO_RATES = np.empty((3, 0, 0))
 
 
 def step_rows(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, chunk,
@@ -213,45 +254,21 @@ def step_rows(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phaso
     """
     n_rows = rows.shape[0]
     if chunk not in LITERAL_WIDTHS or (parallel and n_rows % chunk):
-        KERNELS[0, parallel](zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, chunk)
+        KERNELS[0, parallel](zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out,
+                             NO_RATES, chunk)
         return
     start = 0
     for width in LITERAL_WIDTHS:
         full = (n_rows - start) // width * width if width <= chunk else 0
         if full:
             KERNELS[width, parallel](zr, zi, om, v, u, rows[start:start + full], ints, vals, meta, m, par, dt,
-                                     n_sub, phasor, p_out, q_out, width)
+                                     n_sub, phasor, p_out, q_out, NO_RATES, width)
             start += full
 
 
-@numba.njit(cache=True, nogil=True, error_model="numpy")
-def evaluate_sparse(zr, zi, om, v, u, ints, vals, meta, m, par, phasor, p_out, q_out, rhs_out):
-    """P and Q (into ``p_out``, ``q_out``, (n_inv,)) of one state (n_inv,) on the factored
-    network, and the droop right-hand side in angle coordinates: ``rhs_out`` (3, n_inv) receives
-    d(theta)/dt, d(omega)/dt, dV/dt (an RK4 stage of :func:`_rk4_kernel`; the stiffness estimate)."""
-    p_ref, q_ref, mp, nq, v_ref, tau = par[0], par[1], par[2], par[3], par[4], par[5]
-    n = v.shape[0]
-    x = np.empty((4, n, 1))
-    er = np.empty((n, 1))
-    ei = np.empty((n, 1))
-    ir = np.empty((n, 1))
-    ii = np.empty((n, 1))
-    cr = np.empty((m, 1))
-    ci = np.empty((m, 1))
-    p = np.empty((n, 1))
-    q = np.empty((n, 1))
-    for i in range(n):
-        x[0, i, 0] = zr[i]
-        x[1, i, 0] = zi[i]
-        x[3, i, 0] = v[i]
-    _powers(x, 1, ints, vals, meta, er, ei, cr, ci, ir, ii, p, q)
-    for i in range(n):
-        p_out[i] = p[i, 0]
-        q_out[i] = q[i, 0]
-        rhs_out[2, i] = _dv(v[i], v_ref[i], u[i], nq[i], q[i, 0], q_ref[i], tau[i])
-        if phasor:
-            rhs_out[0, i] = om[i]
-            rhs_out[1, i] = _domega(om[i], mp[i], p[i, 0], p_ref[i], tau[i])
-        else:
-            rhs_out[0, i] = 0.0
-            rhs_out[1, i] = 0.0
+def evaluate(zr, zi, om, v, u, rows, ints, vals, meta, m, par, phasor, p_out, q_out, rates) -> None:
+    """P and Q (into ``p_out``, ``q_out``) of ``rows`` of the state (n_envs, n_inv) as it is, on the
+    factored network, and the droop right-hand side there into ``rates`` (3, n_envs, n_inv):
+    d(theta)/dt, d(omega)/dt, dV/dt (the first stage of the RK4 kernel, run with no substep; the
+    reset and the stiffness estimate). The state is not changed."""
+    KERNELS[1, False](zr, zi, om, v, u, rows, ints, vals, meta, m, par, 0.0, 0, phasor, p_out, q_out, rates, 1)

@@ -380,13 +380,13 @@ class MicrogridCore:
         self.clip_total[rows] = 0
         self.needs_reset[rows] = False
         if self.sparse:
-            from mg_envs._sparse_kernel import evaluate_sparse
+            from mg_envs._sparse_kernel import evaluate
 
-            rhs = np.empty((3, self.n_inv))
-            for r in rows.tolist():
-                net = self.nets[r]
-                evaluate_sparse(self.zr[r], self.zi[r], self.omega[r], self.v[r], self.u[r], net.ints, net.vals,
-                                net.meta, net.n_int, self._par, self.phasor, self.p[r], self.q[r], rhs)
+            first, rates = np.zeros(1, dtype=np.int64), np.empty((3, 1, self.n_inv))
+            for r in rows.tolist():  # row r as a one-row state
+                net, one = self.nets[r], slice(r, r + 1)
+                evaluate(self.zr[one], self.zi[one], self.omega[one], self.v[one], self.u[one], first, net.ints,
+                         net.vals, net.meta, net.n_int, self._par, self.phasor, self.p[one], self.q[one], rates)
         else:
             p, q = bus_powers(self.zr[rows], self.zi[rows], self.v[rows], self.g[rows], self.b[rows])
             self.p[rows] = p

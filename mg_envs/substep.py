@@ -168,20 +168,21 @@ def fastest_eigenvalue_sparse(net: SparseNetwork, params: DroopParams, phasor: b
     """
     from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs
 
-    from mg_envs._sparse_kernel import evaluate_sparse
+    from mg_envs._sparse_kernel import evaluate
 
     n = net.n_inv
     par = pack_params(params)
     x0 = np.concatenate([np.zeros(n), np.zeros(n), np.asarray(params.v_ref_v, dtype=float)])
     scale = np.maximum(1.0, np.abs(x0))
-    zeros = np.zeros(n)
-    out = np.empty((3, n))
-    p, q = np.empty(n), np.empty(n)
+    zeros = np.zeros((1, n))
+    row = np.zeros(1, dtype=np.int64)
+    out = np.empty((3, 1, n))
+    p, q = np.empty((1, n)), np.empty((1, n))
 
     def rhs(x):
         th = x[:n]
-        evaluate_sparse(np.cos(th), np.sin(th), np.ascontiguousarray(x[n:2 * n]), np.ascontiguousarray(x[2 * n:]),
-                        zeros, net.ints, net.vals, net.meta, net.n_int, par, phasor, p, q, out)
+        evaluate(np.cos(th)[None], np.sin(th)[None], x[None, n:2 * n].copy(), x[None, 2 * n:].copy(), zeros, row,
+                 net.ints, net.vals, net.meta, net.n_int, par, phasor, p, q, out)
         return out.reshape(-1).copy()
 
     def matvec(d):
