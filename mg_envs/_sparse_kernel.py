@@ -58,10 +58,11 @@ def _spmv(ints, vals, meta, blk, n_out, xr, xi, outr, outi, w, sign):
                 outi[i, r] += a * xi[j, r] + b * xr[j, r]
 
 
-def _rk4_kernel(width: int):
+def _rk4_kernel(width: int, parallel: bool):
     """The sparse RK4 kernel in chunks of ``width`` rows, ``width`` a compile-time constant
     (1, 2 or 4: LLVM unrolls the row loops; the number of rows must be a multiple of it), or
-    of ``chunk`` rows, a run-time width, when ``width`` is 0 (the last chunk may be narrower).
+    of ``chunk`` rows, a run-time width, when ``width`` is 0 (the last chunk may be narrower);
+    ``parallel``: the chunks are shared among threads.
 
     The returned kernel ``(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor,
     p_out, q_out, rates, chunk)`` advances, in place, ``rows`` of the state (n_envs, n_inv) by
@@ -72,14 +73,18 @@ def _rk4_kernel(width: int):
     right-hand side there, d(theta)/dt, d(omega)/dt, dV/dt (the first RK4 stage); ``rates`` is
     not read otherwise (an empty (3, 0, 0) array will do).
 
-    Each width is a closure that numba compiles (and caches) on its first call. The network's
+    Each variant is a closure that numba compiles (and caches) on its first call. The network's
     products and solves are written once, at one place in the loop of evaluations, and compiled
-    into the one function that runs them.
+    into the one function that runs them (a parallel kernel that called the serial one would
+    compile the serial code twice more, in numba's parallel function and around it, and ran
+    slower).
     """
+    variant = (width, parallel)  # both in the closure: numba's cache keys on the closure's values
 
-    @numba.njit(cache=True, nogil=True, error_model="numpy")
+    @numba.njit(cache=True, nogil=True, parallel=parallel, error_model="numpy")
     def kernel(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, rates, chunk):
-        step = width if width else chunk
+        fixed = variant[0]
+        step = fixed if fixed else chunk
         h = dt / n_sub
         sixth = h / 6.0
         p_ref, q_ref, mp, nq, v_ref, tau = par[0], par[1], par[2], par[3], par[4], par[5]
@@ -88,9 +93,9 @@ def _rk4_kernel(width: int):
         lpo, lio, lro, lim = meta[2, 0], meta[2, 1], meta[2, 2], meta[2, 3]
         upo, uio, uro, uim = meta[3, 0], meta[3, 1], meta[3, 2], meta[3, 3]
         dr, di = meta[5, 0], meta[5, 1]
-        for chunk_index in range((nr + step - 1) // step):
+        for chunk_index in numba.prange((nr + step - 1) // step):
             c0 = chunk_index * step
-            w = width if width else min(nr, c0 + step) - c0
+            w = fixed if fixed else min(nr, c0 + step) - c0
             s0 = np.empty((4, n, w))
             x = np.empty((4, n, w))
             k = np.empty((4, 4, n, w))
@@ -201,43 +206,10 @@ def _rk4_kernel(width: int):
     return kernel
 
 
-#: the serial kernels of :func:`_rk4_kernel`: a run-time chunk width, and literal widths 1, 2, 4
-rk4_sparse, _rk4_sparse_1, _rk4_sparse_2, _rk4_sparse_4 = (_rk4_kernel(w) for w in (0, 1, 2, 4))
-
-
-def _rk4_kernel_parallel(width: int):
-    """The kernel of :func:`_rk4_kernel` of the same ``width`` with the chunks shared among
-    threads: each thread runs the serial kernel on the rows of its chunks, so the parallel
-    kernel compiles only a small loop around it (the branches of the other widths are pruned
-    before numba types them)."""
-
-    @numba.njit(cache=True, nogil=True, parallel=True, error_model="numpy")
-    def kernel(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, rates, chunk):
-        step = width if width else chunk
-        nr = rows.shape[0]
-        for chunk_index in numba.prange((nr + step - 1) // step):
-            c0 = chunk_index * step
-            own = rows[c0:min(nr, c0 + step)]
-            if width == 0:
-                rk4_sparse(zr, zi, om, v, u, own, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, rates,
-                           chunk)
-            elif width == 1:
-                _rk4_sparse_1(zr, zi, om, v, u, own, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out,
-                              rates, chunk)
-            elif width == 2:
-                _rk4_sparse_2(zr, zi, om, v, u, own, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out,
-                              rates, chunk)
-            else:
-                _rk4_sparse_4(zr, zi, om, v, u, own, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out,
-                              rates, chunk)
-
-    return kernel
-
-
-#: (width, parallel) -> the kernel; each compiles on its first call
-KERNELS = {(0, False): rk4_sparse, (1, False): _rk4_sparse_1, (2, False): _rk4_sparse_2, (4, False): _rk4_sparse_4}
-KERNELS.update({(w, True): _rk4_kernel_parallel(w) for w in (0, *LITERAL_WIDTHS)})
-rk4_sparse_parallel = KERNELS[0, True]
+#: (width, parallel) -> the kernel of :func:`_rk4_kernel`; each compiles on its first call
+KERNELS = {(w, par): _rk4_kernel(w, par) for w in (0, *LITERAL_WIDTHS) for par in (False, True)}
+#: the kernels of a run-time chunk width, serial and parallel
+rk4_sparse, rk4_sparse_parallel = KERNELS[0, False], KERNELS[0, True]
 #: ``rates`` for the kernels when they step (read only when they evaluate)
 NO_RATES = np.empty((3, 0, 0))
 
