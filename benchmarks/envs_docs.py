@@ -1,6 +1,7 @@
 """The generated blocks of docs/performance.md that report the environments' benchmarks.
 
-Every figure of the page's sections from "Summary" to "RK4 accuracy" is written here from
+Every figure of the page's sections from "Summary" to "RK4 accuracy" (but the first-call table,
+``benchmarks/bench_first_call.py``'s) is written here from
 ``benchmarks/results_envs.json`` (``bench_envs.py``) and ``benchmarks/results_scale.json``
 (``bench_scale.py``), into blocks between ``<!-- generated:KEY -->`` and ``<!-- /generated -->``
 (keys in :data:`BLOCKS`). Run after both benchmarks::
@@ -24,7 +25,7 @@ ROOT = Path(__file__).resolve().parents[1]
 END = "<!-- /generated -->"
 #: the block keys, in page order
 BLOCKS = ("envs-summary", "envs-machine", "envs-single", "envs-vector", "envs-kernel", "envs-breakdown",
-          "envs-first-call", "envs-memory", "envs-import", "envs-scale", "envs-rk4")
+          "envs-memory", "envs-import", "envs-scale", "envs-rk4")
 KERNEL_NAMES = {"rows": "row", "blocks": "serial block", "blocks_parallel": "parallel block"}
 
 
@@ -202,22 +203,6 @@ def breakdown(envs: dict) -> list[str]:
     return lines
 
 
-def first_call(envs: dict) -> list[str]:
-    """Fresh subprocesses with an empty and with the normal numba cache."""
-    fc = envs["first_call"]
-    e, c = fc["empty_numba_cache"], fc["normal_cache"]
-    rows = [("first PettingZoo reset (the `post_step` kernel; the process's first numba call)",
-             "pz_first_reset_ms_post_step_kernel"),
-            ("first PettingZoo step (the row RK4 kernel)", "pz_first_step_ms_serial_kernel"),
-            ("second PettingZoo step", "pz_second_step_ms"),
-            (f"first step of a {c['parallel_kernel_rows']}-row core (the parallel block kernel)",
-             "core_first_step_ms_parallel_kernel"),
-            (f"second step of the {c['parallel_kernel_rows']}-row core", "core_second_step_ms_parallel_kernel")]
-    lines = ["| ms | empty numba cache | normal cache |", "|---|---|---|"]
-    lines += [f"| {label} | {_g(e[k])} | {_g(c[k])} |" for label, k in rows]
-    return lines
-
-
 def memory(envs: dict) -> list[str]:
     """Bytes per row of the core's arrays, tracemalloc and resident memory."""
     mem = envs["memory"]
@@ -289,7 +274,7 @@ def blocks(envs: dict, scale: dict | None) -> dict[str, list[str]]:
     """Every block's lines, by key (:data:`BLOCKS`)."""
     return {"envs-summary": summary(envs, scale), "envs-machine": machine(envs, scale),
             "envs-single": single(envs), "envs-vector": vector(envs), "envs-kernel": kernel(envs),
-            "envs-breakdown": breakdown(envs), "envs-first-call": first_call(envs), "envs-memory": memory(envs),
+            "envs-breakdown": breakdown(envs), "envs-memory": memory(envs),
             "envs-import": import_cost(envs), "envs-scale": scale_block(scale), "envs-rk4": rk4(envs)}
 
 

@@ -70,6 +70,8 @@ STEPS = (
          (f"{B}/bench_envs.py", "--quick", "--scale-sizes", "", "--out", "{tmp}/results_envs.json")),
     Step("scale", (f"{B}/bench_scale.py", "--out", _r("scale")),
          (f"{B}/bench_scale.py", "--quick", "--sizes", "5,100", "--out", "{tmp}/results_scale.json")),
+    Step("first-call", (f"{B}/bench_first_call.py", "--out", _r("first_call")),
+         (f"{B}/bench_first_call.py", "--quick", "--out", "{tmp}/results_first_call.json")),
     Step("dmpc", (f"{B}/bench_dmpc.py", "--out", _r("dmpc")),
          (f"{B}/bench_dmpc.py", "--horizons", "3", "--repeats", "1", "--out", "{tmp}/results_dmpc.json")),
     Step("policies", (f"{B}/bench_policies.py", "--out", _r("policies")),

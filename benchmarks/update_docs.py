@@ -10,7 +10,10 @@ Two blocks, each between a marker comment and ``<!-- /generated -->``:
   (``benchmarks/bench_controllers.py --out ...``);
 * the ``<!-- generated:envs-* -->`` blocks of docs/performance.md, from
   ``benchmarks/results_envs.json`` and ``benchmarks/results_scale.json`` through
-  ``benchmarks/envs_docs.py`` (also ``bench_envs.py --docs-from``).
+  ``benchmarks/envs_docs.py`` (also ``bench_envs.py --docs-from``);
+* ``<!-- generated:first-call -->`` (docs/performance.md): the first-call table, from
+  ``benchmarks/results_first_call.json`` through ``bench_first_call.markdown_table``
+  (:func:`first_call_block`).
 
 README.md must carry the markers; docs/results.md is rewritten by ``mg-eval reproduce``, so the
 timing block is appended to it when its markers are missing. Run after both producers::
@@ -34,10 +37,10 @@ if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
 from baselines.reproduce import summary_table  # noqa: E402
-from benchmarks import envs_docs  # noqa: E402
+from benchmarks import bench_first_call, envs_docs  # noqa: E402
 
 END = "<!-- /generated -->"
-TIMING, SUMMARY = "controller-timing", "reproduce-summary"
+TIMING, SUMMARY, FIRST_CALL = "controller-timing", "reproduce-summary", "first-call"
 RESULTS_SECTION = "## Every controller in one process: time per step and closed-loop cost"
 
 
@@ -119,6 +122,12 @@ def with_timing_section(text: str, lines: list[str]) -> str:
                                                     *lines, END]) + "\n"
 
 
+def first_call_block(text: str, results: Path, source: str) -> str:
+    """docs/performance.md with its first-call block written from ``results``
+    (``benchmarks/bench_first_call.py --out benchmarks/results_first_call.json``)."""
+    return replace_block(text, FIRST_CALL, bench_first_call.markdown_table(json.loads(results.read_text())), source)
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--bench", type=Path, default=ROOT / "benchmarks" / "results_controllers.json")
@@ -127,10 +136,12 @@ def main(argv=None) -> int:
     parser.add_argument("--results-md", type=Path, default=ROOT / "docs" / "results.md")
     parser.add_argument("--envs", type=Path, default=ROOT / "benchmarks" / "results_envs.json")
     parser.add_argument("--scale", type=Path, default=ROOT / "benchmarks" / "results_scale.json")
+    parser.add_argument("--first-call", type=Path, default=ROOT / "benchmarks" / "results_first_call.json")
     parser.add_argument("--performance-md", type=Path, default=ROOT / "docs" / "performance.md")
     parser.add_argument("--check", action="store_true", help="write nothing; exit 1 if a file is out of date")
     args = parser.parse_args(argv)
-    for path in (args.bench, args.reproduce, args.readme, args.results_md, args.envs, args.scale, args.performance_md):
+    for path in (args.bench, args.reproduce, args.readme, args.results_md, args.envs, args.scale, args.first_call,
+                 args.performance_md):
         if not path.is_file():
             parser.error(f"{path} does not exist")
     timing = timing_markdown(json.loads(args.bench.read_text()))
@@ -143,6 +154,7 @@ def main(argv=None) -> int:
     perf = args.performance_md.read_text()
     new_perf = envs_docs.render(perf, json.loads(args.envs.read_text()), json.loads(args.scale.read_text()),
                                 str(args.performance_md))
+    new_perf = first_call_block(new_perf, args.first_call, str(args.performance_md))
     files = ((args.readme, readme, new_readme), (args.results_md, results, new_results),
              (args.performance_md, perf, new_perf))
     stale = [str(p) for p, old, new in files if old != new]
