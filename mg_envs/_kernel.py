@@ -131,7 +131,7 @@ def _block(r0, r1, zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, h, n
             q_out[i, r0 + r] = q[i, r]
 
 
-@HELPER
+@numba.njit(cache=True, nogil=True, error_model="numpy")
 def _powers(x, g, b, r0, w, er, ei, ir, ii, p, q):
     n = x.shape[1]
     for i in range(n):
