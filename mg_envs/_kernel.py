@@ -10,7 +10,7 @@ kernel hands blocks to threads. Every row sees exactly the same arithmetic in ei
 serial and parallel results are bit-identical.
 """
 
-import sys
+import logging
 from functools import partial
 
 import numba
@@ -20,16 +20,18 @@ from numba.core import event
 from mg_envs.droop_law import frequency_law, voltage_law
 from mg_envs.reward import quadratic_cost, scaled_reward
 
-#: What a process prints on stderr, once, when numba compiles a kernel of mg_envs.
+#: What a process says, once, when numba compiles a kernel of mg_envs: a warning of the
+#: ``mg_envs`` logger, which Python prints on stderr when logging is not configured (silence it
+#: with ``logging.getLogger("mg_envs").setLevel(logging.ERROR)``).
 COMPILE_NOTICE = ("mg_envs: compiling the numba kernels for this machine, once (a few seconds; later runs "
                   "load them from numba's cache)...")
 
 
 class _CompileNotice(event.Listener):
-    """Prints :data:`COMPILE_NOTICE` at the first compilation of an mg_envs kernel in the process.
+    """Logs :data:`COMPILE_NOTICE` at the first compilation of an mg_envs kernel in the process.
 
     numba fires its ``numba:compile`` event only when it compiles, not when it loads a kernel
-    from its cache, so a process with a warm cache prints nothing.
+    from its cache, so a process with a warm cache says nothing.
     """
 
     def __init__(self):
@@ -40,7 +42,7 @@ class _CompileNotice(event.Listener):
             func = getattr(ev.data.get("dispatcher"), "py_func", None)
             if (getattr(func, "__module__", None) or "").startswith("mg_envs."):
                 self.said = True
-                print(COMPILE_NOTICE, file=sys.stderr, flush=True)
+                logging.getLogger("mg_envs").warning(COMPILE_NOTICE)
 
     def on_end(self, ev):
         pass

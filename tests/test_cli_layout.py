@@ -143,7 +143,8 @@ def test_run_without_matplotlib_writes_the_data_and_says_so_in_one_line(tmp_path
     assert done.returncode == 0, done.stderr
     assert sorted(p.name for p in (out / "droop").iterdir()) == [
         "load_step_paper_seed0.csv", "load_step_paper_seed0.json", "summary.json"]
-    lines = done.stderr.strip().splitlines()
+    # (with an empty numba cache the process also says that it compiles the kernels)
+    lines = [line for line in done.stderr.strip().splitlines() if not line.startswith("mg_envs: compiling")]
     assert len(lines) == 1 and "figures need matplotlib: pip install 'mg-envs[plot]'" in lines[0], done.stderr
     assert json.loads((out / "droop" / "load_step_paper_seed0.json").read_text())["n_steps"] == 4
 
