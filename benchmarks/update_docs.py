@@ -51,7 +51,7 @@ SOURCES = {
     "scale_controllers": "benchmarks/results_scale_controllers.json", "soak": "benchmarks/results_soak.json",
     "rllib": "benchmarks/results_rllib.json", "training": "benchmarks/results_training.json",
     "agents": "benchmarks/results_agents.json", "baselines": "benchmarks/results_baselines.json",
-    "ci": "benchmarks/results_ci.json",
+    "ci": "benchmarks/results_ci.json", "first_call": "benchmarks/results_first_call.json",
 }
 
 
@@ -267,6 +267,12 @@ def _rllib(res: dict, training: dict) -> list[str]:
     return bench_rllib.table(res, training).splitlines()
 
 
+def _first_call(res: dict) -> list[str]:
+    from benchmarks import bench_first_call
+
+    return bench_first_call.markdown_table(res)
+
+
 def _ci_times(res: dict) -> list[str]:
     from benchmarks import ci_times
 
@@ -296,6 +302,7 @@ BLOCKS: tuple[Block, ...] = (
     Block("README.md", "ci-times", ("ci",), _ci_times),
     Block("docs/results.md", TIMING, ("controllers",), lambda r: timing_markdown(r)),
     *(Block("docs/performance.md", k, ("envs", "scale"), _envs(k)) for k in ENVS_KEYS),
+    Block("docs/performance.md", "first-call", ("first_call",), _first_call),
     Block("docs/performance.md", "dmpc-cycle", ("dmpc",), _dmpc),
     Block("docs/performance.md", "scale-controllers", ("scale_controllers",), _scale_controllers),
     Block("docs/performance.md", "soak", ("soak",), _soak),

@@ -55,7 +55,8 @@ def auto_network(n_inverters: int, sparse_possible: bool) -> str:
 def chunk_width(rows: int, widest: int) -> int:
     """Rows per chunk of the sparse kernel for ``rows`` rows per thread: widths 1, 2 and 4 are
     compiled with a literal width (31, 25 and 21 ns per inverter and evaluation), wider chunks
-    vectorise better still (13 ns at 32 rows); 3, 5-7 rows would run a slower run-time width."""
+    vectorise better still (13 ns at 32 rows); the rows beyond a multiple of 4 or 2 run in
+    narrower literal chunks (:func:`mg_envs._sparse_kernel.step_rows`)."""
     if rows >= 8:
         return min(widest, rows)
     return 4 if rows >= 4 else (2 if rows >= 2 else 1)
@@ -186,6 +187,7 @@ class MicrogridCore:
         self._groups: list[tuple[SparseNetwork, np.ndarray]] | None = None
         # communication neighbours as padded lists (sparse mode's post-step kernel)
         self.nbr = np.full((self.n_envs, n, 1), -1, dtype=np.int64)
+        self._no_lists = np.empty((self.n_envs, n, 0), dtype=np.int64)
         self.adjacency = np.zeros((self.n_envs, n, n))
         self.lap = np.zeros((self.n_envs, n, n))
         if has_faults(self.scenario):
@@ -317,7 +319,7 @@ class MicrogridCore:
 
     def _rk4_sparse(self, only: np.ndarray | None = None, n_sub: int | None = None) -> None:
         """Sparse RK4 of every row (or of the rows ``only``, with ``n_sub`` substeps)."""
-        from mg_envs._sparse_kernel import CHUNK, rk4_sparse, rk4_sparse_parallel
+        from mg_envs._sparse_kernel import CHUNK, step_rows
 
         threads = max(1, numba_threads())
         for net, rows in self.network_groups():
@@ -327,10 +329,9 @@ class MicrogridCore:
                     continue
             parallel = rows.size >= 2 and rows.size * self.n_inv >= SPARSE_PARALLEL_MIN_WORK and threads > 1
             share = -(-rows.size // threads) if parallel else rows.size
-            chunk = chunk_width(share, CHUNK)
-            kernel = rk4_sparse_parallel if parallel else rk4_sparse
-            kernel(self.zr, self.zi, self.omega, self.v, self.u, rows, net.ints, net.vals, net.meta, net.n_int,
-                   self._par, self.dt, self.n_sub if n_sub is None else n_sub, self.phasor, self.p, self.q, chunk)
+            step_rows(self.zr, self.zi, self.omega, self.v, self.u, rows, net.ints, net.vals, net.meta, net.n_int,
+                      self._par, self.dt, self.n_sub if n_sub is None else n_sub, self.phasor, self.p, self.q,
+                      chunk_width(share, CHUNK), parallel)
 
     # ------------------------------------------------------------------ reset / step
     def seed_row(self, r: int, seed) -> None:
@@ -391,12 +392,13 @@ class MicrogridCore:
         self.clip_total[rows] = 0
         self.needs_reset[rows] = False
         if self.sparse:
-            from mg_envs._sparse_kernel import powers_sparse
+            from mg_envs._sparse_kernel import evaluate
 
-            for r in rows.tolist():
-                net = self.nets[r]
-                powers_sparse(self.zr, self.zi, self.v, np.array([r]), net.ints, net.vals, net.meta, net.n_int,
-                              self.p, self.q)
+            first, rates = np.zeros(1, dtype=np.int64), np.empty((3, 1, self.n_inv))
+            for r in rows.tolist():  # row r as a one-row state
+                net, one = self.nets[r], slice(r, r + 1)
+                evaluate(self.zr[one], self.zi[one], self.omega[one], self.v[one], self.u[one], first, net.ints,
+                         net.vals, net.meta, net.n_int, self._par, self.phasor, self.p[one], self.q[one], rates)
         else:
             p, q = bus_powers(self.zr[rows], self.zi[rows], self.v[rows], self.g[rows], self.b[rows])
             self.p[rows] = p
@@ -552,15 +554,16 @@ class MicrogridCore:
 
     def _post_step_numba(self):
         """(obs, reward, (L V), bad codes) from the numba kernel (see :func:`mg_envs._kernel.post_step`)."""
-        from mg_envs._kernel import post_step, post_step_lists
+        from mg_envs._kernel import post_step
 
         nb, n = self.v.shape
         obs = np.empty((nb, n, OBS_DIM), dtype=np.float32)
         rew = np.empty((nb, n))
         lv = np.empty((nb, n))
         bad = np.empty(nb, dtype=np.int8)
-        kernel, graph = (post_step_lists, self.nbr) if self.sparse else (post_step, self.adjacency)
-        kernel(self.v, self.p, self.q, self.omega, self.u, self.u_prev, graph, self.degree,
+        # the sparse network reads neighbour lists; the dense one the adjacency (empty lists)
+        lists = self.nbr if self.sparse else self._no_lists
+        post_step(self.v, self.p, self.q, self.omega, self.u, self.u_prev, self.adjacency, lists, self.degree,
                   self.params.n_v_per_var, self.v_ref, self.u_max, self._post_consts,
                   self.band_lo, self.band_hi, obs, rew, lv, bad)
         return obs, rew, lv, bad
