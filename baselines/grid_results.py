@@ -28,8 +28,8 @@ from baselines.consensus import consensus_policy
 from baselines.droop import droop_policy
 from baselines.koopman import PAPER_GRID, grid_identification_options, identify
 from baselines.koopman_dmpc import EXCHANGE_ROUNDS, koopman_dmpc_policy
-from mg_envs.grid import load_grid, shipped_grids
-from mg_envs.presets import get_preset
+from mg_envs.grids.grid_io import load_grid, shipped_grids
+from mg_envs.grids.presets import get_preset
 from mg_envs.scenarios import shipped_scenarios
 
 SCENARIOS = ("load_step", "line_switch", "comm_change")

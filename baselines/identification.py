@@ -24,7 +24,8 @@ import numpy as np
 
 from mg_envs.core import MicrogridCore
 from mg_envs.errors import ScenarioError
-from mg_envs.grid import Grid, load_grid
+from mg_envs.grids.grid import Grid
+from mg_envs.grids.grid_io import load_grid
 from mg_envs.scenarios import Excitation, Scenario, load_scenario
 
 

@@ -144,7 +144,7 @@ def _bundle_fields(data: dict) -> dict:
 def grid_identification_options(grid=None, control_period_s: float = 0.1) -> dict:
     """Keywords of :func:`identify` for ``grid``: none on the paper grid (1 ms, 20 windows, as its
     shipped files), else ``grid``, sampling at ``control_period_s`` and :func:`default_n_windows`."""
-    from mg_envs.grid import load_grid
+    from mg_envs.grids.grid_io import load_grid
 
     grid_obj = load_grid(grid)
     if grid_obj.name == PAPER_GRID:
@@ -175,8 +175,8 @@ def load_bundle(preset_or_path: str | None = "paper", observables: str = "paper+
     name); ``preset_or_path=None`` is the grid's default preset.
     """
     if grid is not None or preset_or_path is None:
-        from mg_envs.grid import load_grid
-        from mg_envs.presets import get_preset
+        from mg_envs.grids.grid_io import load_grid
+        from mg_envs.grids.presets import get_preset
 
         grid_obj = load_grid(grid)
         grid = grid_obj.name if grid is not None else None
@@ -299,7 +299,7 @@ def write_bundles(grid: str | None = None, preset: str | None = None, observable
     grid's default preset. The input range is :data:`EXCITATION_V` on the paper grid and the
     grid's own identification scenario's elsewhere (scaled to its voltage level).
     """
-    from mg_envs.grid import load_grid
+    from mg_envs.grids.grid_io import load_grid
 
     grid_obj = load_grid(grid)
     paper_grid = grid_obj.name == PAPER_GRID
@@ -330,7 +330,7 @@ def write_bundles(grid: str | None = None, preset: str | None = None, observable
 
 
 def main(argv=None) -> int:
-    from mg_envs.grid import shipped_grids
+    from mg_envs.grids.grid_io import shipped_grids
 
     parser = argparse.ArgumentParser(prog="python -m baselines.koopman",
                                      description="Fit the per-inverter Koopman models of a grid and write the "

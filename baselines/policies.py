@@ -41,7 +41,7 @@ def koopman_bundle(request: PolicyRequest):
         return cache[key]
     grid = request.grid
     if grid is not None:
-        from mg_envs.grid import load_grid
+        from mg_envs.grids.grid_io import load_grid
 
         grid = load_grid(grid).name  # bundles are named by the grid's name, not its file
     try:

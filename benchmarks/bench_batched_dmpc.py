@@ -66,7 +66,7 @@ from baselines.koopman import (  # noqa: E402
 )
 from baselines.koopman_dmpc import koopman_dmpc_policy  # noqa: E402
 from baselines.qp import CondensedMpcQp  # noqa: E402
-from mg_envs.grid import load_grid  # noqa: E402
+from mg_envs.grids.grid_io import load_grid  # noqa: E402
 from mg_envs.microgrid_v0 import parallel_env  # noqa: E402
 from mg_envs.policy import make_context  # noqa: E402
 

@@ -26,7 +26,7 @@ cached kernels are loaded before the clock starts.
 trips, which run on the dense network and are measured up to ``FAULT_MAX`` inverters. The
 ``exponent`` of each size is the slope of log(cost) against log(N) from the size before it
 (1 is linear, 2 quadratic). ``--beyond N`` builds one size past the name limit from
-:func:`mg_envs.synthetic.synthetic_grid` directly (a name refuses it), to show why the limit
+:func:`mg_envs.grids.synthetic.synthetic_grid` directly (a name refuses it), to show why the limit
 is where it is. stdout is one JSON object, also written to ``benchmarks/results_build.json``
 (``--out``); progress goes to stderr. Benchmarks print numbers, never assert.
 """
@@ -67,7 +67,7 @@ def measure_one(n: int, scenario: str, by_name: bool) -> dict:
     import numpy as np
 
     from mg_envs.core import MicrogridCore
-    from mg_envs.synthetic import synthetic_grid
+    from mg_envs.grids.synthetic import synthetic_grid
 
     def rss_mb() -> float:
         return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
@@ -145,7 +145,7 @@ def run(sizes, scenarios=SCENARIOS, beyond=()) -> dict:
     import numpy
     import scipy
 
-    from mg_envs.grid_io import MAX_SYNTHETIC_INVERTERS
+    from mg_envs.grids.grid_io import MAX_SYNTHETIC_INVERTERS
 
     res = {
         "generated": time.strftime("%Y-%m-%d %H:%M"),
@@ -177,7 +177,7 @@ def run(sizes, scenarios=SCENARIOS, beyond=()) -> dict:
 
 
 def main(argv=None) -> int:
-    from mg_envs.grid_io import MAX_SYNTHETIC_INVERTERS
+    from mg_envs.grids.grid_io import MAX_SYNTHETIC_INVERTERS
 
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--sizes", help="comma-separated inverter counts (default: 10 ... the name limit)")

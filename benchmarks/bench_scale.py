@@ -54,7 +54,7 @@ import gymnasium as gym  # noqa: E402
 import mg_envs  # noqa: E402
 from mg_envs.core import SPARSE_MIN_INVERTERS  # noqa: E402
 from mg_envs.microgrid_v0 import parallel_env  # noqa: E402
-from mg_envs.synthetic import synthetic_grid  # noqa: E402
+from mg_envs.grids.synthetic import synthetic_grid  # noqa: E402
 
 SIZES = (5, 10, 20, 50, 100, 200, 500, 1000)
 AGENTS_PER_VECTOR_STEP = 4096

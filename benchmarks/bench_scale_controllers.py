@@ -1,7 +1,7 @@
 """Controller cost against grid size: Koopman-DMPC, consensus, droop and the centralised MPC.
 
 For each size N (default 5, 10, 20, 50, 100, 200, 500, 1000 inverters) on the seeded synthetic
-grid ``mg_envs.synthetic.synthetic_grid(N, topology, seed)``:
+grid ``mg_envs.grids.synthetic.synthetic_grid(N, topology, seed)``:
 
 1. identify the per-inverter Koopman models (``baselines.koopman.identify`` on one batched
    simulation of the whole grid, sampled at T_s; timed: ``identification_s``);
@@ -59,7 +59,7 @@ from baselines.koopman_dmpc import koopman_dmpc_policy  # noqa: E402
 from benchmarks.bench_dmpc import load_average, machine_info  # noqa: E402
 from mg_envs.metrics import timing_stats  # noqa: E402
 from mg_envs.policy import rollout  # noqa: E402
-from mg_envs.synthetic import synthetic_grid  # noqa: E402
+from mg_envs.grids.synthetic import synthetic_grid  # noqa: E402
 
 SIZES = (5, 10, 20, 50, 100, 200, 500, 1000)
 CONTROLLERS = ("koopman-dmpc", "consensus", "droop", "central-mpc")

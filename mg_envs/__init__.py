@@ -35,8 +35,9 @@ def _register() -> None:
 
 _register()
 
-from mg_envs.grid import Grid, load_grid  # noqa: E402
-from mg_envs.presets import PRESETS, Preset, get_preset  # noqa: E402
+from mg_envs.grids.grid import Grid  # noqa: E402
+from mg_envs.grids.grid_io import load_grid  # noqa: E402
+from mg_envs.grids.presets import PRESETS, Preset, get_preset  # noqa: E402
 from mg_envs.scenarios import Scenario, load_scenario, scenario_path, shipped_scenarios  # noqa: E402
 
 __all__ = [

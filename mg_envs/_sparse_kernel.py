@@ -1,4 +1,4 @@
-"""numba kernels of the droop RK4 on a factored sparse network (:mod:`mg_envs.sparse_network`).
+"""numba kernels of the droop RK4 on a factored sparse network (:mod:`mg_envs.grids.sparse_network`).
 
 The same RK4 as :func:`mg_envs.physics.rk4_step_numpy` (classical four stages per substep, the
 unit phasor renormalised at the end of the interval, P and Q at the end); only the inverter

@@ -14,14 +14,15 @@ import numpy as np
 from mg_envs.actions import REAL_KINDS, check_entropy, joint_actions
 from mg_envs.errors import ActionError, did_you_mean
 from mg_envs.fault_channel import FaultRuntime
-from mg_envs.faults import effective_adjacency, has_faults, may_trip, reduce_without
-from mg_envs.grid import Grid, load_grid
-from mg_envs.network import laplacian, reduce_network
-from mg_envs.sparse_network import SparseNetwork, sparse_network
+from mg_envs.faults import effective_adjacency, has_faults, may_trip
+from mg_envs.grids.network import laplacian, reduce_network, reduce_without
+from mg_envs.grids.grid import Grid
+from mg_envs.grids.grid_io import load_grid
+from mg_envs.grids.sparse_network import SparseNetwork, sparse_network
 from mg_envs.observation import OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR, ObservationSpec
 from mg_envs.reward import RewardWeights, reward
 from mg_envs.physics import HAVE_NUMBA, PHYSICS, DroopParams, bus_powers, pack_params, rk4_step, rk4_step_into
-from mg_envs.presets import Preset, get_preset
+from mg_envs.grids.presets import Preset, get_preset
 from mg_envs.scenarios import Scenario, load_scenario
 from mg_envs.schedule import CompiledScenario, NetworkConfig, apply_event, compile_scenario, sample_scenario
 from mg_envs.validate import MAX_SUBSTEPS, check_core_keywords, checked_substeps, substep_count
@@ -44,7 +45,7 @@ def auto_network(n_inverters: int, sparse_possible: bool) -> str:
     """The network ``network="auto"`` picks: ``"sparse"`` for :data:`SPARSE_MIN_INVERTERS` inverters
     or more when the sparse kernels can run it (numba, not the numpy backend, no inverter trips),
     ``"dense"`` otherwise, whatever the buses. The buses decide how the dense network is built: on
-    more than :data:`mg_envs.network.DENSE_SOLVE_MAX_BUSES` buses by a sparse LU, O(nnz n_inv) per
+    more than :data:`mg_envs.grids.network.DENSE_SOLVE_MAX_BUSES` buses by a sparse LU, O(nnz n_inv) per
     configuration instead of O(n_buses^3), so a grid of few inverters on many buses builds fast and
     steps its small n_inv x n_inv network (the sparse network would step it far slower: every
     evaluation runs over all its buses). Every shipped grid keeps the network it had: the paper grid
@@ -248,7 +249,8 @@ class MicrogridCore:
 
     def _network_raw(self, config: NetworkConfig):
         if config.active is not None:  # tripped inverters (dense only, see __init__)
-            return reduce_without(self.grid, config, self.v_nominal)
+            return reduce_without(self.grid, config.line_closed, config.load_p_w, config.load_q_var,
+                                  config.active, self.v_nominal)
         if self.sparse:
             net = sparse_network(self.grid, config.line_closed, config.load_p_w, config.load_q_var, self.v_nominal)
             return net, net.dropped_buses

@@ -30,8 +30,8 @@ from pathlib import Path
 
 import numpy as np
 
-from mg_envs.grid import load_grid
-from mg_envs.presets import get_preset
+from mg_envs.grids.grid_io import load_grid
+from mg_envs.grids.presets import get_preset
 
 DATA = Path(__file__).parent / "data" / "scenarios"
 #: The grid whose fault files are written by hand (the reference for the rules above).
@@ -109,7 +109,7 @@ def fault_scenarios(grid_name: str) -> dict[str, dict]:
 
 def generated_grids() -> list[str]:
     """The shipped grids whose fault files this module writes (every one but the paper grid)."""
-    from mg_envs.grid_io import shipped_grids
+    from mg_envs.grids.grid_io import shipped_grids
 
     return [g for g in shipped_grids() if g != REFERENCE_GRID]
 

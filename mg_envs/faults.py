@@ -27,7 +27,6 @@ import numpy as np
 
 from mg_envs import validate as check
 from mg_envs.errors import ScenarioError, did_you_mean, reject_unknown_keys
-from mg_envs.network import admittance_matrix, kron_reduce, load_admittances
 
 E = ScenarioError
 #: Event kinds that are faults (the others are in :data:`mg_envs.scenarios.EVENT_KINDS`).
@@ -196,47 +195,6 @@ def effective_adjacency(config) -> np.ndarray:
         return config.adjacency
     keep = config.active.astype(float)
     return config.adjacency * keep[:, None] * keep[None, :]
-
-
-def reduce_without(grid, config, v_nominal: float):
-    """(G, B, bus map, dropped buses) of the network Kron-reduced onto the connected inverters.
-
-    A tripped inverter's bus becomes an ordinary bus (eliminated with its load, if any); its row
-    and column of the (n_inv, n_inv) G and B are zero, so it injects no current (P = Q = 0).
-    Buses that no connected inverter reaches through closed lines are dropped with their loads.
-    The bus map M (complex (n_inv, n_inv)) gives the voltage at a tripped inverter's bus,
-    ``V_bus,i = (M E)_i`` from the inverter voltages E (rows of connected inverters zero; NaN
-    for a tripped inverter whose bus is dropped).
-    """
-    from scipy.sparse import coo_matrix
-    from scipy.sparse.csgraph import connected_components
-
-    n_b = grid.n_buses
-    ends = np.array([(ln.from_bus - 1, ln.to_bus - 1) for ln in grid.lines], dtype=np.int64).reshape(-1, 2)
-    ends = ends[np.asarray(config.line_closed, dtype=bool)]
-    links = coo_matrix((np.ones(len(ends)), (ends[:, 0], ends[:, 1])), shape=(n_b, n_b))
-    _, label = connected_components(links, directed=False)
-    src = np.array([b - 1 for b in grid.inverter_buses])[config.active]
-    alive = np.isin(label, label[src])
-    y_bus = admittance_matrix(grid, config.line_closed, load_admittances(config.load_p_w, config.load_q_var,
-                                                                         v_nominal))
-    keep = np.zeros(n_b, dtype=bool)
-    keep[src] = True
-    rest = np.flatnonzero(alive & ~keep)
-    y_red = kron_reduce(y_bus, src, rest)
-    n = grid.n_inverters
-    full = np.zeros((n, n), dtype=complex)
-    idx = np.flatnonzero(config.active)
-    full[np.ix_(idx, idx)] = y_red
-    bus_map = np.zeros((n, n), dtype=complex)
-    if rest.size:
-        inner = -np.linalg.solve(y_bus[np.ix_(rest, rest)], y_bus[np.ix_(rest, src)])  # V_rest = inner E_src
-        where = {int(b): k for k, b in enumerate(rest)}
-        for i in np.flatnonzero(~config.active):
-            bus = grid.inverter_buses[i] - 1
-            bus_map[i, idx] = inner[where[bus]] if bus in where else np.nan
-    dropped = tuple(int(b) + 1 for b in np.flatnonzero(~alive))
-    return np.ascontiguousarray(full.real), np.ascontiguousarray(full.imag), bus_map, dropped
 
 
 def has_faults(scenario) -> bool:

@@ -17,11 +17,10 @@ from typing import Any, Callable, Protocol, runtime_checkable
 
 import numpy as np
 
-from mg_envs.network import reduce_network
+from mg_envs.grids.network import base_loads, reduce_network
 from mg_envs.observation import OBS_FIELDS, ObservationSpec
 from mg_envs.physics import DroopParams
 from mg_envs.reward import RewardWeights
-from mg_envs.schedule import base_loads
 
 
 _DEGREE = OBS_FIELDS.index("degree")

@@ -476,7 +476,7 @@ def _catalog() -> dict[str | None, dict[str, Any]]:
     """Every shipped scenario file by key: ``None`` for the files at the top (the paper grid's and
     the grid-generic ones), a shipped grid's name for its own folder. Built once from the package's
     own folder; a lookup is a dict lookup on these keys, so no name ever becomes a path."""
-    from mg_envs.grid_io import shipped_grids
+    from mg_envs.grids.grid_io import shipped_grids
 
     root = _scenario_dir()
     catalog: dict[str | None, dict[str, Any]] = {None: _json_files(root)}

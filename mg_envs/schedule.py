@@ -10,8 +10,8 @@ import numpy as np
 
 from mg_envs.errors import ScenarioError
 from mg_envs.faults import FAULT_EVENT_KINDS, apply_fault_event, check_fault_events, sample_faults
-from mg_envs.grid import Grid, adjacency_from_edges
-from mg_envs.presets import Preset
+from mg_envs.grids.grid import Grid, adjacency_from_edges
+from mg_envs.grids.presets import Preset
 from mg_envs.scenarios import Event, LoadLevel, RandomSpec, Scenario
 
 
@@ -165,18 +165,6 @@ def compile_scenario(scenario: Scenario, grid: Grid, preset: Preset) -> Compiled
 
 
 # ---------------------------------------------------------------- the random distribution
-def base_loads(grid: Grid, preset: Preset) -> tuple[np.ndarray, np.ndarray]:
-    """(P, Q) (n_buses,) of the preset's base load at every load bus of the grid (W, var).
-
-    The nominal network of a model-based controller; per-bus presets resolve bus by bus.
-    """
-    p = np.zeros(grid.n_buses)
-    q = np.zeros(grid.n_buses)
-    for bus in grid.load_buses:
-        p[bus - 1], q[bus - 1] = preset.load("base", bus)
-    return p, q
-
-
 #: Up to this many inverters :func:`random_connected_edges` draws its extra edges as it always did
 #: (a permutation of every missing pair, O(n^2)), so the recorded trajectories stay bit-identical;
 #: beyond it, the same distribution is drawn in O(n + n_extra) (random pairs, repeats redrawn).

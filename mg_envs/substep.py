@@ -19,8 +19,8 @@ import math
 import numpy as np
 
 from mg_envs.physics import DroopParams, droop_rhs, pack_params
-from mg_envs.presets import V_REF_PAPER_V
-from mg_envs.sparse_network import SparseNetwork
+from mg_envs.grids.presets import V_REF_PAPER_V
+from mg_envs.grids.sparse_network import SparseNetwork
 from mg_envs.validate import checked_substeps
 
 #: Upper bound of the automatic RK4 substep (s).

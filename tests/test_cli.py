@@ -118,7 +118,7 @@ def test_reproduce_quick_writes_report_and_figures(tmp_path):
         assert f"## ({key})" in report
     assert "0.2098" in report and "0.57" in report  # the paper's times per cycle, beside ours
     figures = re.findall(r"\]\((figures/[^)]+\.png)\)", report)
-    from mg_envs.grid import shipped_grids
+    from mg_envs.grids.grid_io import shipped_grids
 
     # (j): one load-step figure per shipped grid; (k): two fault cost charts, link loss and trip
     assert len(figures) == 9 + len(shipped_grids()) + 4

@@ -12,7 +12,7 @@ import pytest
 
 from baselines.droop import droop_policy
 from baselines.koopman_dmpc import koopman_dmpc_policy
-from mg_envs.grid import load_grid
+from mg_envs.grids.grid_io import load_grid
 from mg_envs.messages import Endpoint
 from mg_envs.microgrid_v0 import parallel_env
 from mg_envs.policy import DistributedPolicy, rollout

@@ -12,7 +12,7 @@ from mg_envs import microgrid_v0
 from mg_envs.core import MicrogridCore
 from mg_envs.errors import ScenarioError
 from mg_envs.gym_env import MicrogridEnv
-from mg_envs.network import admittance_matrix, load_admittances
+from mg_envs.grids.network import admittance_matrix, load_admittances
 from mg_envs.policy import DistributedPolicy, rollout
 from mg_envs.scenarios import scenario_path
 from mg_envs.vector_env import MicrogridVectorEnv

@@ -14,7 +14,7 @@ import pytest
 
 from mg_envs.core import MicrogridCore
 from mg_envs.physics import HAVE_NUMBA, droop_rhs, pack_params
-from mg_envs.synthetic import synthetic_grid
+from mg_envs.grids.synthetic import synthetic_grid
 
 needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="the kernels need numba")
 REPO = Path(__file__).resolve().parents[1]
@@ -62,7 +62,7 @@ def test_the_kernel_evaluates_the_droop_right_hand_side_without_moving_the_state
     Kron-reduced network to rounding, for the phasor and the paper physics, and leaves the state
     as it was, bit for bit."""
     from mg_envs._sparse_kernel import evaluate
-    from mg_envs.network import reduce_network
+    from mg_envs.grids.network import reduce_network
 
     core = _stepped_core(3)
     net = core.nets[0]

@@ -13,13 +13,14 @@ import pytest
 import mg_envs
 from mg_envs import microgrid_v0
 from mg_envs.errors import GridError, PresetError, ScenarioError
-from mg_envs.grid import Grid, Line, electrical_neighbours, grid_from_dict, grid_to_dict, load_grid
+from mg_envs.grids.grid import Grid, Line, electrical_neighbours
+from mg_envs.grids.grid_io import grid_from_dict, grid_to_dict, load_grid
 from mg_envs.gym_env import MicrogridEnv
-from mg_envs.network import admittance_matrix, load_admittances, reduce_network
-from mg_envs.pandapower_io import bus_voltages
-from mg_envs.presets import get_preset
+from mg_envs.grids.network import admittance_matrix, base_loads, load_admittances, reduce_network
+from mg_envs.grids.pandapower_export import bus_voltages
+from mg_envs.grids.presets import get_preset
 from mg_envs.scenarios import load_scenario, shipped_scenarios
-from mg_envs.schedule import apply_event, base_loads, compile_scenario
+from mg_envs.schedule import apply_event, compile_scenario
 from mg_envs.vector_env import MicrogridVectorEnv
 
 BENCHMARKS = {  # name: (buses, inverters, load buses, nominal voltage V, f0 Hz)
@@ -344,7 +345,7 @@ def test_a_shipped_grid_cannot_be_changed_through_one_env(name):
 
 
 def test_a_preset_keeps_no_reference_to_the_callers_array():
-    from mg_envs.presets import Preset
+    from mg_envs.grids.presets import Preset
 
     ratings = np.array([1e4, 2e4])
     loads = [1e3, 2e3, 3e3]

@@ -17,7 +17,7 @@ import pytest
 from baselines.edmd import one_step_error, snapshot_pairs
 from baselines.identification import collect_identification_data
 from baselines.koopman import EXCITATION_V, fit_models, identify, load_bundle
-from mg_envs.presets import V_REF_PAPER_V
+from mg_envs.grids.presets import V_REF_PAPER_V
 
 HOLD_SAMPLES = 1700  # 1.7 s at 1 ms
 

@@ -22,9 +22,10 @@ pn = pytest.importorskip("pandapower.networks")
 
 from mg_envs.core import MicrogridCore  # noqa: E402
 from mg_envs.errors import GridError  # noqa: E402
-from mg_envs.grid import from_pandapower, load_grid, to_pandapower  # noqa: E402
-from mg_envs.pandapower_io import add_injections, bus_voltages  # noqa: E402
-from mg_envs.schedule import base_loads  # noqa: E402
+from mg_envs.grids.pandapower_import import from_pandapower  # noqa: E402
+from mg_envs.grids.grid_io import load_grid
+from mg_envs.grids.pandapower_export import add_injections, bus_voltages, to_pandapower  # noqa: E402
+from mg_envs.grids.network import base_loads  # noqa: E402
 
 warnings.filterwarnings("ignore", category=FutureWarning)
 
@@ -314,7 +315,7 @@ def test_a_transformer_bypassed_by_a_closed_switch_converts_and_keeps_pandapower
 def test_grid_convert_refuses_an_out_that_is_not_a_folder_and_writes_the_shipped_files(tmp_path, capsys):
     from importlib import resources
 
-    from mg_envs.grid_convert import main
+    from mg_envs.grids.benchmark_grids import main
 
     a_file = tmp_path / "a_file"
     a_file.write_text("x")

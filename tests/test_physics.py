@@ -1,7 +1,7 @@
 """The physics against values fixed by circuit theory and by the droop equations.
 
 The reference network solves here are written from the line data directly (not through
-mg_envs.network), so that the Kron reduction is checked against an independent computation.
+mg_envs.grids.network), so that the Kron reduction is checked against an independent computation.
 """
 
 from __future__ import annotations
@@ -13,11 +13,11 @@ import pytest
 
 from mg_envs import microgrid_v0, physics
 from mg_envs.core import MicrogridCore
-from mg_envs.grid import grid_from_dict, load_grid
+from mg_envs.grids.grid_io import grid_from_dict, load_grid
 from mg_envs.gym_env import MicrogridEnv
-from mg_envs.network import reduce_network
+from mg_envs.grids.network import reduce_network
 from mg_envs.physics import HAVE_NUMBA, PARALLEL_MIN_ROWS, bus_powers, rk4_step
-from mg_envs.presets import get_preset
+from mg_envs.grids.presets import get_preset
 
 OMEGA0 = 2 * math.pi * 60.0
 N_INV = 5

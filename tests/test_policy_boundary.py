@@ -34,8 +34,7 @@ import numpy as np
 import pytest
 
 import mg_envs
-from mg_envs.evaluation import cli
-from mg_envs.evaluation import policies as evaluation_policies
+from mg_envs.evaluation import cli, policies as evaluation_policies
 from mg_envs.evaluation.registry import PolicyRequest, ReportRequest, installed_policies
 from mg_envs.messages import Endpoint, PlanChannel
 from mg_envs.microgrid_v0 import parallel_env
@@ -43,9 +42,9 @@ from mg_envs.policy import rollout
 
 #: Every class of these modules is the simulator's or the scenario's, never a policy's business.
 SIM_MODULES = ("mg_envs.core", "mg_envs.scenarios", "mg_envs.schedule", "mg_envs.faults", "mg_envs.fault_channel",
-               "mg_envs.grid", "mg_envs.microgrid_v0", "mg_envs.gym_env", "mg_envs.vector_env",
-               "mg_envs.row_substeps", "mg_envs.sparse_network", "mg_envs.network", "mg_envs.substep",
-               "mg_envs.presets")
+               "mg_envs.grids.grid", "mg_envs.microgrid_v0", "mg_envs.gym_env", "mg_envs.vector_env",
+               "mg_envs.row_substeps", "mg_envs.grids.sparse_network", "mg_envs.grids.network", "mg_envs.substep",
+               "mg_envs.grids.presets")
 
 
 def _classes(module_name: str) -> list[type]:
@@ -63,7 +62,7 @@ _SCALARS = (str, bytes, int, float, complex, bool, np.generic, type(None))
 def test_the_forbidden_types_hold_what_the_boundary_promises_to_keep_out():
     from mg_envs.core import MicrogridCore
     from mg_envs.fault_channel import FaultRuntime
-    from mg_envs.grid import Grid
+    from mg_envs.grids.grid import Grid
     from mg_envs.microgrid_v0 import raw_env
     from mg_envs.scenarios import Scenario
     from mg_envs.schedule import CompiledScenario, NetworkConfig
@@ -209,7 +208,7 @@ def _planted(sim) -> dict[str, tuple[object, str]]:
         "__wrapped__": (decorated, "arg.__wrapped__: a mg_envs.scenarios.Scenario"),
         "numpy object array": (objects, "arg[1]: a mg_envs.fault_channel.FaultRuntime"),
         "weak reference": (weakref.ref(core), "arg(): a mg_envs.core.MicrogridCore"),
-        "generator frame": (g, "arg.<frame locals>['x']: a mg_envs.grid.Grid"),
+        "generator frame": (g, "arg.<frame locals>['x']: a mg_envs.grids.grid.Grid"),
         "builtin bound method": ([core.rngs[0]].append, "arg.__self__[0]: a numpy.random._generator.Generator"),
         "the bit generator": (core.rngs[0].bit_generator, "arg: a numpy.random._pcg64.PCG64"),
         "the harness's channel": ((channel,), "arg[0]: a mg_envs.messages.PlanChannel"),

@@ -21,7 +21,7 @@ import pytest
 
 from mg_envs.core import MicrogridCore
 from mg_envs.microgrid_v0 import parallel_env, raw_env
-from mg_envs.network import reduce_network
+from mg_envs.grids.network import reduce_network
 from mg_envs.policy import DistributedPolicy, NominalModel, PolicyContext, make_context, nominal_model, rollout
 from mg_envs.scenarios import Event, Excitation, LoadLevel, RandomSpec, Scenario, load_scenario
 from mg_envs.schedule import CompiledScenario, NetworkConfig, apply_event

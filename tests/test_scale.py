@@ -9,11 +9,11 @@ from pettingzoo.test import parallel_api_test
 
 from mg_envs import microgrid_v0
 from mg_envs.core import SPARSE_MIN_INVERTERS, MicrogridCore, fastest_eigenvalue, fastest_eigenvalue_sparse
-from mg_envs.grid import load_grid, shipped_grids
-from mg_envs.network import energized_buses, reduce_network
+from mg_envs.grids.grid_io import load_grid, shipped_grids
+from mg_envs.grids.network import energized_buses, reduce_network
 from mg_envs.physics import HAVE_NUMBA
-from mg_envs.sparse_network import sparse_network
-from mg_envs.synthetic import synthetic_grid
+from mg_envs.grids.sparse_network import sparse_network
+from mg_envs.grids.synthetic import synthetic_grid
 
 needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="the sparse kernels need numba")
 
@@ -290,9 +290,10 @@ def test_the_extra_edges_of_a_large_graph_are_uniform_over_the_missing_pairs():
 @needs_numba
 def test_auto_network_keeps_every_shipped_grid_and_builds_few_inverters_on_many_buses_by_a_sparse_lu():
     from mg_envs.core import auto_network
-    from mg_envs.grid import Grid, Line
-    from mg_envs.network import (DENSE_SOLVE_MAX_BUSES, admittance_matrix, kron_reduce, load_admittances,
-                                 reduce_network)
+    from mg_envs.grids.grid import Grid, Line
+    from mg_envs.grids.network import (
+        DENSE_SOLVE_MAX_BUSES, admittance_matrix, kron_reduce, load_admittances, reduce_network,
+    )
 
     assert auto_network(SPARSE_MIN_INVERTERS, True) == "sparse" and auto_network(9, True) == "dense"
     assert auto_network(500, False) == "dense"  # no numba, the numpy backend or trips
@@ -331,7 +332,7 @@ def test_auto_network_keeps_every_shipped_grid_and_builds_few_inverters_on_many_
 
 def test_the_largest_synthetic_name_is_accepted_and_one_more_is_refused_by_name():
     from mg_envs.errors import GridError
-    from mg_envs.grid_io import MAX_SYNTHETIC_INVERTERS
+    from mg_envs.grids.grid_io import MAX_SYNTHETIC_INVERTERS
 
     grid = load_grid(f"synthetic_meshed_{MAX_SYNTHETIC_INVERTERS}_seed1")
     assert grid.n_inverters == MAX_SYNTHETIC_INVERTERS and grid.n_buses == 2 * MAX_SYNTHETIC_INVERTERS

@@ -16,10 +16,10 @@ from mg_envs.evaluation.cli import main
 from baselines.droop import droop_policy
 from baselines.koopman import PAPER_GRID, bundle_filename, default_n_windows, identify, load_bundle
 from baselines.koopman_dmpc import koopman_dmpc_policy
-from mg_envs.grid import load_grid, shipped_grids
+from mg_envs.grids.grid_io import load_grid, shipped_grids
 from mg_envs.policy import rollout
-from mg_envs.presets import get_preset
-from mg_envs.synthetic import synthetic_grid
+from mg_envs.grids.presets import get_preset
+from mg_envs.grids.synthetic import synthetic_grid
 
 #: Final worst |V - V_ref| (fraction of V_ref) Koopman-DMPC must reach after each grid's load step.
 DMPC_FINAL_BOUND_FRAC = 0.002

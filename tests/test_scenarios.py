@@ -9,9 +9,10 @@ import pytest
 
 from mg_envs import microgrid_v0
 from mg_envs.core import MicrogridCore
-from mg_envs.grid import adjacency_from_edges, load_grid
-from mg_envs.network import laplacian
-from mg_envs.presets import get_preset
+from mg_envs.grids.grid import adjacency_from_edges
+from mg_envs.grids.grid_io import load_grid
+from mg_envs.grids.network import laplacian
+from mg_envs.grids.presets import get_preset
 from mg_envs.errors import ScenarioError
 from mg_envs.scenarios import Scenario, load_scenario, scenario_from_dict, scenario_path, shipped_scenarios
 from mg_envs.schedule import apply_event, compile_scenario

@@ -316,7 +316,7 @@ def _with_events(events):
 
 
 def test_event_edges_are_accepted_in_either_order_as_graph_edges_are():
-    from mg_envs.grid import grid_from_dict, grid_to_dict, load_grid
+    from mg_envs.grids.grid_io import grid_from_dict, grid_to_dict, load_grid
     from mg_envs.scenarios import scenario_from_dict
 
     low = [[1, 2], [2, 3], [3, 4], [4, 5]]

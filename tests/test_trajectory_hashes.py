@@ -27,7 +27,7 @@ STEPS = 60
 def _cases() -> list[tuple[str, str, str, str, int]]:
     """(grid, scenario, preset, physics, n_envs) of every shipped grid and scenario (the fault
     scenarios included: ``shipped_scenarios`` lists them)."""
-    from mg_envs.grid_io import shipped_grids
+    from mg_envs.grids.grid_io import shipped_grids
     from mg_envs.scenarios import shipped_scenarios
 
     cases = []

@@ -82,7 +82,7 @@ from mg_envs.evaluation.policies import (
 from mg_envs.evaluation.plots import PLOT_EXTRA_HINT
 from mg_envs.evaluation.registry import ReportRequest, installed_policies, installed_reports, policy_descriptions
 from mg_envs.metrics import METRIC_UNITS, format_table
-from mg_envs.presets import get_preset
+from mg_envs.grids.presets import get_preset
 from mg_envs.scenarios import ALIASES, Scenario, load_scenario, shipped_scenarios
 
 PROG = "mg-eval"
@@ -95,7 +95,7 @@ def _load_grid(name: str | None):
     if name is None:
         return None
     from mg_envs.errors import GridError
-    from mg_envs.grid import load_grid
+    from mg_envs.grids.grid_io import load_grid
 
     try:
         return load_grid(name)
@@ -531,7 +531,7 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     scen = ", ".join(shipped_scenarios() + list(ALIASES))
     p.add_argument("--scenario", nargs="+", default=["load_step"], metavar="S",
                    help=f"scenario names or JSON files (default: load_step); shipped: {scen}")
-    from mg_envs.grid import shipped_grids
+    from mg_envs.grids.grid_io import shipped_grids
 
     p.add_argument("--grid", default=None, metavar="NAME",
                    help=f"the microgrid: a shipped grid ({', '.join(shipped_grids())}), a synthetic one "

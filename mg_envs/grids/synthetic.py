@@ -32,7 +32,7 @@ import math
 
 import numpy as np
 
-from mg_envs.grid import Grid, Line
+from mg_envs.grids.grid import Grid, Line
 
 TOPOLOGIES = ("feeder", "ring", "meshed")
 

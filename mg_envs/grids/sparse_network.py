@@ -24,8 +24,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mg_envs.grid import Grid
-from mg_envs.network import admittance_matrix_sparse, energized_buses, load_admittances
+from mg_envs.grids.grid import Grid
+from mg_envs.grids.network import admittance_matrix_sparse, energized_buses, load_admittances
 
 #: Order of the CSR blocks in :attr:`SparseNetwork.meta`.
 BLOCKS = ("kk", "lk", "lower", "upper", "kl")
@@ -121,7 +121,7 @@ def sparse_network(
     grid: Grid, line_closed: np.ndarray, load_p_w: np.ndarray, load_q_var: np.ndarray, v_ref_v: float
 ) -> SparseNetwork:
     """Factor the network of one line status and load level (same arguments as
-    :func:`mg_envs.network.reduce_network`).
+    :func:`mg_envs.grids.network.reduce_network`).
 
     A bus isolated from every inverter by open lines is dropped with its load and reported.
     """

@@ -1,4 +1,4 @@
-"""Grid files: JSON to :class:`~mg_envs.grid.Grid` and back, the shipped grids, synthetic names.
+"""Grid files: JSON to :class:`~mg_envs.grids.grid.Grid` and back, the shipped grids, synthetic names.
 
 Every field is checked for its type and range; an error names the file, the field (``lines[3].r_ohm``),
 the value and what was expected. The format (version 1)::
@@ -26,8 +26,9 @@ from typing import Any
 
 from mg_envs import validate as check
 from mg_envs.errors import GridError, PresetError, did_you_mean, reject_unknown_keys
-from mg_envs.grid import GRID_FORMAT_VERSION, Grid, Line, bus_number
-from mg_envs.presets import Preset, preset_from_dict, preset_to_dict
+from mg_envs.grids.grid import GRID_FORMAT_VERSION, Grid, Line, bus_number
+from mg_envs.grids.presets import preset_from_dict, preset_to_dict
+from mg_envs.grids.synthetic import synthetic_grid
 
 _GRID_KEYS = {
     "format_version", "name", "description", "source", "f0_hz", "v_base_v", "n_buses", "bus_names",
@@ -210,8 +211,6 @@ def _load_shipped(name: str) -> Grid:
 
 @lru_cache(maxsize=16)
 def _synthetic(topology: str, n: int, seed: int) -> Grid:
-    from mg_envs.synthetic import synthetic_grid
-
     try:
         return synthetic_grid(n, topology, seed)
     except ValueError as exc:
@@ -242,7 +241,7 @@ def load_grid(grid: "str | Path | Grid | dict | None" = None) -> Grid:
         if n > MAX_SYNTHETIC_INVERTERS:
             raise GridError(f"grid {text!r} asks for {n} inverters; synthetic grids by name have at most "
                             f"{MAX_SYNTHETIC_INVERTERS} (beyond it the env's dense communication-graph matrices "
-                            "take gigabytes: build a larger one with mg_envs.synthetic.synthetic_grid at your own cost)")
+                            "take gigabytes: build a larger one with mg_envs.grids.synthetic.synthetic_grid at your own cost)")
         return _synthetic(topology, n, seed)
     path = Path(text)
     if path.suffix == ".json" or path.exists():

@@ -18,12 +18,12 @@ from pathlib import Path
 
 import numpy as np
 
-from mg_envs.grid import Grid
-from mg_envs.grid_io import grid_to_dict
-from mg_envs.network import energized_buses
-from mg_envs.pandapower_io import from_pandapower, require_pandapower
+from mg_envs.grids.grid import Grid
+from mg_envs.grids.grid_io import grid_to_dict
+from mg_envs.grids.network import energized_buses
+from mg_envs.grids.pandapower_import import from_pandapower, require_pandapower
 
-HERE = Path(__file__).parent / "data"
+HERE = Path(__file__).parents[1] / "data"
 
 CIGRE_SOURCE = ("CIGRE Task Force C6.04.02, 'Benchmark Systems for Network Integration of Renewable and "
                 "Distributed Energy Resources', CIGRE Technical Brochure 575, 2014; data as shipped in "

@@ -9,8 +9,10 @@ Besides the paper's grid the package ships benchmark networks converted from pan
 carry their own parameter presets (voltage level, ratings, per-bus loads), because the paper's
 presets are for a 120 V grid. Synthetic grids are made by name: ``"synthetic_feeder_100"``
 (or ``..._ring_...``, ``..._meshed_...``, with an optional ``_seed<k>`` suffix) calls
-:func:`mg_envs.synthetic.synthetic_grid`. Files are read and converted by
-:mod:`mg_envs.grid_io`; pandapower networks by :func:`from_pandapower` / :func:`to_pandapower`.
+:func:`mg_envs.grids.synthetic.synthetic_grid`. Files are read and written by
+:mod:`mg_envs.grids.grid_io`; pandapower networks converted by
+:mod:`mg_envs.grids.pandapower_import` and :mod:`mg_envs.grids.pandapower_export`. The public
+face of all of them is :mod:`mg_envs.grid`.
 """
 
 from __future__ import annotations
@@ -20,15 +22,13 @@ from collections import deque
 from collections.abc import Iterator, Mapping
 from dataclasses import dataclass, field
 from functools import cached_property
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 
 from mg_envs import validate as check
 from mg_envs.errors import GridError, did_you_mean
-
-if TYPE_CHECKING:  # pragma: no cover
-    from mg_envs.presets import Preset
+from mg_envs.grids.presets import Preset
 
 GRID_FORMAT_VERSION = 1
 #: Line inductances a grid may hold (mH): 1 nH (shorter is one bus) to 1 kH.
@@ -187,7 +187,7 @@ class Grid:
     source: str = ""
     v_base_v: float | None = None
     bus_names: tuple[str, ...] = ()
-    presets: dict[str, "Preset"] = field(default_factory=dict, hash=False)
+    presets: dict[str, Preset] = field(default_factory=dict, hash=False)
     default_preset: str | None = None
     switchable_lines: tuple[str, ...] | None = None
 
@@ -259,8 +259,6 @@ class Grid:
     def _normalise(self) -> None:
         """Check every field's type (the messages of the grid file's reader) and store it in its
         immutable canonical form: tuples of Python ints and floats, read-only mappings."""
-        from mg_envs.presets import Preset
-
         name = check_grid_name(self.name)
         where = f"grid {name!r}: "
         set_ = object.__setattr__
@@ -398,32 +396,7 @@ def electrical_neighbours(
     return tuple(sorted(edges))
 
 
-# the file format, the shipped files and the pandapower converters live in grid_io and
-# pandapower_io; they are re-exported here so that ``mg_envs.grid`` is the one place to look
-from mg_envs.grid_io import grid_from_dict, grid_to_dict, load_grid, shipped_grids  # noqa: E402
-
-
-def from_pandapower(net, inverter_buses, **kwargs) -> Grid:
-    """A :class:`Grid` from a pandapower network (needs the ``pandapower`` extra).
-
-    See :func:`mg_envs.pandapower_io.from_pandapower` for the arguments.
-    """
-    from mg_envs.pandapower_io import from_pandapower as convert
-
-    return convert(net, inverter_buses, **kwargs)
-
-
-def to_pandapower(grid: Grid, **kwargs):
-    """A pandapower network of ``grid`` (needs the ``pandapower`` extra).
-
-    See :func:`mg_envs.pandapower_io.to_pandapower` for the arguments.
-    """
-    from mg_envs.pandapower_io import to_pandapower as convert
-
-    return convert(grid, **kwargs)
-
-
 __all__ = [
-    "GRID_FORMAT_VERSION", "GRID_NAME", "MAX_NAME_LENGTH", "FrozenMapping", "Grid", "Line", "check_grid_name", "adjacency_from_edges", "electrical_neighbours",
-    "from_pandapower", "grid_from_dict", "grid_to_dict", "load_grid", "shipped_grids", "to_pandapower",
+    "GRID_FORMAT_VERSION", "GRID_NAME", "MAX_NAME_LENGTH", "FrozenMapping", "Grid", "Line", "adjacency_from_edges",
+    "bus_number", "check_grid_name", "electrical_neighbours",
 ]

@@ -1,6 +1,11 @@
 """Network algebra: bus admittance matrix, constant-impedance loads, Kron reduction, Laplacians.
 
-All functions are pure; arrays are indexed from 0 (bus b of a file is row b - 1).
+All functions are pure; arrays are indexed from 0 (bus b of a file is row b - 1). Besides the
+reduction of a grid onto its inverter buses (:func:`reduce_network`) there are the reduction onto
+the inverters that are still connected when some have tripped (:func:`reduce_without`), the
+loads of the nominal network (:func:`base_loads`) and the graph Laplacian of a communication graph.
+The same network without the dense reduced matrix, factored sparsely, is
+:mod:`mg_envs.grids.sparse_network`.
 """
 
 from __future__ import annotations
@@ -10,7 +15,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from mg_envs.grid import Grid
+from mg_envs.grids.grid import Grid
+from mg_envs.grids.presets import Preset
 
 
 def line_admittances(grid: Grid) -> np.ndarray:
@@ -163,3 +169,62 @@ def laplacian(adjacency: np.ndarray) -> np.ndarray:
     """Graph Laplacian L = D - A of a symmetric adjacency matrix."""
     adjacency = np.asarray(adjacency, dtype=float)
     return np.diag(adjacency.sum(axis=1)) - adjacency
+
+
+def base_loads(grid: Grid, preset: Preset) -> tuple[np.ndarray, np.ndarray]:
+    """(P, Q) (n_buses,) of the preset's base load at every load bus of the grid (W, var).
+
+    The nominal network of a model-based controller; per-bus presets resolve bus by bus.
+    """
+    p = np.zeros(grid.n_buses)
+    q = np.zeros(grid.n_buses)
+    for bus in grid.load_buses:
+        p[bus - 1], q[bus - 1] = preset.load("base", bus)
+    return p, q
+
+
+def reduce_without(grid: Grid, line_closed: np.ndarray, load_p_w: np.ndarray, load_q_var: np.ndarray,
+                   active: np.ndarray, v_ref_v: float):
+    """(G, B, bus map, dropped buses) of the network Kron-reduced onto the connected inverters.
+
+    Args:
+        line_closed: bool (n_lines,).
+        load_p_w, load_q_var: (n_buses,) load at every bus at V_ref (W, var).
+        active: bool (n_inverters,), False for a tripped inverter.
+        v_ref_v: the voltage at which the loads draw their rated power (V).
+
+    A tripped inverter's bus becomes an ordinary bus (eliminated with its load, if any); its row
+    and column of the (n_inv, n_inv) G and B are zero, so it injects no current (P = Q = 0).
+    Buses that no connected inverter reaches through closed lines are dropped with their loads.
+    The bus map M (complex (n_inv, n_inv)) gives the voltage at a tripped inverter's bus,
+    ``V_bus,i = (M E)_i`` from the inverter voltages E (rows of connected inverters zero; NaN
+    for a tripped inverter whose bus is dropped).
+    """
+    from scipy.sparse import coo_matrix
+    from scipy.sparse.csgraph import connected_components
+
+    n_b = grid.n_buses
+    ends = np.array([(ln.from_bus - 1, ln.to_bus - 1) for ln in grid.lines], dtype=np.int64).reshape(-1, 2)
+    ends = ends[np.asarray(line_closed, dtype=bool)]
+    links = coo_matrix((np.ones(len(ends)), (ends[:, 0], ends[:, 1])), shape=(n_b, n_b))
+    _, label = connected_components(links, directed=False)
+    src = np.array([b - 1 for b in grid.inverter_buses])[active]
+    alive = np.isin(label, label[src])
+    y_bus = admittance_matrix(grid, line_closed, load_admittances(load_p_w, load_q_var, v_ref_v))
+    keep = np.zeros(n_b, dtype=bool)
+    keep[src] = True
+    rest = np.flatnonzero(alive & ~keep)
+    y_red = kron_reduce(y_bus, src, rest)
+    n = grid.n_inverters
+    full = np.zeros((n, n), dtype=complex)
+    idx = np.flatnonzero(active)
+    full[np.ix_(idx, idx)] = y_red
+    bus_map = np.zeros((n, n), dtype=complex)
+    if rest.size:
+        inner = -np.linalg.solve(y_bus[np.ix_(rest, rest)], y_bus[np.ix_(rest, src)])  # V_rest = inner E_src
+        where = {int(b): k for k, b in enumerate(rest)}
+        for i in np.flatnonzero(~active):
+            bus = grid.inverter_buses[i] - 1
+            bus_map[i, idx] = inner[where[bus]] if bus in where else np.nan
+    dropped = tuple(int(b) + 1 for b in np.flatnonzero(~alive))
+    return np.ascontiguousarray(full.real), np.ascontiguousarray(full.imag), bus_map, dropped
