@@ -38,7 +38,8 @@ _register()
 from mg_envs.grids.grid import Grid  # noqa: E402
 from mg_envs.grids.grid_io import load_grid  # noqa: E402
 from mg_envs.grids.presets import PRESETS, Preset, get_preset  # noqa: E402
-from mg_envs.scenarios import Scenario, load_scenario, scenario_path, shipped_scenarios  # noqa: E402
+from mg_envs.scenarios.scenario import Scenario  # noqa: E402
+from mg_envs.scenarios.shipped import load_scenario, scenario_path, shipped_scenarios  # noqa: E402
 
 __all__ = [
     "ENV_ID", "Grid", "load_grid", "PRESETS", "Preset", "get_preset", "Scenario", "load_scenario",

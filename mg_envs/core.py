@@ -14,7 +14,10 @@ import numpy as np
 from mg_envs.actions import REAL_KINDS, check_entropy, joint_actions
 from mg_envs.errors import ActionError, did_you_mean
 from mg_envs.fault_channel import FaultRuntime
-from mg_envs.faults import effective_adjacency, has_faults, may_trip
+from mg_envs.scenarios.schedule import (
+    CompiledScenario, NetworkConfig, apply_event, compile_scenario, effective_adjacency,
+)
+from mg_envs.scenarios.faults import has_faults, may_trip
 from mg_envs.grids.network import laplacian, reduce_network, reduce_without
 from mg_envs.grids.grid import Grid
 from mg_envs.grids.grid_io import load_grid
@@ -23,8 +26,9 @@ from mg_envs.observation import OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W,
 from mg_envs.reward import RewardWeights, reward
 from mg_envs.physics import HAVE_NUMBA, PHYSICS, DroopParams, bus_powers, pack_params, rk4_step, rk4_step_into
 from mg_envs.grids.presets import Preset, get_preset
-from mg_envs.scenarios import Scenario, load_scenario
-from mg_envs.schedule import CompiledScenario, NetworkConfig, apply_event, compile_scenario, sample_scenario
+from mg_envs.scenarios.scenario import Scenario
+from mg_envs.scenarios.shipped import load_scenario
+from mg_envs.scenarios.sampling import sample_scenario
 from mg_envs.validate import MAX_SUBSTEPS, check_core_keywords, checked_substeps, substep_count
 from mg_envs.substep import (  # noqa: F401 - the substep constants are part of core's documented API
     DEFAULT_MAX_SUBSTEP_S, PROBE_STEPS, PROBE_TOL_V, STIFFNESS_STEP, VOLTAGE_SCALE_V, fastest_eigenvalue,
@@ -124,7 +128,7 @@ class MicrogridCore:
         self.backend = backend
         self.weights = RewardWeights.from_any(reward_weights)
         n = self.n_inv = self.grid.n_inverters
-        trips = may_trip(self.scenario)  # a tripped inverter's network is reduced densely (mg_envs.faults)
+        trips = may_trip(self.scenario)  # a tripped inverter's network is reduced densely (mg_envs.grids.network.reduce_without)
         if network == "auto":
             network = auto_network(n, HAVE_NUMBA and backend != "numpy" and not trips)
         elif network == "sparse" and trips:

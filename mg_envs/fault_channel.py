@@ -1,7 +1,7 @@
 """The run-time fault models of a :class:`mg_envs.core.MicrogridCore`: noisy, late measurements,
 a lossy, late communication channel and tripped inverters.
 
-Used only when the scenario has faults (:func:`mg_envs.faults.has_faults`); without them the
+Used only when the scenario has faults (:func:`mg_envs.scenarios.faults.has_faults`); without them the
 core never builds a :class:`FaultRuntime` and its step is unchanged.
 
 Per row and control step k (after the physics of step k):
@@ -31,7 +31,7 @@ from __future__ import annotations
 
 import numpy as np
 
-from mg_envs.faults import FaultSpec
+from mg_envs.scenarios.faults import FaultSpec
 from mg_envs.observation import OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR
 
 #: The most memory the channel's buffers may take (bytes); more is refused at construction.
@@ -92,7 +92,7 @@ class FaultRuntime:
     # ------------------------------------------------------------------ configuration
     def set_config(self, rows, config, network) -> None:
         """Take the trips and lost links of ``config`` for ``rows`` (``network``: the core's
-        cached network of ``config``, with the bus map of :func:`mg_envs.faults.reduce_without`
+        cached network of ``config``, with the bus map of :func:`mg_envs.grids.network.reduce_without`
         when inverters are tripped)."""
         c = self.core
         active = np.ones(c.n_inv, dtype=bool) if config.active is None else config.active

@@ -76,7 +76,7 @@ from mg_envs.actions import F32, F64, agent_action, check_seed, show_value
 from mg_envs.core import MicrogridCore
 from mg_envs.errors import ActionError, did_you_mean
 from mg_envs.fault_channel import fault_status
-from mg_envs.faults import max_reconnections
+from mg_envs.scenarios.faults import max_reconnections
 from mg_envs.render import ansi_table, rgb_plot
 
 ENV_ID = "mg_envs/Microgrid-v0"

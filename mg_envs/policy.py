@@ -31,7 +31,7 @@ class NominalModel:
     """The nominal network, given only to model-based controllers (``needs_model = True``).
 
     A static fact of the grid and preset, the same for every scenario: every line of the grid
-    closed and the preset's base load (:func:`mg_envs.schedule.base_loads`, drawn at the
+    closed and the preset's base load (:func:`mg_envs.grids.network.base_loads`, drawn at the
     nominal voltage) at every load bus of the grid (``Grid.load_buses``), nothing elsewhere. It is
     what a designer knows from the single-line diagram; it says nothing of the episode's realised
     loads, open lines or events, so a model-based controller has to learn the actual network from

@@ -18,7 +18,7 @@ from collections.abc import Callable
 import numpy as np
 
 from mg_envs.physics import DroopParams
-from mg_envs.schedule import NetworkConfig
+from mg_envs.scenarios.schedule import NetworkConfig
 from mg_envs.grids.sparse_network import SparseNetwork
 from mg_envs.substep import (
     CHANGE_SLACK, CHANGE_TOL, StiffnessModel, fastest_eigenvalue_sparse, fastest_eigenvalues, sized_stiffness,

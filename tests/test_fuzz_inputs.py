@@ -25,7 +25,8 @@ from mg_envs.grids.grid_io import grid_from_dict, grid_to_dict, load_grid
 from mg_envs.grids.presets import FIELD_RANGES, get_preset
 from mg_envs.reward import RewardWeights
 from mg_envs.scenarios import scenario_from_dict, scenario_path
-from mg_envs.schedule import compile_scenario, sample_scenario
+from mg_envs.scenarios.schedule import compile_scenario
+from mg_envs.scenarios.sampling import sample_scenario
 
 BUDGET = settings(max_examples=250, deadline=None, derandomize=True, database=None,
                   suppress_health_check=[HealthCheck.too_slow, HealthCheck.data_too_large])

@@ -20,7 +20,7 @@ from mg_envs.grids.network import admittance_matrix, base_loads, load_admittance
 from mg_envs.grids.pandapower_export import bus_voltages
 from mg_envs.grids.presets import get_preset
 from mg_envs.scenarios import load_scenario, shipped_scenarios
-from mg_envs.schedule import apply_event, compile_scenario
+from mg_envs.scenarios.schedule import apply_event, compile_scenario
 from mg_envs.vector_env import MicrogridVectorEnv
 
 BENCHMARKS = {  # name: (buses, inverters, load buses, nominal voltage V, f0 Hz)

@@ -41,7 +41,8 @@ from mg_envs.microgrid_v0 import parallel_env
 from mg_envs.policy import rollout
 
 #: Every class of these modules is the simulator's or the scenario's, never a policy's business.
-SIM_MODULES = ("mg_envs.core", "mg_envs.scenarios", "mg_envs.schedule", "mg_envs.faults", "mg_envs.fault_channel",
+SIM_MODULES = ("mg_envs.core", "mg_envs.scenarios.scenario", "mg_envs.scenarios.schedule", "mg_envs.scenarios.faults",
+               "mg_envs.fault_channel",
                "mg_envs.grids.grid", "mg_envs.microgrid_v0", "mg_envs.gym_env", "mg_envs.vector_env",
                "mg_envs.row_substeps", "mg_envs.grids.sparse_network", "mg_envs.grids.network", "mg_envs.substep",
                "mg_envs.grids.presets")
@@ -65,7 +66,7 @@ def test_the_forbidden_types_hold_what_the_boundary_promises_to_keep_out():
     from mg_envs.grids.grid import Grid
     from mg_envs.microgrid_v0 import raw_env
     from mg_envs.scenarios import Scenario
-    from mg_envs.schedule import CompiledScenario, NetworkConfig
+    from mg_envs.scenarios.schedule import CompiledScenario, NetworkConfig
 
     for cls in (MicrogridCore, Scenario, CompiledScenario, NetworkConfig, FaultRuntime, Grid, raw_env,
                 np.random.Generator, np.random.RandomState, np.random.BitGenerator):
@@ -200,12 +201,12 @@ def _planted(sim) -> dict[str, tuple[object, str]]:
         "attribute": (holder, "arg.core: a mg_envs.core.MicrogridCore"),
         "closure": (closure, "arg.<closure core>: a mg_envs.core.MicrogridCore"),
         "bound method __self__": (Bound().method, "arg.__self__.rng: a numpy.random._generator.Generator"),
-        "container": ([0, {"k": (1, [core.config[0]])}], "arg[1]['k'][1][0]: a mg_envs.schedule.NetworkConfig"),
+        "container": ([0, {"k": (1, [core.config[0]])}], "arg[1]['k'][1][0]: a mg_envs.scenarios.schedule.NetworkConfig"),
         "set": (frozenset({core}), "arg[0]: a mg_envs.core.MicrogridCore"),
         "partial": (functools.partial(print, core.rngs[0]), "arg.args[0]: a numpy.random._generator.Generator"),
         "MappingProxy": (types.MappingProxyType({"f": core.faults}), "arg['f']: a mg_envs.fault_channel.FaultRuntime"),
-        "dataclass slots": (_Slotted(core.compiled[0]), "arg.inner: a mg_envs.schedule.CompiledScenario"),
-        "__wrapped__": (decorated, "arg.__wrapped__: a mg_envs.scenarios.Scenario"),
+        "dataclass slots": (_Slotted(core.compiled[0]), "arg.inner: a mg_envs.scenarios.schedule.CompiledScenario"),
+        "__wrapped__": (decorated, "arg.__wrapped__: a mg_envs.scenarios.scenario.Scenario"),
         "numpy object array": (objects, "arg[1]: a mg_envs.fault_channel.FaultRuntime"),
         "weak reference": (weakref.ref(core), "arg(): a mg_envs.core.MicrogridCore"),
         "generator frame": (g, "arg.<frame locals>['x']: a mg_envs.grids.grid.Grid"),

@@ -24,7 +24,7 @@ from mg_envs.microgrid_v0 import parallel_env, raw_env
 from mg_envs.grids.network import reduce_network
 from mg_envs.policy import DistributedPolicy, NominalModel, PolicyContext, make_context, nominal_model, rollout
 from mg_envs.scenarios import Event, Excitation, LoadLevel, RandomSpec, Scenario, load_scenario
-from mg_envs.schedule import CompiledScenario, NetworkConfig, apply_event
+from mg_envs.scenarios.schedule import CompiledScenario, NetworkConfig, apply_event
 
 FORBIDDEN_TYPES = (Scenario, Event, LoadLevel, RandomSpec, Excitation, CompiledScenario, NetworkConfig,
                    MicrogridCore, raw_env, np.random.Generator)

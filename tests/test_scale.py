@@ -256,7 +256,7 @@ def _connected(n, edges):
 
 @pytest.mark.parametrize("n", [3, 5, 64, 65, 300, 5000])
 def test_random_connected_graphs_are_connected_with_the_extra_edges_asked_for(n):
-    from mg_envs.schedule import random_connected_edges
+    from mg_envs.scenarios.sampling import random_connected_edges
 
     pairs = n * (n - 1) // 2
     for seed in range(4):
@@ -272,7 +272,7 @@ def test_random_connected_graphs_are_connected_with_the_extra_edges_asked_for(n)
 def test_the_extra_edges_of_a_large_graph_are_uniform_over_the_missing_pairs():
     """Beyond DENSE_EDGE_DRAW_MAX_INVERTERS the extra edges are drawn pair by pair: each inverter is
     an end of the one extra edge with probability 2/n, as with the permutation of missing pairs."""
-    from mg_envs.schedule import DENSE_EDGE_DRAW_MAX_INVERTERS, random_connected_edges
+    from mg_envs.scenarios.sampling import DENSE_EDGE_DRAW_MAX_INVERTERS, random_connected_edges
 
     n, draws = DENSE_EDGE_DRAW_MAX_INVERTERS + 6, 4000
     counts = np.zeros(n + 1)

@@ -15,7 +15,7 @@ from mg_envs.grids.network import laplacian
 from mg_envs.grids.presets import get_preset
 from mg_envs.errors import ScenarioError
 from mg_envs.scenarios import Scenario, load_scenario, scenario_from_dict, scenario_path, shipped_scenarios
-from mg_envs.schedule import apply_event, compile_scenario
+from mg_envs.scenarios.schedule import apply_event, compile_scenario
 
 GRID = load_grid()
 PAPER_SCENARIOS = {"load_step", "line_switch", "comm_change", "identification", "nmpc_compare"}
@@ -70,12 +70,12 @@ def test_every_shipped_grid_has_the_standard_and_the_fault_scenarios(grid):
 
 
 def test_the_other_grids_fault_files_are_what_their_generator_writes():
-    from mg_envs import fault_scenarios
+    from mg_envs.scenarios import fault_files
 
-    for grid in fault_scenarios.generated_grids():
-        for stem, data in fault_scenarios.fault_scenarios(grid).items():
-            assert scenario_path(f"faults/{stem}", grid).read_text() == fault_scenarios.render(data), (grid, stem)
-    assert fault_scenarios.main(["--check"]) == 0
+    for grid in fault_files.generated_grids():
+        for stem, data in fault_files.fault_scenarios(grid).items():
+            assert scenario_path(f"faults/{stem}", grid).read_text() == fault_files.render(data), (grid, stem)
+    assert fault_files.main(["--check"]) == 0
 
 
 def test_a_generated_fault_scenario_picks_its_links_on_the_grids_graph():

@@ -83,7 +83,8 @@ from mg_envs.evaluation.plots import PLOT_EXTRA_HINT
 from mg_envs.evaluation.registry import ReportRequest, installed_policies, installed_reports, policy_descriptions
 from mg_envs.metrics import METRIC_UNITS, format_table
 from mg_envs.grids.presets import get_preset
-from mg_envs.scenarios import ALIASES, Scenario, load_scenario, shipped_scenarios
+from mg_envs.scenarios.shipped import ALIASES, load_scenario, shipped_scenarios
+from mg_envs.scenarios.scenario import Scenario
 
 PROG = "mg-eval"
 PRESET_NAMES = ("paper", "stressed")
@@ -105,7 +106,7 @@ def _load_grid(name: str | None):
 
 def _scenario_source(name: str, grid) -> str:
     """Where scenario argument ``name`` is read from: its resolved file path (or the name itself)."""
-    from mg_envs.scenarios import is_file_argument, scenario_path
+    from mg_envs.scenarios.shipped import is_file_argument, scenario_path
 
     if is_file_argument(name, grid):
         return str(Path(name).resolve())
@@ -118,7 +119,7 @@ def _scenario_source(name: str, grid) -> str:
 def _validate_scenarios(names: Sequence[str], grid=None,
                         presets: Sequence[str] = ()) -> tuple[list[Scenario], list[str]]:
     """Scenarios by name or file (on ``grid`` its own first, each checked against it) and their labels."""
-    from mg_envs.schedule import compile_scenario
+    from mg_envs.scenarios.schedule import compile_scenario
 
     out = []
     for name in names:
@@ -174,7 +175,7 @@ def _seed(text: str) -> int:
 
 
 def _horizon(text: str) -> int:
-    from mg_envs.scenarios import MAX_HORIZON
+    from mg_envs.scenarios.reader import MAX_HORIZON
 
     value = _int_at_least(text, 1, "an integer")
     if value > MAX_HORIZON:

@@ -1,7 +1,7 @@
 """Write each shipped grid's fault scenarios (``<grid>/faults/*.json``) from its load step and graph.
 
-    python -m mg_envs.fault_scenarios            # rewrite the files in mg_envs/data/scenarios/
-    python -m mg_envs.fault_scenarios --check    # exit 1 if a shipped file differs
+    python -m mg_envs.scenarios.fault_files            # rewrite the files in mg_envs/data/scenarios/
+    python -m mg_envs.scenarios.fault_files --check    # exit 1 if a shipped file differs
 
 The paper grid's fault scenarios (``faults/*.json`` at the top of the scenario folder) are the
 reference: each is that grid's ``load_step`` plus one fault. Every other shipped grid gets the
@@ -30,10 +30,11 @@ from pathlib import Path
 
 import numpy as np
 
-from mg_envs.grids.grid_io import load_grid
+from mg_envs.grids.grid_io import load_grid, shipped_grids
 from mg_envs.grids.presets import get_preset
+from mg_envs.scenarios.shipped import scenario_path
 
-DATA = Path(__file__).parent / "data" / "scenarios"
+DATA = Path(__file__).parents[1] / "data" / "scenarios"
 #: The grid whose fault files are written by hand (the reference for the rules above).
 REFERENCE_GRID = "ieee14_paper"
 #: The paper grid's noise (V, W, var, rad/s) and its V_ref and P_ref, for the proportional noise.
@@ -52,8 +53,6 @@ def _edges(grid, graph: str | None = None) -> list[list[int]]:
 
 def fault_scenarios(grid_name: str) -> dict[str, dict]:
     """The fault scenarios of shipped grid ``grid_name`` as JSON structures, by file stem."""
-    from mg_envs.scenarios import scenario_path
-
     grid = load_grid(grid_name)
     base = json.loads(scenario_path("load_step", grid_name).read_text())
     preset = get_preset(None, grid)
@@ -109,8 +108,6 @@ def fault_scenarios(grid_name: str) -> dict[str, dict]:
 
 def generated_grids() -> list[str]:
     """The shipped grids whose fault files this module writes (every one but the paper grid)."""
-    from mg_envs.grids.grid_io import shipped_grids
-
     return [g for g in shipped_grids() if g != REFERENCE_GRID]
 
 
@@ -119,7 +116,7 @@ def render(data: dict) -> str:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m mg_envs.fault_scenarios", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m mg_envs.scenarios.fault_files", description=__doc__.splitlines()[0])
     parser.add_argument("--check", action="store_true", help="write nothing; exit 1 if a shipped file differs")
     args = parser.parse_args(argv)
     stale = []
@@ -135,7 +132,7 @@ def main(argv=None) -> int:
                 folder.mkdir(parents=True, exist_ok=True)
                 path.write_text(text)
     if args.check and stale:
-        print("out of date (python -m mg_envs.fault_scenarios rewrites them): " + ", ".join(map(str, stale)),
+        print("out of date (python -m mg_envs.scenarios.fault_files rewrites them): " + ", ".join(map(str, stale)),
               file=sys.stderr)
         return 1
     print(f"{len(stale)} file(s) {'out of date' if args.check else 'written'}")

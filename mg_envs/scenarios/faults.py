@@ -15,13 +15,15 @@ Two kinds of fault live in a scenario:
   and ``{"t_s": 7.0, "kind": "reconnect", "inverters": [2]}`` for an inverter that leaves the
   network and comes back.
 
-Inverters are 1-based here as in the scenario files. The run-time models (the faulty channel
-and the noisy measurements) are in :mod:`mg_envs.fault_channel`.
+Inverters are 1-based here as in the scenario files. A fault event changes the network
+configuration as :func:`mg_envs.scenarios.schedule.apply_event` says; random faults are drawn by
+:func:`mg_envs.scenarios.sampling.sample_faults`; the run-time models (the faulty channel and
+the noisy measurements) are in :mod:`mg_envs.sim.fault_channel`.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, field
 
 import numpy as np
 
@@ -29,7 +31,7 @@ from mg_envs import validate as check
 from mg_envs.errors import ScenarioError, did_you_mean, reject_unknown_keys
 
 E = ScenarioError
-#: Event kinds that are faults (the others are in :data:`mg_envs.scenarios.EVENT_KINDS`).
+#: Event kinds that are faults (the others are in :data:`mg_envs.scenarios.scenario.EVENT_KINDS`).
 FAULT_EVENT_KINDS = ("link", "trip", "reconnect")
 #: The measured signals, in the order of :attr:`NoiseSpec.stds`.
 SIGNALS = ("v", "p", "q", "omega")
@@ -139,7 +141,7 @@ def faults_from_dict(data, where: str = "faults", duration_s: float = float("inf
 
 
 def fault_event_fields(data: dict, kind: str, where: str) -> dict:
-    """The :class:`mg_envs.scenarios.Event` keywords of a fault event (``t_s`` and ``kind`` aside)."""
+    """The :class:`mg_envs.scenarios.scenario.Event` keywords of a fault event (``t_s`` and ``kind`` aside)."""
     if kind == "link":
         reject_unknown_keys(data, {"t_s", "kind", "edges", "status"}, where, ScenarioError)
         raw = check.sequence(data.get("edges"), f"{where}.edges", E, "[[1, 2]] (inverter pairs)", non_empty=True)
@@ -175,28 +177,6 @@ def check_fault_events(events, n_inv: int, where: str) -> None:
                                     "inverter must stay connected")
 
 
-def apply_fault_event(config, event):
-    """The :class:`mg_envs.schedule.NetworkConfig` after a fault event (a new object)."""
-    n = config.adjacency.shape[0]
-    if event.kind == "link":
-        up = np.ones((n, n), dtype=bool) if config.link_up is None else config.link_up.copy()
-        for a, b in event.edges:
-            up[a - 1, b - 1] = up[b - 1, a - 1] = event.closed
-        return replace(config, link_up=None if up.all() else up)
-    active = np.ones(n, dtype=bool) if config.active is None else config.active.copy()
-    for i in event.inverters:
-        active[i - 1] = event.kind == "reconnect"
-    return replace(config, active=None if active.all() else active)
-
-
-def effective_adjacency(config) -> np.ndarray:
-    """The communication graph without the links of tripped inverters (a tripped unit is silent)."""
-    if config.active is None:
-        return config.adjacency
-    keep = config.active.astype(float)
-    return config.adjacency * keep[:, None] * keep[None, :]
-
-
 def has_faults(scenario) -> bool:
     """True when a scenario has a ``faults`` block or fault events (the fault machinery is used)."""
     return scenario.faults is not None or any(ev.kind in FAULT_EVENT_KINDS for ev in scenario.events)
@@ -219,44 +199,3 @@ def max_reconnections(scenario, n_inv: int) -> np.ndarray:
     if rnd is not None and rnd.kinds.get("trip", 0) > 0:
         out += 1  # a random draw trips an inverter at most once per episode
     return out
-
-
-def sample_faults(spec: FaultSpec, n_inv: int, adjacency: np.ndarray, dt: float, n_steps: int,
-                  rng: np.random.Generator) -> tuple[FaultSpec, list[tuple[float, str, dict]]]:
-    """Draw one episode's faults from ``spec.random`` with ``rng``.
-
-    Returns the concrete :class:`FaultSpec` (no ``random``) and fault events as
-    ``(t_s, kind, fields)``. Link losses hit an edge of ``adjacency`` (the graph at t = 0); a
-    trip never takes the last connected inverter.
-    """
-    rnd = spec.random
-    kinds = [k for k in RANDOM_KINDS if rnd.kinds.get(k, 0) > 0]
-    w = np.array([rnd.kinds[k] for k in kinds])
-    drop, delay, noise = spec.packet_drop_prob, spec.comm_delay_steps, spec.noise
-    events: list[tuple[float, str, dict]] = []
-    edges = [(int(i) + 1, int(j) + 1) for i, j in zip(*np.nonzero(np.triu(adjacency, 1)))]
-    tripped: set[int] = set()
-    for _ in range(int(rng.integers(rnd.n_faults[0], rnd.n_faults[1] + 1))):
-        kind = kinds[int(rng.choice(len(kinds), p=w / w.sum()))]
-        k0 = int(np.clip(round(rng.uniform(*rnd.time_s) / dt), 1, n_steps - 1))
-        k1 = k0 + max(1, int(round(rng.uniform(*rnd.outage_s) / dt)))
-        t0, t1 = round(k0 * dt, 12), round(k1 * dt, 12)
-        if kind == "packet_drop":
-            drop = float(rng.uniform(*rnd.drop_prob))
-        elif kind == "delay":
-            delay = int(rng.integers(rnd.delay_steps[0], rnd.delay_steps[1] + 1))
-        elif kind == "noise":
-            s = float(rng.uniform(*rnd.noise_scale))
-            noise = NoiseSpec(*(s * rnd.noise_std.stds))
-        elif kind == "link_loss" and edges:
-            edge = edges[int(rng.integers(0, len(edges)))]
-            events.append((t0, "link", {"edges": (edge,), "closed": False}))
-            if k1 < n_steps:
-                events.append((t1, "link", {"edges": (edge,), "closed": True}))
-        elif kind == "trip" and len(tripped) < n_inv - 1:
-            i = int(rng.choice([x for x in range(1, n_inv + 1) if x not in tripped]))
-            tripped.add(i)  # at most one trip per inverter per episode
-            events.append((t0, "trip", {"inverters": (i,)}))
-            if k1 < n_steps:
-                events.append((t1, "reconnect", {"inverters": (i,)}))
-    return replace(spec, packet_drop_prob=drop, comm_delay_steps=delay, noise=noise, random=None), events
