@@ -16,7 +16,7 @@ from pathlib import Path
 import numpy as np
 
 from agents.numpy_actor import NumpyActor
-from mg_envs.observation import OBS_DIM
+from mg_envs.sim.observation import OBS_DIM
 from mg_envs.policy import PolicyContext
 
 

@@ -19,7 +19,7 @@ import torch as th
 from stable_baselines3.common.policies import ActorCriticPolicy
 from torch import nn
 
-from mg_envs.observation import OBS_DIM
+from mg_envs.sim.observation import OBS_DIM
 
 
 def _mlp(in_dim: int, sizes: list[int], activation_fn: type[nn.Module]) -> tuple[nn.Sequential, int]:

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from mg_envs.observation import OBS_DIM
+from mg_envs.sim.observation import OBS_DIM
 from mg_envs.policy import PolicyContext
 
 #: the folders inside an RLlib algorithm checkpoint that hold the trained RLModules

@@ -2,7 +2,7 @@
 
 Every (microgrid row, inverter) pair is one SB3 environment, so one policy network is shared by
 all inverters and trained on all of their experience. The VecEnv is a thin view of the arrays
-of :class:`mg_envs.core.MicrogridCore` (batch-first, ``(n_grids, n_inverters, ...)``):
+of :class:`mg_envs.sim.core.MicrogridCore` (batch-first, ``(n_grids, n_inverters, ...)``):
 observations, rewards and done flags are reshaped to ``(n_grids * n_inverters, ...)`` without a
 Python loop over agents; only the rows whose episode ended are visited, to fill SB3's per-env
 info dicts.
@@ -31,9 +31,9 @@ from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
 from mg_envs._faces import check_keywords
-from mg_envs.core import MicrogridCore
+from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import ActionError
-from mg_envs.observation import OBS_CLIP, OBS_DIM
+from mg_envs.sim.observation import OBS_CLIP, OBS_DIM
 
 
 def observation_layout(n_inv: int, agent_id: bool, global_state: bool) -> dict[str, int]:

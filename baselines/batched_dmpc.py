@@ -59,7 +59,7 @@ from baselines.koopman_dmpc import KoopmanMpcController, koopman_dmpc_policy
 from baselines.observables import Constant, Difference, DifferencePower, NeighbourMean, OwnVoltage, OwnVoltagePower
 from baselines.qp import CondensedMpcQp
 from mg_envs.evaluation import policy_factory
-from mg_envs.observation import OBS_DIM, OBS_FIELDS
+from mg_envs.sim.observation import OBS_DIM, OBS_FIELDS
 from mg_envs.policy import PolicyContext
 
 __all__ = ["BatchedKoopmanDmpc", "batched_koopman_dmpc_policy", "condensed_qp_terms", "controller_terms"]

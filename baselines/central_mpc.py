@@ -37,7 +37,7 @@ import scipy.sparse as sp
 from baselines.koopman import KoopmanBundle, load_bundle
 from baselines.koopman_dmpc import scalar_lift
 from baselines.mpc_settings import MpcSettings, given_settings, resolve_settings
-from mg_envs.observation import OBS_FIELDS
+from mg_envs.sim.observation import OBS_FIELDS
 from mg_envs.policy import PolicyContext
 
 _I_V, _I_VNBR = OBS_FIELDS.index("v_dev"), OBS_FIELDS.index("v_nbr_dev")

@@ -2,7 +2,7 @@
 
 The ``identification`` scenario: 10 s windows sampled at 1 ms; every u_i piecewise constant,
 redrawn uniformly in [low_v, high_v] (paper: [-1, 1] V) every 1.7 s; initial voltages drawn in
-[0, V_ref]. All windows run as rows of one batched :class:`mg_envs.core.MicrogridCore` (the
+[0, V_ref]. All windows run as rows of one batched :class:`mg_envs.sim.core.MicrogridCore` (the
 physics is not re-implemented here). Each window's generator is seeded from ``seed`` so the data
 set is reproducible.
 
@@ -22,7 +22,7 @@ from dataclasses import dataclass, replace
 
 import numpy as np
 
-from mg_envs.core import MicrogridCore
+from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import ScenarioError
 from mg_envs.grids.grid import Grid
 from mg_envs.grids.grid_io import load_grid

@@ -33,7 +33,7 @@ from baselines.identification import IdentificationData, collect_identification_
 from baselines.observables import N_STATE
 from mg_envs import validate as check
 from mg_envs.errors import did_you_mean
-from mg_envs.physics import PHYSICS
+from mg_envs.sim.physics import PHYSICS
 
 BUNDLE_FORMAT_VERSION = 1
 #: Identification input range per preset (V). The paper excites +-1 V; the stressed grid needs

@@ -15,7 +15,7 @@ Two formulations ship:
   the model's steady error does not become a voltage offset.
 
 The per-step path is kept lean (it is what the timing benchmark measures): the observation
-scales of this inverter are read from the :class:`~mg_envs.observation.ObservationSpec` once at
+scales of this inverter are read from the :class:`~mg_envs.sim.observation.ObservationSpec` once at
 ``reset``, the lift is a list of scalar functions built once from the model's observables, the
 one-step prediction used by the disturbance estimate is folded into ``C A`` and ``C B``, and the
 QP is solved through :meth:`~baselines.qp.CondensedMpcQp.solve_fast` (precomputed affine maps
@@ -48,7 +48,7 @@ from baselines.observables import (
 )
 from baselines.qp import CondensedMpcQp, QpResult
 from mg_envs.errors import did_you_mean
-from mg_envs.observation import OBS_DIM, OBS_FIELDS
+from mg_envs.sim.observation import OBS_DIM, OBS_FIELDS
 from mg_envs.policy import DistributedPolicy, PolicyContext, check_exchange_rounds
 
 FORMULATIONS = ("offset_free", "paper")

@@ -19,7 +19,7 @@ prediction model only. ``NmpcController.cost`` evaluates the objective the solve
 with Koopman-DMPC's at the same trajectories.
 
 **Prediction model.** The paper's voltage-only equation (angles held at zero,
-Q_i = -V_i sum_j B_ij V_j), :func:`mg_envs.physics.voltage_only_rate`, the function the
+Q_i = -V_i sum_j B_ij V_j), :func:`mg_envs.sim.physics.voltage_only_rate`, the function the
 simulator's ``droop_rhs`` evaluates for ``physics="paper"``, on the nominal network of the
 context (every line closed, base load at every load bus); integrated by ``substeps`` classical
 RK4 steps per control period (``integrator="euler"``: explicit Euler, the paper's discrete form).
@@ -61,12 +61,11 @@ from dataclasses import dataclass
 import numpy as np
 
 from baselines.koopman_dmpc import KoopmanMpcController
-from baselines.mpc_settings import DEFAULTS as MPC_DEFAULTS
-from baselines.mpc_settings import MpcSettings, given_settings, resolve_settings
+from baselines.mpc_settings import DEFAULTS as MPC_DEFAULTS, MpcSettings, given_settings, resolve_settings
 from baselines.nmpc_casadi import CASADI_SOLVERS, QP_SOLVERS, CasadiNlp, casadi_available
 from baselines.nmpc_slsqp import INTEGRATORS, SlsqpNlp
 from mg_envs.errors import did_you_mean
-from mg_envs.observation import OBS_DIM, OBS_FIELDS
+from mg_envs.sim.observation import OBS_DIM, OBS_FIELDS
 from mg_envs.policy import DistributedPolicy, NominalModel, PolicyContext
 
 FORMULATIONS = ("offset-free", "paper")

@@ -3,7 +3,7 @@
 One inverter's problem (:class:`baselines.nmpc.NmpcProblem`) becomes a CasADi ``nlpsol`` over
 z = [u_0..u_{H-1}, s_1..s_H] (V) with the measurements as parameters,
 p = [V_i, Vbar_i, degree, u_prev, d_v, d_n] (V, V, -, V, V, V), so nothing is rebuilt while the
-episode runs. The prediction model is :func:`mg_envs.physics.voltage_only_rate` applied to CasADi
+episode runs. The prediction model is :func:`mg_envs.sim.physics.voltage_only_rate` applied to CasADi
 symbols: the same function the simulator's ``droop_rhs`` uses for ``physics="paper"``, not a
 copy, differentiated by CasADi's automatic differentiation (exact gradient, constraint Jacobian
 and Lagrangian Hessian).
@@ -23,7 +23,7 @@ import time
 import numpy as np
 
 from baselines.nmpc_slsqp import objective
-from mg_envs.physics import voltage_only_rate
+from mg_envs.sim.physics import voltage_only_rate
 
 CASADI_SOLVERS = ("sqp", "ipopt")
 QP_SOLVERS = ("qrqp", "osqp")
@@ -49,7 +49,7 @@ def own_voltage_step(ca, problem, v_own, v_others, u_own):
     """CasADi expression of V_i one control period ahead (V), the other voltages held at ``v_others``.
 
     ``problem.substeps`` steps of ``problem.integrator`` (RK4 or explicit Euler) of
-    :func:`mg_envs.physics.voltage_only_rate` on the nominal network; the input of the other
+    :func:`mg_envs.sim.physics.voltage_only_rate` on the nominal network; the input of the other
     inverters is zero in the model.
     """
     n, i = problem.n_inv, problem.index

@@ -3,7 +3,7 @@
 The same problem as :mod:`baselines.nmpc_casadi` (a :class:`baselines.nmpc.NmpcProblem`), solved
 by :func:`scipy.optimize.minimize` with ``method="SLSQP"`` over z = [u, s]: the box as nonlinear
 inequality constraints with exact Jacobians, rho s^2 in the cost. The model is
-:func:`mg_envs.physics.voltage_only_rate` on numpy arrays. Its Jacobian dV_k/du_m comes from
+:func:`mg_envs.sim.physics.voltage_only_rate` on numpy arrays. Its Jacobian dV_k/du_m comes from
 one batched rollout with a complex step on each input (the rate is polynomial in V and u, hence
 analytic: the derivative is exact to rounding). The inputs are scaled by the Gauss-Newton
 curvature at the warm start, so that the quasi-Newton Hessian starts near the true one.
@@ -21,7 +21,7 @@ import numpy as np
 from scipy.optimize import minimize
 
 from mg_envs.errors import did_you_mean
-from mg_envs.physics import voltage_only_rate
+from mg_envs.sim.physics import voltage_only_rate
 from mg_envs.policy import NominalModel
 
 INTEGRATORS = ("rk4", "euler")

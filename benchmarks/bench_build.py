@@ -66,7 +66,7 @@ def measure_one(n: int, scenario: str, by_name: bool) -> dict:
 
     import numpy as np
 
-    from mg_envs.core import MicrogridCore
+    from mg_envs.sim.core import MicrogridCore
     from mg_envs.grids.synthetic import synthetic_grid
 
     def rss_mb() -> float:

@@ -65,7 +65,7 @@ from baselines.koopman_dmpc import BOX_FRAC_OF_V_REF, KoopmanMpcController, koop
 from baselines.nmpc import nmpc_policy  # noqa: E402
 from mg_envs.metrics import BOX_TOL_V, episode_cost, time_outside_box_s  # noqa: E402
 from mg_envs.policy import rollout  # noqa: E402
-from mg_envs.reward import RewardWeights  # noqa: E402
+from mg_envs.sim.reward import RewardWeights  # noqa: E402
 from mg_envs.scenarios import load_scenario  # noqa: E402
 
 PAPER_KOOPMAN_CYCLE_S, PAPER_NMPC_CYCLE_S = 0.2098, 0.5700

@@ -265,7 +265,7 @@ def mg_vector_steps(n: int, max_cycles: int, quick: bool) -> tuple[int, int]:
 
 # ---------------------------------------------------------------------------------- kernel
 def kernel_state(n: int):
-    from mg_envs.core import MicrogridCore
+    from mg_envs.sim.core import MicrogridCore
 
     core = MicrogridCore(n)
     core.reset_rows(np.arange(n), list(range(n)))  # row r seeded with r
@@ -273,8 +273,8 @@ def kernel_state(n: int):
 
 
 def kernel_name(n: int) -> str:
-    """Which numba kernel mg_envs.physics.rk4_step_into runs for n rows (as shipped)."""
-    from mg_envs import physics
+    """Which numba kernel mg_envs.sim.physics.rk4_step_into runs for n rows (as shipped)."""
+    from mg_envs.sim import physics
 
     if n < physics.BLOCK_MIN_ROWS:
         return "rows"
@@ -282,10 +282,10 @@ def kernel_name(n: int) -> str:
 
 
 def _with_parallel_min_rows(fn, parallel_min_rows: int | None):
-    """``fn`` with mg_envs.physics.PARALLEL_MIN_ROWS overridden during the call (None: as shipped)."""
+    """``fn`` with mg_envs.sim.physics.PARALLEL_MIN_ROWS overridden during the call (None: as shipped)."""
     if parallel_min_rows is None:
         return fn
-    from mg_envs import physics
+    from mg_envs.sim import physics
 
     def call():
         saved = physics.PARALLEL_MIN_ROWS
@@ -299,14 +299,14 @@ def _with_parallel_min_rows(fn, parallel_min_rows: int | None):
 
 
 def rk4_call(c, parallel_min_rows: int | None = None, n_sub: int | None = None):
-    """A no-argument call of the public mg_envs.physics.rk4_step on core ``c``'s state.
+    """A no-argument call of the public mg_envs.sim.physics.rk4_step on core ``c``'s state.
 
     rk4_step returns new arrays: it copies the state, packs the parameters and (for 32 rows or
     more) lays the admittances out for the SIMD kernel on every call; the env does not use it.
-    ``parallel_min_rows`` overrides mg_envs.physics.PARALLEL_MIN_ROWS during the call to force
+    ``parallel_min_rows`` overrides mg_envs.sim.physics.PARALLEL_MIN_ROWS during the call to force
     the serial (a huge value) or the parallel (1) block kernel; None keeps the shipped threshold.
     """
-    from mg_envs import physics
+    from mg_envs.sim import physics
 
     def call():
         physics.rk4_step(c.zr, c.zi, c.omega, c.v, c.u, c.g, c.b, c.params, c.dt, n_sub or c.n_sub,
@@ -316,15 +316,15 @@ def rk4_call(c, parallel_min_rows: int | None = None, n_sub: int | None = None):
 
 
 def rk4_into_call(c, parallel_min_rows: int | None = None, n_sub: int | None = None):
-    """A no-argument call of mg_envs.physics.rk4_step_into exactly as ``MicrogridCore.step`` makes it.
+    """A no-argument call of mg_envs.sim.physics.rk4_step_into exactly as ``MicrogridCore.step`` makes it.
 
     In place on core ``c``'s state (each call advances it by one control period with the core's
     held input ``c.u``), with the packed parameters ``c._par`` and the SIMD-layout admittances
     ``c.g_t``, ``c.b_t``; P and Q go into ``c.p``, ``c.q``. ``parallel_min_rows`` as in
-    :func:`rk4_call`. Below mg_envs.physics.BLOCK_MIN_ROWS rows the row kernel runs whatever the
+    :func:`rk4_call`. Below mg_envs.sim.physics.BLOCK_MIN_ROWS rows the row kernel runs whatever the
     threshold, so forcing serial or parallel changes nothing there.
     """
-    from mg_envs import physics
+    from mg_envs.sim import physics
 
     def call():
         physics.rk4_step_into(c.zr, c.zi, c.omega, c.v, c.u, c.g, c.b, c._par, c.dt, n_sub or c.n_sub,
@@ -362,9 +362,9 @@ def bench_kernel(n: int, reps: int, seed: int) -> dict:
 
     ``rk4_step_into*``: the in-place call that MicrogridCore.step makes (as shipped / forced serial /
     forced parallel); the env overhead and the kernel share are relative to it. ``rk4_step*``: the
-    public copying entry point mg_envs.physics.rk4_step, for comparison.
+    public copying entry point mg_envs.sim.physics.rk4_step, for comparison.
     """
-    from mg_envs import physics
+    from mg_envs.sim import physics
 
     c = kernel_state(n)
     fns = {"rk4_step_into": rk4_into_call(c), "rk4_step_into_serial": rk4_into_call(c, 1 << 62),
@@ -526,8 +526,8 @@ import json, time
 t0 = time.perf_counter()
 import numpy as np, mg_envs
 from mg_envs.microgrid_v0 import parallel_env
-from mg_envs import physics
-from mg_envs.core import MicrogridCore
+from mg_envs.sim import physics
+from mg_envs.sim.core import MicrogridCore
 t1 = time.perf_counter()
 env = parallel_env()
 t_r0 = time.perf_counter(); env.reset(seed=0); t_r1 = time.perf_counter()  # observations(): the post_step kernel
@@ -574,8 +574,8 @@ def bench_first_call() -> dict:
 
 MEMORY_CODE = r"""
 import json, tracemalloc, numpy as np, gymnasium as gym, mg_envs
-from mg_envs import physics
-from mg_envs.core import MicrogridCore
+from mg_envs.sim import physics
+from mg_envs.sim.core import MicrogridCore
 
 def status_kb():
     # this process's own resident set: ru_maxrss is not usable here, because Linux carries the
@@ -654,7 +654,7 @@ def bench_rk4_accuracy(quick: bool, seed: int) -> dict:
     """
     import inspect
 
-    from mg_envs.core import MicrogridCore
+    from mg_envs.sim.core import MicrogridCore
 
     default = inspect.signature(MicrogridCore.__init__).parameters["max_substep_s"].default
     scenarios = ["load_step"] if quick else ["load_step", "line_switch", "comm_change", "nmpc_compare", "random_train"]
@@ -828,7 +828,7 @@ def main(argv=None) -> dict:
                 r[f"x_{kind}_agent_steps_per_s"] = ratio(r["agent_steps_per_s"], cp["env_steps_per_s"])
     res["vector"] = vec
 
-    log("raw kernel (mg_envs.physics.rk4_step_into, rk4_step) at the same N, interleaved with the vector env step")
+    log("raw kernel (mg_envs.sim.physics.rk4_step_into, rk4_step) at the same N, interleaved with the vector env step")
     kern = {}
     for n in VECTOR_NS:
         kern[str(n)] = bench_kernel(n, 200 if n <= 64 else (15 if quick else 30), seed)

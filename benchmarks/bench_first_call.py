@@ -22,7 +22,7 @@ time of all its threads); the parent times the whole subprocess too (wall, and u
 ``resource.getrusage(RUSAGE_CHILDREN)``). On a loaded machine the wall clock includes the time
 other processes hold the cores and the CPU time does not, so both are reported, with the load
 average before and after each run. The child's stderr is checked for the compile notice that
-mg_envs prints when numba compiles (:data:`mg_envs._kernel.COMPILE_NOTICE`): once with an empty
+mg_envs prints when numba compiles (:data:`mg_envs.sim.kernels.COMPILE_NOTICE`): once with an empty
 cache, never with a warm one.
 
 stdout is one JSON object (``--out FILE`` also writes it; the committed results are
@@ -133,7 +133,7 @@ def run_child(case: str, cache_dir: str, timeout_s: float) -> dict:
     after = resource.getrusage(resource.RUSAGE_CHILDREN)
     if proc.returncode != 0:
         raise RuntimeError(f"case {case!r} failed (exit {proc.returncode}):\n{proc.stderr[-3000:]}")
-    from mg_envs._kernel import COMPILE_NOTICE
+    from mg_envs.sim.kernels import COMPILE_NOTICE
 
     out = json.loads(proc.stdout.strip().splitlines()[-1])
     out["process"] = {"wall_s": wall, "cpu_s": (after.ru_utime - before.ru_utime) + (after.ru_stime - before.ru_stime)}

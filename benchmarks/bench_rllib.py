@@ -90,7 +90,7 @@ def learning_check(agent_steps: int, runners: int, workdir: Path) -> dict:
 
 def held_to(args) -> dict:
     """What the RLlib policy is held to: its training reward (no box), as bench_controllers records PPO's."""
-    from mg_envs.reward import RewardWeights
+    from mg_envs.sim.reward import RewardWeights
 
     w = RewardWeights.from_any({"r": args.r_weight})
     return {"box_v": None, "horizon": None, "weights": {"q": w.q, "r": w.r, "s": w.s, "input_term": w.input_term},

@@ -52,7 +52,7 @@ if str(ROOT) not in sys.path:
 import gymnasium as gym  # noqa: E402
 
 import mg_envs  # noqa: E402
-from mg_envs.core import SPARSE_MIN_INVERTERS  # noqa: E402
+from mg_envs.sim.networks import SPARSE_MIN_INVERTERS  # noqa: E402
 from mg_envs.microgrid_v0 import parallel_env  # noqa: E402
 from mg_envs.grids.synthetic import synthetic_grid  # noqa: E402
 

@@ -8,9 +8,9 @@ import inspect
 import numpy as np
 from gymnasium import spaces
 
-from mg_envs.core import MicrogridCore
+from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import did_you_mean
-from mg_envs.observation import OBS_CLIP, OBS_DIM
+from mg_envs.sim.observation import OBS_CLIP, OBS_DIM
 
 #: The keywords every face accepts (those of :class:`MicrogridCore`, plus ``render_mode``).
 CORE_KEYWORDS = tuple(

@@ -38,10 +38,10 @@ from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
 from mg_envs._faces import RENDER_MODES, check_keywords, check_render_mode, row_info
-from mg_envs.actions import check_seed, joint_actions
-from mg_envs.core import MicrogridCore
-from mg_envs.fault_channel import fault_status
-from mg_envs.observation import OBS_CLIP, OBS_DIM
+from mg_envs.sim.actions import check_seed, joint_actions
+from mg_envs.sim.core import MicrogridCore
+from mg_envs.sim.fault_channel import fault_status
+from mg_envs.sim.observation import OBS_CLIP, OBS_DIM
 from mg_envs.render import ansi_table, rgb_plot
 
 
@@ -149,7 +149,7 @@ class MicrogridEnv(gym.Env):
         """Trips, lost links, packet drop probability, delays, noise stds and ``spanning_tree``.
 
         Fixed shapes: a tripped inverter's action is ignored and its observation is all zeros
-        but ``degree = -1`` (:mod:`mg_envs.fault_channel`)."""
+        but ``degree = -1`` (:mod:`mg_envs.sim.fault_channel`)."""
         return fault_status(self.core, 0)
 
     def dropped_buses(self) -> list[int]:

@@ -20,7 +20,7 @@ The actions of the last call are applied. ``rollout`` times ``act`` and every ``
 fleet time, ``Trajectory.act_time_fleet_s``); the delivery itself is the simulated network and
 is not timed.
 
-**The channel** is the one the measurements travel (:mod:`mg_envs.fault_channel`). Number the
+**The channel** is the one the measurements travel (:mod:`mg_envs.sim.fault_channel`). Number the
 control steps k = 0, 1, ... (act number k gets the observation measured at the end of step
 k - 1, or at reset for k = 0). The plan inverter j sends in round r of step k reaches inverter
 i in round r of step k + d, d the scenario's ``comm_delay_steps`` (0 without faults), if and
@@ -31,7 +31,7 @@ only if, at step k + d:
 * the link (i, j) is up (not lost by a ``link`` event), and
 * the packet on (i, j) is not dropped.
 
-These three are one mask, :attr:`mg_envs.fault_channel.FaultRuntime.delivered`: the drop draw
+These three are one mask, :attr:`mg_envs.sim.fault_channel.FaultRuntime.delivered`: the drop draw
 made once per directed link and step for the measurement of that step, reused as it is. A
 link that drops the neighbour's measurement of step k + d drops every round's plan of that
 step too, and a link that delivers the measurement delivers every round's plan. Without faults

@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mg_envs.reward import RewardWeights, outside_band, stage_cost
+from mg_envs.sim.reward import RewardWeights, outside_band, stage_cost
 
 
 def _as_2d(name: str, x) -> np.ndarray:
@@ -262,7 +262,7 @@ def control_effort(u_v, dt_s: float, u_initial_v=0.0) -> ControlEffort:
 
 
 def episode_cost(v_v, u_v, lv_v, v_ref_v, weights: RewardWeights | dict | None = None, u_initial_v=0.0) -> float:
-    """Sum over steps and inverters of :func:`mg_envs.reward.stage_cost` (V^2, not scaled).
+    """Sum over steps and inverters of :func:`mg_envs.sim.reward.stage_cost` (V^2, not scaled).
 
     Step k uses v_v[k], u_v[k], lv_v[k] and u_prev = u_v[k-1] (``u_initial_v`` for k = 0). The
     band penalty and ``cost_scale_v2`` of the reward are not included. NaN propagates.

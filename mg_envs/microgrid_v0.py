@@ -19,12 +19,12 @@ Action space (per agent):
 
 Observation space (per agent):
     ``Box(-100, 100, (9,), float32)``: v_dev, p, q, omega, u_last, v_nbr_dev, consensus_err,
-    q_share_err, degree (table with units and scales in :mod:`mg_envs.observation` and
+    q_share_err, degree (table with units and scales in :mod:`mg_envs.sim.observation` and
     docs/env_api.md). ``env.obs_spec.decode(obs)`` returns physical quantities.
 
 Reward (per agent):
     -(Q (V_i - V_ref)^2 + R (u_i - u_i,prev)^2 + S ((L V)_i)^2) / 2.88 V^2, minus 10 while V_i is
-    outside 0.95-1.05 V_ref (:mod:`mg_envs.reward`; weights via ``reward_weights``).
+    outside 0.95-1.05 V_ref (:mod:`mg_envs.sim.reward`; weights via ``reward_weights``).
 
 Termination and truncation:
     Terminated when the state is non-finite or a voltage leaves 0.5-1.5 V_ref
@@ -45,7 +45,7 @@ Arguments:
     scenario, preset, physics, grid, max_cycles (or its synonym max_episode_steps),
     reward_weights, u_max_frac, max_substep_s ("auto": from the grid's stiffness), backend,
     network ("auto": the sparse factored network from 10 inverters on),
-    render_mode (see :class:`mg_envs.core.MicrogridCore`). Unknown keywords are an error.
+    render_mode (see :class:`mg_envs.sim.core.MicrogridCore`). Unknown keywords are an error.
 
 Faults (scenarios with a ``faults`` block or fault events, :mod:`mg_envs.faults`):
     A tripped inverter's agent is terminated (``terminations[agent] = True``) and leaves
@@ -72,10 +72,10 @@ from mg_envs._faces import (  # noqa: F401 - INFO_KEYS: the per-agent info keys 
     INFO_KEYS, RENDER_MODES, agent_action_space, agent_infos, agent_observation_space, check_keywords,
     check_render_mode, state_space,
 )
-from mg_envs.actions import F32, F64, agent_action, check_seed, show_value
-from mg_envs.core import MicrogridCore
+from mg_envs.sim.actions import F32, F64, agent_action, check_seed, show_value
+from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import ActionError, did_you_mean
-from mg_envs.fault_channel import fault_status
+from mg_envs.sim.fault_channel import fault_status
 from mg_envs.scenarios.faults import max_reconnections
 from mg_envs.render import ansi_table, rgb_plot
 

@@ -18,9 +18,9 @@ from typing import Any, Callable, Protocol, runtime_checkable
 import numpy as np
 
 from mg_envs.grids.network import base_loads, reduce_network
-from mg_envs.observation import OBS_FIELDS, ObservationSpec
-from mg_envs.physics import DroopParams
-from mg_envs.reward import RewardWeights
+from mg_envs.sim.observation import OBS_FIELDS, ObservationSpec
+from mg_envs.sim.physics import DroopParams
+from mg_envs.sim.reward import RewardWeights
 
 
 _DEGREE = OBS_FIELDS.index("degree")
@@ -216,7 +216,7 @@ class DistributedPolicy:
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
         out = self._out
         exchange = bool(self.exchange_rounds and self.endpoints)
-        # a tripped inverter (degree field < 0, mg_envs.fault_channel) is off: its controller
+        # a tripped inverter (degree field < 0, mg_envs.sim.fault_channel) is off: its controller
         # is not called and sends no plan
         self._off = off = [float(observations[agent][_DEGREE]) < 0 for agent in self.agents]
         for i, agent in enumerate(self.agents):
@@ -453,7 +453,7 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
       actions replace those of ``act``.
 
     Faults: the policy gets every inverter's observation under its own name (a tripped one's
-    is flagged, :mod:`mg_envs.fault_channel`), and only the live agents' actions go to the
+    is flagged, :mod:`mg_envs.sim.fault_channel`), and only the live agents' actions go to the
     env, under their current PettingZoo names (``env.live_names()``). The signals are recorded
     from the env's state.
 

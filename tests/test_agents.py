@@ -14,7 +14,7 @@ from agents import load_policy  # noqa: E402
 from agents.shared_vec_env import SharedPolicyVecEnv  # noqa: E402
 from agents.train import TrainArgs, train  # noqa: E402
 from mg_envs import microgrid_v0  # noqa: E402
-from mg_envs.observation import OBS_DIM  # noqa: E402
+from mg_envs.sim.observation import OBS_DIM  # noqa: E402
 from mg_envs.policy import rollout  # noqa: E402
 
 

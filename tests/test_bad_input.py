@@ -14,7 +14,7 @@ from gymnasium.error import ResetNeeded
 
 import mg_envs  # noqa: F401 - registers the env ids
 from mg_envs import microgrid_v0
-from mg_envs.core import MicrogridCore
+from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import ActionError, GridError, PresetError, ScenarioError
 from mg_envs.grids.grid_io import load_grid
 from mg_envs.gym_env import MicrogridEnv

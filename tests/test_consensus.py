@@ -19,7 +19,7 @@ import pytest
 from baselines.consensus import ConsensusVoltageController, consensus_policy
 from mg_envs.metrics import q_sharing_error
 from mg_envs.microgrid_v0 import parallel_env
-from mg_envs.observation import OBS_FIELDS
+from mg_envs.sim.observation import OBS_FIELDS
 from mg_envs.policy import make_context, rollout
 from mg_envs.scenarios import load_scenario
 

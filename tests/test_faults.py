@@ -9,7 +9,7 @@ import pytest
 from pettingzoo.test import api_test, parallel_api_test
 
 from mg_envs import microgrid_v0
-from mg_envs.core import MicrogridCore
+from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import ScenarioError
 from mg_envs.gym_env import MicrogridEnv
 from mg_envs.grids.network import admittance_matrix, load_admittances

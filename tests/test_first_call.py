@@ -12,8 +12,8 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from mg_envs.core import MicrogridCore
-from mg_envs.physics import HAVE_NUMBA, droop_rhs, pack_params
+from mg_envs.sim.core import MicrogridCore
+from mg_envs.sim.physics import HAVE_NUMBA, droop_rhs, pack_params
 from mg_envs.grids.synthetic import synthetic_grid
 
 needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="the kernels need numba")
@@ -39,7 +39,7 @@ def test_every_chunk_width_gives_the_bits_of_the_run_time_width(chunk, parallel)
     """7 rows in chunks of 4 (4 + 2 + 1 literal rows, serially; in parallel the run-time width),
     2 or 1, serial or parallel, equal the run-time width's chunk of 32 rows bit for bit, and so
     do 8 rows (whole literal chunks, also in parallel)."""
-    from mg_envs._sparse_kernel import step_rows
+    from mg_envs.sim.sparse_kernels import step_rows
 
     for rows in (7, 8):
         core = _stepped_core(rows)
@@ -61,7 +61,7 @@ def test_the_kernel_evaluates_the_droop_right_hand_side_without_moving_the_state
     """``evaluate`` (the kernel with no substep) gives P, Q and the rates of droop_rhs on the
     Kron-reduced network to rounding, for the phasor and the paper physics, and leaves the state
     as it was, bit for bit."""
-    from mg_envs._sparse_kernel import evaluate
+    from mg_envs.sim.sparse_kernels import evaluate
     from mg_envs.grids.network import reduce_network
 
     core = _stepped_core(3)
@@ -104,7 +104,7 @@ def _first_env(cache_dir: str) -> subprocess.CompletedProcess:
 def test_a_compilation_says_so_once_and_a_warm_cache_says_nothing(tmp_path):
     """With an empty numba cache the first env compiles several kernels and prints the notice
     once; the next process loads them from the cache and prints nothing."""
-    from mg_envs._kernel import COMPILE_NOTICE
+    from mg_envs.sim.kernels import COMPILE_NOTICE
 
     cold = _first_env(str(tmp_path))
     assert cold.returncode == 0, cold.stderr

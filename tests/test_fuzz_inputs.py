@@ -19,11 +19,11 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 from baselines.edmd import ModelFormatError
 from baselines.koopman import KoopmanBundle, load_bundle
-from mg_envs.core import MicrogridCore
+from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import GridError, PresetError, ScenarioError
 from mg_envs.grids.grid_io import grid_from_dict, grid_to_dict, load_grid
 from mg_envs.grids.presets import FIELD_RANGES, get_preset
-from mg_envs.reward import RewardWeights
+from mg_envs.sim.reward import RewardWeights
 from mg_envs.scenarios import scenario_from_dict, scenario_path
 from mg_envs.scenarios.schedule import compile_scenario
 from mg_envs.scenarios.sampling import sample_scenario

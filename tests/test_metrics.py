@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from mg_envs import metrics
-from mg_envs.reward import RewardWeights
+from mg_envs.sim.reward import RewardWeights
 
 V_REF = 100.0
 DT = 0.1

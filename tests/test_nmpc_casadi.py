@@ -10,7 +10,7 @@ ca = pytest.importorskip("casadi")
 from baselines.nmpc import NmpcController, nmpc_policy  # noqa: E402
 from baselines.nmpc_casadi import own_voltage_step  # noqa: E402
 from mg_envs.microgrid_v0 import parallel_env  # noqa: E402
-from mg_envs.physics import droop_rhs, voltage_only_rate  # noqa: E402
+from mg_envs.sim.physics import droop_rhs, voltage_only_rate  # noqa: E402
 from mg_envs.policy import make_context  # noqa: E402
 
 

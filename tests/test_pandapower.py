@@ -20,7 +20,7 @@ import pytest
 pp = pytest.importorskip("pandapower")
 pn = pytest.importorskip("pandapower.networks")
 
-from mg_envs.core import MicrogridCore  # noqa: E402
+from mg_envs.sim.core import MicrogridCore  # noqa: E402
 from mg_envs.errors import GridError  # noqa: E402
 from mg_envs.grids.pandapower_import import from_pandapower  # noqa: E402
 from mg_envs.grids.grid_io import load_grid

@@ -41,10 +41,10 @@ from mg_envs.microgrid_v0 import parallel_env
 from mg_envs.policy import rollout
 
 #: Every class of these modules is the simulator's or the scenario's, never a policy's business.
-SIM_MODULES = ("mg_envs.core", "mg_envs.scenarios.scenario", "mg_envs.scenarios.schedule", "mg_envs.scenarios.faults",
-               "mg_envs.fault_channel",
+SIM_MODULES = ("mg_envs.sim.core", "mg_envs.scenarios.scenario", "mg_envs.scenarios.schedule", "mg_envs.scenarios.faults",
+               "mg_envs.sim.fault_channel",
                "mg_envs.grids.grid", "mg_envs.microgrid_v0", "mg_envs.gym_env", "mg_envs.vector_env",
-               "mg_envs.row_substeps", "mg_envs.grids.sparse_network", "mg_envs.grids.network", "mg_envs.substep",
+               "mg_envs.sim.row_substeps", "mg_envs.grids.sparse_network", "mg_envs.grids.network", "mg_envs.sim.substep",
                "mg_envs.grids.presets")
 
 
@@ -61,8 +61,8 @@ _SCALARS = (str, bytes, int, float, complex, bool, np.generic, type(None))
 
 
 def test_the_forbidden_types_hold_what_the_boundary_promises_to_keep_out():
-    from mg_envs.core import MicrogridCore
-    from mg_envs.fault_channel import FaultRuntime
+    from mg_envs.sim.core import MicrogridCore
+    from mg_envs.sim.fault_channel import FaultRuntime
     from mg_envs.grids.grid import Grid
     from mg_envs.microgrid_v0 import raw_env
     from mg_envs.scenarios import Scenario
@@ -198,17 +198,17 @@ def _planted(sim) -> dict[str, tuple[object, str]]:
     g = gen(core.grid)
     next(g)
     return {
-        "attribute": (holder, "arg.core: a mg_envs.core.MicrogridCore"),
-        "closure": (closure, "arg.<closure core>: a mg_envs.core.MicrogridCore"),
+        "attribute": (holder, "arg.core: a mg_envs.sim.core.MicrogridCore"),
+        "closure": (closure, "arg.<closure core>: a mg_envs.sim.core.MicrogridCore"),
         "bound method __self__": (Bound().method, "arg.__self__.rng: a numpy.random._generator.Generator"),
         "container": ([0, {"k": (1, [core.config[0]])}], "arg[1]['k'][1][0]: a mg_envs.scenarios.schedule.NetworkConfig"),
-        "set": (frozenset({core}), "arg[0]: a mg_envs.core.MicrogridCore"),
+        "set": (frozenset({core}), "arg[0]: a mg_envs.sim.core.MicrogridCore"),
         "partial": (functools.partial(print, core.rngs[0]), "arg.args[0]: a numpy.random._generator.Generator"),
-        "MappingProxy": (types.MappingProxyType({"f": core.faults}), "arg['f']: a mg_envs.fault_channel.FaultRuntime"),
+        "MappingProxy": (types.MappingProxyType({"f": core.faults}), "arg['f']: a mg_envs.sim.fault_channel.FaultRuntime"),
         "dataclass slots": (_Slotted(core.compiled[0]), "arg.inner: a mg_envs.scenarios.schedule.CompiledScenario"),
         "__wrapped__": (decorated, "arg.__wrapped__: a mg_envs.scenarios.scenario.Scenario"),
-        "numpy object array": (objects, "arg[1]: a mg_envs.fault_channel.FaultRuntime"),
-        "weak reference": (weakref.ref(core), "arg(): a mg_envs.core.MicrogridCore"),
+        "numpy object array": (objects, "arg[1]: a mg_envs.sim.fault_channel.FaultRuntime"),
+        "weak reference": (weakref.ref(core), "arg(): a mg_envs.sim.core.MicrogridCore"),
         "generator frame": (g, "arg.<frame locals>['x']: a mg_envs.grids.grid.Grid"),
         "builtin bound method": ([core.rngs[0]].append, "arg.__self__[0]: a numpy.random._generator.Generator"),
         "the bit generator": (core.rngs[0].bit_generator, "arg: a numpy.random._pcg64.PCG64"),

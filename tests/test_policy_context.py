@@ -19,7 +19,7 @@ from collections.abc import Mapping
 import numpy as np
 import pytest
 
-from mg_envs.core import MicrogridCore
+from mg_envs.sim.core import MicrogridCore
 from mg_envs.microgrid_v0 import parallel_env, raw_env
 from mg_envs.grids.network import reduce_network
 from mg_envs.policy import DistributedPolicy, NominalModel, PolicyContext, make_context, nominal_model, rollout

@@ -3,8 +3,8 @@
 import numpy as np
 import pytest
 
-from mg_envs.core import MicrogridCore
-from mg_envs.physics import HAVE_NUMBA
+from mg_envs.sim.core import MicrogridCore
+from mg_envs.sim.physics import HAVE_NUMBA
 
 pytestmark = pytest.mark.skipif(not HAVE_NUMBA, reason="numba is not installed")
 
@@ -32,7 +32,7 @@ def test_kernel_and_numpy_give_the_same_observation_reward_and_failures(input_te
     np.testing.assert_allclose(obs, ref_obs, rtol=1e-6, atol=1e-6)
     assert np.isfinite(obs).all() and np.abs(obs).max() <= 100.0
     assert obs[2, 0, 3] == 100.0                      # omega clipped, not overflowed
-    from mg_envs.reward import reward
+    from mg_envs.sim.reward import reward
 
     ref_lv = np.einsum("bij,bj->bi", core.lap, core.v)
     ref_rew = reward(core.v, core.u, core.u_prev, ref_lv, core.v_ref, core.weights)

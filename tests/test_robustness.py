@@ -16,14 +16,13 @@ from pathlib import Path
 
 import numpy as np
 import pytest
-from hypothesis import HealthCheck, given, settings
-from hypothesis import strategies as st
+from hypothesis import HealthCheck, given, settings, strategies as st
 
 import mg_envs
-import mg_envs.core as core_module
-import mg_envs.row_substeps as row_substeps
+import mg_envs.sim.core as core_module
+import mg_envs.sim.row_substeps as row_substeps
 from mg_envs import microgrid_v0
-from mg_envs.core import MicrogridCore
+from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import ActionError, GridError, PresetError
 from mg_envs.gym_env import MicrogridEnv
 from mg_envs.validate import MAX_SUBSTEPS
@@ -577,17 +576,17 @@ def test_the_performance_page_carries_the_soak_block_of_the_results_file():
 
 # --------------------------------------------------------------------------- the stiffness of a network change
 def test_the_linear_stiffness_model_equals_finite_differences_and_its_bound_holds():
-    from mg_envs.substep import StiffnessModel, fastest_eigenvalues
+    from mg_envs.sim.substep import StiffnessModel, fastest_eigenvalues
 
     core = MicrogridCore(1, scenario="random_ood", preset="stressed")
-    ref = core._network(core.substeps.initial)
+    ref = core.networks.lookup(core.substeps.initial)
     model = StiffnessModel(core.n_inv, core.params, core.phasor, (ref[0], ref[1]))
     g, b = [], []
     for seed in range(12):
         core.reset_row(0, seed)
         for _ in range(60):
             core.step(np.zeros((1, 5)))
-        hit = core._network(core.config[0])
+        hit = core.networks.lookup(core.config[0])
         g.append(hit[0])
         b.append(hit[1] * (1 + 0.3 * (seed % 3)))  # some much stiffer than any draw
     g, b = np.stack(g), np.stack(b)
@@ -601,10 +600,10 @@ def test_the_linear_stiffness_model_equals_finite_differences_and_its_bound_hold
 def test_the_stiffness_models_change_of_basis_is_the_three_operand_product_to_1e_12(grid):
     """The slopes in the eigenvector basis, W^-1 S_k W, as two batched products (O(n^5)) equal the
     three-operand einsum they replace (O(n^6), 20 s at 15 inverters) to 1e-12 of their size."""
-    from mg_envs.substep import StiffnessModel
+    from mg_envs.sim.substep import StiffnessModel
 
     core = MicrogridCore(1, grid=grid, scenario="random_train", network="dense")
-    ref = core._network(core.substeps.initial)
+    ref = core.networks.lookup(core.substeps.initial)
     model = StiffnessModel(core.n_inv, core.params, core.phasor, (ref[0], ref[1]))
     n = core.n_inv
     _, w = np.linalg.eig(model._jac(model.y_ref[None])[0])

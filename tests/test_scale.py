@@ -8,10 +8,12 @@ import pytest
 from pettingzoo.test import parallel_api_test
 
 from mg_envs import microgrid_v0
-from mg_envs.core import SPARSE_MIN_INVERTERS, MicrogridCore, fastest_eigenvalue, fastest_eigenvalue_sparse
+from mg_envs.sim.networks import SPARSE_MIN_INVERTERS
+from mg_envs.sim.core import MicrogridCore
+from mg_envs.sim.substep import fastest_eigenvalue, fastest_eigenvalue_sparse
 from mg_envs.grids.grid_io import load_grid, shipped_grids
 from mg_envs.grids.network import energized_buses, reduce_network
-from mg_envs.physics import HAVE_NUMBA
+from mg_envs.sim.physics import HAVE_NUMBA
 from mg_envs.grids.sparse_network import sparse_network
 from mg_envs.grids.synthetic import synthetic_grid
 
@@ -212,7 +214,7 @@ def test_sparse_rows_are_bit_identical_alone_and_in_batches(rows):
 def test_probe_keeps_the_paper_substeps_and_refines_a_lossy_grid():
     """The eigenvalue rule's n_sub on the paper grid passes the probe (unchanged: 23 and 36
     substeps of load_step); on a lossy synthetic grid the probe adds substeps to the rule's."""
-    from mg_envs.core import PROBE_TOL_V, substep_for
+    from mg_envs.sim.substep import PROBE_TOL_V, substep_for
 
     for preset, n_sub in (("paper", 23), ("stressed", 35)):
         core = MicrogridCore(1, scenario="load_step", preset=preset)
@@ -289,7 +291,7 @@ def test_the_extra_edges_of_a_large_graph_are_uniform_over_the_missing_pairs():
 
 @needs_numba
 def test_auto_network_keeps_every_shipped_grid_and_builds_few_inverters_on_many_buses_by_a_sparse_lu():
-    from mg_envs.core import auto_network
+    from mg_envs.sim.networks import auto_network
     from mg_envs.grids.grid import Grid, Line
     from mg_envs.grids.network import (
         DENSE_SOLVE_MAX_BUSES, admittance_matrix, kron_reduce, load_admittances, reduce_network,

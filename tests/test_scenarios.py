@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from mg_envs import microgrid_v0
-from mg_envs.core import MicrogridCore
+from mg_envs.sim.core import MicrogridCore
 from mg_envs.grids.grid import adjacency_from_edges
 from mg_envs.grids.grid_io import load_grid
 from mg_envs.grids.network import laplacian
@@ -346,7 +346,7 @@ def test_a_load_event_may_sit_at_any_bus_even_an_inverter_bus():
     """A load may change at any bus. Bus 8 holds inverter 5 and no load on the paper grid; a
     load switched on there is drawn by the network: the inverters' total P rises by about its
     rating (lossless lines, voltages near V_ref)."""
-    from mg_envs.core import MicrogridCore
+    from mg_envs.sim.core import MicrogridCore
 
     sc = {"name": "bus8", "duration_s": 20.0, "initial": {"loads": {"default": "base"}},
           "events": [{"t_s": 10.0, "kind": "load", "buses": [8], "level": {"p_w": 2000.0, "q_var": 0.0}}]}

@@ -95,7 +95,7 @@ def test_vector_seed_lists_follow_gymnasium():
 
 
 def test_core_entropy_seeds_refuse_none_inside_by_name():
-    from mg_envs.core import MicrogridCore
+    from mg_envs.sim.core import MicrogridCore
 
     core = MicrogridCore(1)
     with pytest.raises(ValueError, match=r"reset\(seed=\.\.\.\) for row 0 \[1\]: seed=None inside a sequence"):
@@ -300,7 +300,7 @@ def test_pettingzoos_api_test_passes_on_the_aec_form_with_a_trip_after_a_refused
 
 # --------------------------------------------------------------------------- edges in either order
 def _voltages(scenario, grid=None, steps=80):
-    from mg_envs.core import MicrogridCore
+    from mg_envs.sim.core import MicrogridCore
 
     core = MicrogridCore(1, scenario=scenario, grid=grid)
     core.reset_row(0, seed=0)

@@ -15,7 +15,7 @@ import mg_envs  # noqa: E402
 from agents.shared_vec_env import SharedPolicyVecEnv  # noqa: E402
 from agents.train import TrainArgs, check_args, deployable_actor, make_env, make_model, train  # noqa: E402
 from mg_envs import microgrid_v0  # noqa: E402
-from mg_envs.observation import OBS_DIM  # noqa: E402
+from mg_envs.sim.observation import OBS_DIM  # noqa: E402
 
 N = 5  # inverters of the paper's grid
 

@@ -51,7 +51,7 @@ def _case_id(case) -> str:
 
 def trajectory_hash(grid: str, scenario: str, preset: str, physics: str, n_envs: int) -> str:
     """sha256 of the exact bytes of (state, observation, reward) over STEPS steps of the core."""
-    from mg_envs.core import MicrogridCore
+    from mg_envs.sim.core import MicrogridCore
 
     kw = {} if preset == "default" else {"preset": preset}
     core = MicrogridCore(n_envs, scenario=scenario, grid=grid, physics=physics, **kw)
@@ -83,7 +83,7 @@ def test_the_trajectory_is_bit_identical_to_the_recorded_one(case, recorded):
 
 
 def test_the_hash_sees_a_change_in_the_last_bit():
-    from mg_envs.core import MicrogridCore
+    from mg_envs.sim.core import MicrogridCore
 
     core = MicrogridCore(1, scenario="load_step")
     core.reset_rows([0], [11])

@@ -11,7 +11,7 @@ pivoting that prefers the diagonal, no equilibration) as
 
 which is the same linear map as ``Y_red E`` (exact for constant-impedance loads; round-off
 only). The permutations are folded into ``Y_kl`` and ``Y_lk`` when the network is built, so the
-kernels (:mod:`mg_envs._sparse_kernel`) do two sparse products and two triangular solves.
+kernels (:mod:`mg_envs.sim.sparse_kernels`) do two sparse products and two triangular solves.
 
 All matrices are packed into one int64 array (CSR pointers and column indices) and one float64
 array (real and imaginary parts), with a table of offsets, so that a numba kernel takes three

@@ -25,7 +25,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mg_envs.droop_law import frequency_law, voltage_law
+from mg_envs.sim.droop_law import frequency_law, voltage_law
 
 PHYSICS = ("phasor", "paper")
 
@@ -128,9 +128,9 @@ def rk4_step_numpy(zr, zi, omega, v, u, g, b, params: DroopParams, dt_s: float, 
 
 
 try:  # numba is a core dependency, but the numpy path keeps working without it
-    from mg_envs._kernel import rk4_kernel_blocks as _rk4_blocks
-    from mg_envs._kernel import rk4_kernel_blocks_parallel as _rk4_blocks_parallel
-    from mg_envs._kernel import rk4_kernel_rows as _rk4_rows
+    from mg_envs.sim.kernels import rk4_kernel_blocks as _rk4_blocks
+    from mg_envs.sim.kernels import rk4_kernel_blocks_parallel as _rk4_blocks_parallel
+    from mg_envs.sim.kernels import rk4_kernel_rows as _rk4_rows
 
     HAVE_NUMBA = True
 except ImportError:  # pragma: no cover - exercised only where numba is missing
@@ -186,3 +186,61 @@ def rk4_step_into(zr, zi, omega, v, u, g, b, par, dt_s, n_sub, phasor, p_out, q_
     kernel(*st, np.ascontiguousarray(u.T), g_t, b_t, par, float(dt_s), int(n_sub), bool(phasor), p_t, q_t)
     for dst, src in zip((zr, zi, omega, v, p_out, q_out), (*st, p_t, q_t)):
         dst[...] = src.T
+
+
+# ---------------------------------------------------------------- the sparse network's kernels
+#: The parallel sparse kernel is used when rows * inverters reaches this (threads pay off).
+SPARSE_PARALLEL_MIN_WORK = 2048
+
+
+def chunk_width(rows: int, widest: int) -> int:
+    """Rows per chunk of the sparse kernel for ``rows`` rows per thread: widths 1, 2 and 4 are
+    compiled with a literal width (31, 25 and 21 ns per inverter and evaluation), wider chunks
+    vectorise better still (13 ns at 32 rows); the rows beyond a multiple of 4 or 2 run in
+    narrower literal chunks (:func:`mg_envs.sim.sparse_kernels.step_rows`)."""
+    if rows >= 8:
+        return min(widest, rows)
+    return 4 if rows >= 4 else (2 if rows >= 2 else 1)
+
+
+def numba_threads() -> int:
+    """Threads the parallel numba kernels use."""
+    import numba
+
+    return int(numba.get_num_threads())
+
+
+def rk4_step_sparse(zr, zi, omega, v, u, groups, par, dt_s: float, n_sub: int, phasor: bool, p_out, q_out,
+                    only: np.ndarray | None = None) -> None:
+    """The numba RK4 on factored sparse networks, in place, like :func:`rk4_step_into`.
+
+    ``groups`` lists (network, rows) pairs, each network a :class:`mg_envs.grids.sparse_network.SparseNetwork`
+    and its rows an int64 index array (:meth:`mg_envs.sim.networks.RowNetworks.groups`); with
+    ``only`` just those of the rows. Groups of enough rows run on all threads
+    (:data:`SPARSE_PARALLEL_MIN_WORK`), in chunks of :func:`chunk_width` rows.
+    """
+    from mg_envs.sim.sparse_kernels import CHUNK, step_rows
+
+    threads = max(1, numba_threads())
+    n_inv = v.shape[1]
+    for net, rows in groups:
+        if only is not None:
+            rows = np.intersect1d(rows, only).astype(np.int64)
+            if not rows.size:
+                continue
+        parallel = rows.size >= 2 and rows.size * n_inv >= SPARSE_PARALLEL_MIN_WORK and threads > 1
+        share = -(-rows.size // threads) if parallel else rows.size
+        step_rows(zr, zi, omega, v, u, rows, net.ints, net.vals, net.meta, net.n_int, par, dt_s, n_sub, phasor,
+                  p_out, q_out, chunk_width(share, CHUNK), parallel)
+
+
+def sparse_bus_powers(zr, zi, omega, v, u, nets, rows, par, phasor: bool, p_out, q_out) -> None:
+    """P, Q (W, var) of ``rows`` on their sparse networks ``nets[r]`` into ``p_out``, ``q_out``
+    (each row evaluated alone; the state is left as it is)."""
+    from mg_envs.sim.sparse_kernels import evaluate
+
+    first, rates = np.zeros(1, dtype=np.int64), np.empty((3, 1, v.shape[1]))
+    for r in rows:  # row r as a one-row state
+        net, one = nets[r], slice(r, r + 1)
+        evaluate(zr[one], zi[one], omega[one], v[one], u[one], first, net.ints, net.vals, net.meta, net.n_int,
+                 par, phasor, p_out[one], q_out[one], rates)

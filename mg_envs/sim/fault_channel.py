@@ -1,4 +1,4 @@
-"""The run-time fault models of a :class:`mg_envs.core.MicrogridCore`: noisy, late measurements,
+"""The run-time fault models of a :class:`mg_envs.sim.core.MicrogridCore`: noisy, late measurements,
 a lossy, late communication channel and tripped inverters.
 
 Used only when the scenario has faults (:func:`mg_envs.scenarios.faults.has_faults`); without them the
@@ -32,7 +32,7 @@ from __future__ import annotations
 import numpy as np
 
 from mg_envs.scenarios.faults import FaultSpec
-from mg_envs.observation import OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR
+from mg_envs.sim.observation import OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR
 
 #: The most memory the channel's buffers may take (bytes); more is refused at construction.
 MAX_CHANNEL_BYTES = 2 * 10**9

@@ -1,77 +1,41 @@
-"""The batched environment logic behind all three faces (PettingZoo, Gymnasium, vector env).
+"""The batched simulator behind all three faces (PettingZoo, Gymnasium, vector env): state and stepping.
 
 A face only converts between its library's API and these arrays: the dynamics, events,
-observation, reward and termination are computed here once, for ``n_envs`` rows at a time.
+observation, reward and termination are computed here once, for ``n_envs`` rows at a time. The
+core holds the state and steps it; the network in force in each row is :mod:`mg_envs.sim.networks`,
+each row's episode bookkeeping (its scenario draw, next event, end) :mod:`mg_envs.sim.rows`, its
+substep count :mod:`mg_envs.sim.row_substeps`, the fault models :mod:`mg_envs.sim.fault_channel`.
 """
 
 from __future__ import annotations
 
 import math
-from collections import OrderedDict
 
 import numpy as np
 
-from mg_envs.actions import REAL_KINDS, check_entropy, joint_actions
 from mg_envs.errors import ActionError, did_you_mean
-from mg_envs.fault_channel import FaultRuntime
-from mg_envs.scenarios.schedule import (
-    CompiledScenario, NetworkConfig, apply_event, compile_scenario, effective_adjacency,
-)
-from mg_envs.scenarios.faults import has_faults, may_trip
-from mg_envs.grids.network import laplacian, reduce_network, reduce_without
 from mg_envs.grids.grid import Grid
 from mg_envs.grids.grid_io import load_grid
-from mg_envs.grids.sparse_network import SparseNetwork, sparse_network
-from mg_envs.observation import OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR, ObservationSpec
-from mg_envs.reward import RewardWeights, reward
-from mg_envs.physics import HAVE_NUMBA, PHYSICS, DroopParams, bus_powers, pack_params, rk4_step, rk4_step_into
 from mg_envs.grids.presets import Preset, get_preset
+from mg_envs.scenarios.faults import has_faults, may_trip
 from mg_envs.scenarios.scenario import Scenario
+from mg_envs.scenarios.schedule import CompiledScenario, NetworkConfig, apply_event, compile_scenario
 from mg_envs.scenarios.shipped import load_scenario
-from mg_envs.scenarios.sampling import sample_scenario
-from mg_envs.validate import MAX_SUBSTEPS, check_core_keywords, checked_substeps, substep_count
-from mg_envs.substep import (  # noqa: F401 - the substep constants are part of core's documented API
-    DEFAULT_MAX_SUBSTEP_S, PROBE_STEPS, PROBE_TOL_V, STIFFNESS_STEP, VOLTAGE_SCALE_V, fastest_eigenvalue,
-    fastest_eigenvalue_sparse, refine_substep, substep_for,
+from mg_envs.sim import rows as row_book
+from mg_envs.sim.actions import REAL_KINDS, check_entropy, joint_actions
+from mg_envs.sim.fault_channel import FaultRuntime
+from mg_envs.sim.networks import NETWORKS, RowNetworks, auto_network
+from mg_envs.sim.observation import (
+    OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR, ObservationSpec, observe_numpy,
 )
-from mg_envs.row_substeps import RowSubsteps
-
-_CACHE_SIZE = 512
-#: ``network="auto"`` uses the sparse factored network from this many inverters on, the dense
-#: Kron-reduced matrix below (measured crossover, docs/model.md and docs/performance.md).
-SPARSE_MIN_INVERTERS = 10
-NETWORKS = ("auto", "dense", "sparse")
-#: The parallel sparse kernel is used when rows * inverters reaches this (threads pay off).
-SPARSE_PARALLEL_MIN_WORK = 2048
-
-
-def auto_network(n_inverters: int, sparse_possible: bool) -> str:
-    """The network ``network="auto"`` picks: ``"sparse"`` for :data:`SPARSE_MIN_INVERTERS` inverters
-    or more when the sparse kernels can run it (numba, not the numpy backend, no inverter trips),
-    ``"dense"`` otherwise, whatever the buses. The buses decide how the dense network is built: on
-    more than :data:`mg_envs.grids.network.DENSE_SOLVE_MAX_BUSES` buses by a sparse LU, O(nnz n_inv) per
-    configuration instead of O(n_buses^3), so a grid of few inverters on many buses builds fast and
-    steps its small n_inv x n_inv network (the sparse network would step it far slower: every
-    evaluation runs over all its buses). Every shipped grid keeps the network it had: the paper grid
-    and small6 dense, cigre_lv, ieee33, cigre_mv sparse."""
-    return "sparse" if n_inverters >= SPARSE_MIN_INVERTERS and sparse_possible else "dense"
-
-
-def chunk_width(rows: int, widest: int) -> int:
-    """Rows per chunk of the sparse kernel for ``rows`` rows per thread: widths 1, 2 and 4 are
-    compiled with a literal width (31, 25 and 21 ns per inverter and evaluation), wider chunks
-    vectorise better still (13 ns at 32 rows); the rows beyond a multiple of 4 or 2 run in
-    narrower literal chunks (:func:`mg_envs._sparse_kernel.step_rows`)."""
-    if rows >= 8:
-        return min(widest, rows)
-    return 4 if rows >= 4 else (2 if rows >= 2 else 1)
-
-
-def numba_threads() -> int:
-    """Threads the parallel numba kernels use."""
-    import numba
-
-    return int(numba.get_num_threads())
+from mg_envs.sim.physics import (
+    HAVE_NUMBA, PHYSICS, DroopParams, bus_powers, pack_params, rk4_step, rk4_step_into, rk4_step_sparse,
+    sparse_bus_powers,
+)
+from mg_envs.sim.reward import RewardWeights, reward
+from mg_envs.sim.row_substeps import RowSubsteps
+from mg_envs.sim.substep import fastest_eigenvalue, fastest_eigenvalue_sparse, refine_substep, substep_for
+from mg_envs.validate import MAX_SUBSTEPS, check_core_keywords, checked_substeps, substep_count
 
 
 class MicrogridCore:
@@ -89,12 +53,12 @@ class MicrogridCore:
         reward_weights: a dict or :class:`RewardWeights`.
         u_max_frac: action scale as a fraction of V_ref (default: the preset's, 0.1).
         max_substep_s: upper bound of the RK4 substep (s), or ``"auto"`` (default): chosen from
-            the stiffness of the grid and preset and checked by a probe run (:mod:`mg_envs.substep`).
+            the stiffness of the grid and preset and checked by a probe run (:mod:`mg_envs.sim.substep`).
         backend: ``"auto"``, ``"numba"`` or ``"numpy"``.
         network: ``"dense"`` (the Kron-reduced n x n matrix), ``"sparse"`` (the sparse LU of the
             internal buses, O(nnz) per evaluation; needs numba) or ``"auto"`` (default): sparse
-            from :data:`SPARSE_MIN_INVERTERS` inverters on when numba is available, dense below,
-            built by a sparse LU on large grids (:func:`auto_network`). In sparse
+            from :data:`mg_envs.sim.networks.SPARSE_MIN_INVERTERS` inverters on when numba is available,
+            dense below, built by a sparse LU on large grids (:func:`mg_envs.sim.networks.auto_network`). In sparse
             mode ``g``, ``b``, ``g_t``, ``b_t`` are None and ``nets[r]`` holds row r's network.
     """
 
@@ -128,7 +92,7 @@ class MicrogridCore:
         self.backend = backend
         self.weights = RewardWeights.from_any(reward_weights)
         n = self.n_inv = self.grid.n_inverters
-        trips = may_trip(self.scenario)  # a tripped inverter's network is reduced densely (mg_envs.grids.network.reduce_without)
+        trips = may_trip(self.scenario)  # a tripped inverter's network is dense (grids.network.reduce_without)
         if network == "auto":
             network = auto_network(n, HAVE_NUMBA and backend != "numpy" and not trips)
         elif network == "sparse" and trips:
@@ -149,12 +113,14 @@ class MicrogridCore:
         self.dt = self.scenario.control_period_s
         self._fixed = None if self.scenario.random is not None else compile_scenario(self.scenario, self.grid, self.preset)
         base = self._fixed or compile_scenario(self.scenario, self.grid, self.preset)  # validates a random base too
+        #: the configuration in force in every row and the network arrays built from it
+        self.networks = RowNetworks(self.grid, self.n_envs, self.sparse, self.v_nominal)
         auto = max_substep_s == "auto"
         if auto:
             if self.sparse:
-                lam = fastest_eigenvalue_sparse(self._network_raw(base.initial)[0], self.params, self.phasor)
+                lam = fastest_eigenvalue_sparse(self.networks.build(base.initial)[0], self.params, self.phasor)
             else:
-                g, b = self._network_raw(base.initial)[:2]  # (a trip at t = 0 adds the bus map)
+                g, b = self.networks.build(base.initial)[:2]  # (a trip at t = 0 adds the bus map)
                 lam = fastest_eigenvalue(g, b, self.params, self.phasor)
             self.fastest_eigenvalue = lam
             max_substep_s = substep_for(lam, float(np.max(self.v_ref)))
@@ -170,7 +136,6 @@ class MicrogridCore:
                 )
             max_cycles = max_episode_steps
         self.max_cycles = max_cycles
-        self._network_cache: OrderedDict[bytes, tuple] = OrderedDict()
         shape = (self.n_envs, n)
         # the state (zr, zi, omega, v, p, q) as views of one block, so that a step saves its start in
         # one copy (the numba kernels step in place; the numpy backend's step returns new arrays)
@@ -180,29 +145,11 @@ class MicrogridCore:
         self.v[:] = self.v_ref
         self.u = np.zeros(shape)
         self.u_prev = np.zeros(shape)
-        if self.sparse:
-            self.g = self.b = self.g_t = self.b_t = None
-        else:
-            self.g = np.zeros((self.n_envs, n, n))
-            self.b = np.zeros((self.n_envs, n, n))
-            # the same admittances with rows innermost, as the SIMD kernels read them
-            self.g_t = np.zeros((n, n, self.n_envs))
-            self.b_t = np.zeros((n, n, self.n_envs))
-        self.nets: list[SparseNetwork | None] = [None] * self.n_envs
-        self._groups: list[tuple[SparseNetwork, np.ndarray]] | None = None
-        # communication neighbours as padded lists (sparse mode's post-step kernel)
-        self.nbr = np.full((self.n_envs, n, 1), -1, dtype=np.int64)
-        self._no_lists = np.empty((self.n_envs, n, 0), dtype=np.int64)
-        self.adjacency = np.zeros((self.n_envs, n, n))
-        self.lap = np.zeros((self.n_envs, n, n))
         if has_faults(self.scenario):
             self.faults = FaultRuntime(self)
-        self.degree = np.zeros(shape)
         self.steps = np.zeros(self.n_envs, dtype=np.int64)
         self.clip_total = np.zeros(shape, dtype=np.int64)
         self.compiled: list[CompiledScenario | None] = [None] * self.n_envs
-        self.config: list[NetworkConfig | None] = [None] * self.n_envs
-        self.dropped: list[tuple[int, ...]] = [()] * self.n_envs
         self.rngs: list[np.random.Generator] = [np.random.default_rng() for _ in range(self.n_envs)]
         self.needs_reset = np.ones(self.n_envs, dtype=bool)
         self.failure: list[str | None] = [None] * self.n_envs
@@ -210,7 +157,7 @@ class MicrogridCore:
         self.band_lo = np.full(self.n_envs, -np.inf)
         self.band_hi = np.full(self.n_envs, np.inf)
         # the next step index at which a row has events (a large number when none is left)
-        self.next_event = np.full(self.n_envs, np.iinfo(np.int64).max, dtype=np.int64)
+        self.next_event = np.full(self.n_envs, row_book.NO_EVENT, dtype=np.int64)
         # numba post-step kernel (observation, reward, failure in one call) unless backend="numpy"
         self._fast = HAVE_NUMBA and backend != "numpy"
         self._last_obs: np.ndarray | None = None
@@ -225,10 +172,10 @@ class MicrogridCore:
             checked_substeps(self.n_sub, self.dt, self.fastest_eigenvalue)
         #: RK4 substeps of each row (n_envs,): ``n_sub``, or more while the row's network is stiffer
         #: than the one n_sub was sized for (set at every network change: an event, a trip or
-        #: reconnection, a configuration drawn at reset; :func:`mg_envs.substep.substeps_after_change`).
+        #: reconnection, a configuration drawn at reset; :func:`mg_envs.sim.substep.substeps_after_change`).
         #: A row that would need more than MAX_SUBSTEPS is not stepped: its episode ends with the reason.
         self.substeps = RowSubsteps(self.n_envs, self.n_sub, self.dt, self.params, self.phasor, self.sparse,
-                                    float(np.max(self.v_ref)), self._network, base.initial,
+                                    float(np.max(self.v_ref)), self.networks.lookup, base.initial,
                                     self.fastest_eigenvalue if auto else None)
         self.row_sub = self.substeps.row_sub
         # the state at the start of the step (zr, zi, omega, v, p, q), restored in a row that diverged
@@ -251,93 +198,24 @@ class MicrogridCore:
     def agents(self) -> tuple[str, ...]:
         return self.grid.agents
 
-    def _network_raw(self, config: NetworkConfig):
-        if config.active is not None:  # tripped inverters (dense only, see __init__)
-            return reduce_without(self.grid, config.line_closed, config.load_p_w, config.load_q_var,
-                                  config.active, self.v_nominal)
-        if self.sparse:
-            net = sparse_network(self.grid, config.line_closed, config.load_p_w, config.load_q_var, self.v_nominal)
-            return net, net.dropped_buses
-        red = reduce_network(self.grid, config.line_closed, config.load_p_w, config.load_q_var, self.v_nominal)
-        return np.ascontiguousarray(red.y_red.real), np.ascontiguousarray(red.y_red.imag), red.dropped_buses
-
-    def _network(self, config: NetworkConfig):
-        key = config.network_key()
-        hit = self._network_cache.get(key)
-        if hit is None:
-            hit = self._network_raw(config)
-            self._network_cache[key] = hit
-            if len(self._network_cache) > _CACHE_SIZE:
-                self._network_cache.popitem(last=False)
-        else:
-            self._network_cache.move_to_end(key)
-        return hit
+    # the configuration in force, per row (held by self.networks; see RowNetworks for shapes)
+    g = property(lambda self: self.networks.g, doc="(n_envs, n_inv, n_inv) conductances G (S); None when sparse")
+    b = property(lambda self: self.networks.b, doc="(n_envs, n_inv, n_inv) susceptances B (S); None when sparse")
+    g_t = property(lambda self: self.networks.g_t, doc="G with rows innermost, (n_inv, n_inv, n_envs)")
+    b_t = property(lambda self: self.networks.b_t, doc="B with rows innermost, (n_inv, n_inv, n_envs)")
+    nets = property(lambda self: self.networks.nets, doc="each row's SparseNetwork (sparse mode)")
+    adjacency = property(lambda self: self.networks.adjacency, doc="(n_envs, n_inv, n_inv) communication graph")
+    lap = property(lambda self: self.networks.lap, doc="(n_envs, n_inv, n_inv) its Laplacian")
+    degree = property(lambda self: self.networks.degree, doc="(n_envs, n_inv) neighbours per inverter")
+    config = property(lambda self: self.networks.config, doc="each row's NetworkConfig in force")
+    dropped = property(lambda self: self.networks.dropped, doc="each row's buses cut off from every inverter")
 
     def _set_config(self, rows, config: NetworkConfig) -> None:
         """Give ``rows`` (an index or an index array) the network configuration ``config``."""
-        hit = self._network(config)
-        dropped = hit[-1]
-        adjacency = config.adjacency if config.active is None else effective_adjacency(config)
-        for r in np.atleast_1d(rows):
-            self.config[r] = config
-            self.dropped[r] = dropped
-        if self.sparse:
-            for r in np.atleast_1d(rows):
-                self.nets[r] = hit[0]
-            self._groups = None
-            self._set_neighbours(rows, adjacency)
-        else:
-            g, b = hit[0], hit[1]
-            self.g[rows] = g
-            self.b[rows] = b
-            self.g_t[:, :, rows] = g[..., None] if np.ndim(rows) else g
-            self.b_t[:, :, rows] = b[..., None] if np.ndim(rows) else b
-        self.adjacency[rows] = adjacency
-        self.lap[rows] = laplacian(adjacency)
-        self.degree[rows] = adjacency.sum(axis=1)
+        hit = self.networks.assign(rows, config)
         if self.faults is not None:
             self.faults.set_config(rows, config, hit)
         self.substeps.adapt(rows, config, hit)
-
-    def _set_neighbours(self, rows, adjacency: np.ndarray) -> None:
-        """Write the communication graph ``adjacency`` (n_inv, n_inv) of ``rows`` as neighbour lists
-        into ``self.nbr`` (n_envs, n_inv, max degree), padded with -1 (the sparse post-step's input)."""
-        deg = int(adjacency.sum(axis=1).max()) if adjacency.size else 0
-        if deg > self.nbr.shape[2]:
-            grown = np.full((self.n_envs, self.n_inv, deg), -1, dtype=np.int64)
-            grown[:, :, :self.nbr.shape[2]] = self.nbr
-            self.nbr = grown
-        lists = np.full((self.n_inv, self.nbr.shape[2]), -1, dtype=np.int64)
-        for i in range(self.n_inv):
-            js = np.flatnonzero(adjacency[i])
-            lists[i, :js.size] = js
-        self.nbr[rows] = lists
-
-    def network_groups(self) -> list[tuple[SparseNetwork, np.ndarray]]:
-        """Sparse mode: (network, rows that share it) pairs, rebuilt after a configuration change."""
-        if self._groups is None:
-            by_id: dict[int, tuple[SparseNetwork, list[int]]] = {}
-            for r, net in enumerate(self.nets):
-                if net is not None:
-                    by_id.setdefault(id(net), (net, []))[1].append(r)
-            self._groups = [(net, np.array(rows, dtype=np.int64)) for net, rows in by_id.values()]
-        return self._groups
-
-    def _rk4_sparse(self, only: np.ndarray | None = None, n_sub: int | None = None) -> None:
-        """Sparse RK4 of every row (or of the rows ``only``, with ``n_sub`` substeps)."""
-        from mg_envs._sparse_kernel import CHUNK, step_rows
-
-        threads = max(1, numba_threads())
-        for net, rows in self.network_groups():
-            if only is not None:
-                rows = np.intersect1d(rows, only).astype(np.int64)
-                if not rows.size:
-                    continue
-            parallel = rows.size >= 2 and rows.size * self.n_inv >= SPARSE_PARALLEL_MIN_WORK and threads > 1
-            share = -(-rows.size // threads) if parallel else rows.size
-            step_rows(self.zr, self.zi, self.omega, self.v, self.u, rows, net.ints, net.vals, net.meta, net.n_int,
-                      self._par, self.dt, self.n_sub if n_sub is None else n_sub, self.phasor, self.p, self.q,
-                      chunk_width(share, CHUNK), parallel)
 
     # ------------------------------------------------------------------ reset / step
     def seed_row(self, r: int, seed) -> None:
@@ -361,12 +239,7 @@ class MicrogridCore:
         for r, seed in zip(rows.tolist(), seeds):
             if seed is not None:
                 self.seed_row(r, seed)
-            if self._fixed is not None:
-                compiled = self._fixed
-            else:
-                salt = self.scenario.random.salt
-                draw = np.random.default_rng([salt, int(self.rngs[r].integers(0, 2**63 - 1))])
-                compiled = compile_scenario(sample_scenario(self.scenario, self.grid, draw), self.grid, self.preset)
+            compiled = row_book.episode_scenario(self.scenario, self.grid, self.preset, self._fixed, self.rngs[r])
             groups.setdefault(id(compiled), (compiled, []))[1].append(r)
         for compiled, members in groups.values():
             for r in members:
@@ -384,8 +257,7 @@ class MicrogridCore:
                 self.v[idx] = self.v_ref
             band = sc.failure_band_frac
             self.band_lo[idx], self.band_hi[idx] = (-np.inf, np.inf) if band is None else band
-            first = min(compiled.events_by_step, default=np.iinfo(np.int64).max)
-            self.next_event[idx] = first
+            self.next_event[idx] = row_book.next_event_step(compiled)
             for r in members:
                 labels[r] = list(compiled.initial_labels)
                 self.failure[r] = None
@@ -398,13 +270,8 @@ class MicrogridCore:
         self.clip_total[rows] = 0
         self.needs_reset[rows] = False
         if self.sparse:
-            from mg_envs._sparse_kernel import evaluate
-
-            first, rates = np.zeros(1, dtype=np.int64), np.empty((3, 1, self.n_inv))
-            for r in rows.tolist():  # row r as a one-row state
-                net, one = self.nets[r], slice(r, r + 1)
-                evaluate(self.zr[one], self.zi[one], self.omega[one], self.v[one], self.u[one], first, net.ints,
-                         net.vals, net.meta, net.n_int, self._par, self.phasor, self.p[one], self.q[one], rates)
+            sparse_bus_powers(self.zr, self.zi, self.omega, self.v, self.u, self.networks.nets, rows.tolist(),
+                              self._par, self.phasor, self.p, self.q)
         else:
             p, q = bus_powers(self.zr[rows], self.zi[rows], self.v[rows], self.g[rows], self.b[rows])
             self.p[rows] = p
@@ -462,8 +329,7 @@ class MicrogridCore:
                 config = apply_event(config, ev, self.grid, self.preset)
                 fired.append(ev.label)
             self._set_config(np.array(members), config)
-            later = [k for k in self.compiled[r0].events_by_step if k > self.steps[r0]]
-            self.next_event[members] = min(later) if later else np.iinfo(np.int64).max
+            self.next_event[members] = row_book.next_event_step(self.compiled[r0], int(self.steps[r0]))
             for r in members:
                 events[r] = list(fired)
         if self.substeps.pending:  # the networks the events moved rows to
@@ -476,7 +342,8 @@ class MicrogridCore:
             for k, a in enumerate((self.zr, self.zi, self.omega, self.v, self.p, self.q)):
                 self._pre[k] = a
         if self.sparse:
-            self._rk4_sparse()
+            rk4_step_sparse(self.zr, self.zi, self.omega, self.v, self.u, self.networks.groups(), self._par,
+                            self.dt, self.n_sub, self.phasor, self.p, self.q)
         elif self._fast:
             rk4_step_into(self.zr, self.zi, self.omega, self.v, self.u, self.g, self.b, self._par,
                           self.dt, self.n_sub, self.phasor, self.p, self.q, self.g_t, self.b_t)
@@ -523,7 +390,8 @@ class MicrogridCore:
             if n > MAX_SUBSTEPS:
                 continue
             if self.sparse:
-                self._rk4_sparse(sel, n)
+                rk4_step_sparse(self.zr, self.zi, self.omega, self.v, self.u, self.networks.groups(), self._par,
+                                self.dt, n, self.phasor, self.p, self.q, only=sel)
                 continue
             zr, zi, om, v = (np.ascontiguousarray(a[sel]) for a in (self.zr, self.zi, self.omega, self.v))
             u, g, b = (np.ascontiguousarray(a[sel]) for a in (self.u, self.g, self.b))
@@ -542,11 +410,7 @@ class MicrogridCore:
         stay finite (in place on ``terminated`` and ``failures``)."""
         for r in np.flatnonzero(self.row_sub > MAX_SUBSTEPS).tolist():
             terminated[r] = True
-            need = (f"needs {self.row_sub[r]:.3g} RK4 substeps" if self.row_sub[r] < 2**62 else
-                    "has a stiffness that could not be estimated: it would need an unknown number of RK4 substeps")
-            failures[r] = (f"the network in force {need} per control step of {self.dt:g} s (more than "
-                           f"{MAX_SUBSTEPS}): it is too stiff to simulate, so the episode ends; the infos hold "
-                           "the state at the start of the step")
+            failures[r] = row_book.too_stiff_reason(self.row_sub[r], self.dt)
         rows = np.flatnonzero(terminated)
         state = (self.zr, self.zi, self.omega, self.v, self.p, self.q)
         bad = rows[~np.all([np.isfinite(a[rows]).all(axis=1) for a in state], axis=0)] if rows.size else rows
@@ -554,13 +418,12 @@ class MicrogridCore:
             for k, a in enumerate(state):
                 a[bad] = self._pre[k, bad]
             for r in bad.tolist():
-                failures[r] = (failures[r] or "non-finite state (the simulation diverged)") + \
-                    "; the infos hold the state at the start of the step"
+                failures[r] = (failures[r] or row_book.DIVERGED) + row_book.KEPT_START
             self._last_obs = self._post_step_numba()[0] if self._fast else None
 
     def _post_step_numba(self):
-        """(obs, reward, (L V), bad codes) from the numba kernel (see :func:`mg_envs._kernel.post_step`)."""
-        from mg_envs._kernel import post_step
+        """(obs, reward, (L V), bad codes) from the numba kernel (see :func:`mg_envs.sim.kernels.post_step`)."""
+        from mg_envs.sim.kernels import post_step
 
         nb, n = self.v.shape
         obs = np.empty((nb, n, OBS_DIM), dtype=np.float32)
@@ -568,41 +431,25 @@ class MicrogridCore:
         lv = np.empty((nb, n))
         bad = np.empty(nb, dtype=np.int8)
         # the sparse network reads neighbour lists; the dense one the adjacency (empty lists)
-        lists = self.nbr if self.sparse else self._no_lists
-        post_step(self.v, self.p, self.q, self.omega, self.u, self.u_prev, self.adjacency, lists, self.degree,
+        net = self.networks
+        post_step(self.v, self.p, self.q, self.omega, self.u, self.u_prev, net.adjacency, net.neighbour_lists(), net.degree,
                   self.params.n_v_per_var, self.v_ref, self.u_max, self._post_consts,
                   self.band_lo, self.band_hi, obs, rew, lv, bad)
         return obs, rew, lv, bad
 
     def _reasons(self, bad: np.ndarray) -> list[str | None]:
-        reasons: list[str | None] = [None] * self.n_envs
-        for r in np.flatnonzero(bad).tolist():
-            reasons[r] = self._reason(r, bool(bad[r] == 1))
-        return reasons
-
-    def _reason(self, r: int, nonfinite: bool) -> str:
-        if nonfinite:
-            return "non-finite state (the simulation diverged)"
-        ratio = self.v[r] / self.v_ref
-        i = int(np.flatnonzero((ratio < self.band_lo[r]) | (ratio > self.band_hi[r]))[0])
-        return (f"voltage collapse: {self.agents[i]} at {self.v[r, i]:.2f} V is outside "
-                f"{self.band_lo[r]:g}-{self.band_hi[r]:g} x V_ref")
+        """Each row's reason from the post-step kernel's codes (:func:`mg_envs.sim.rows.kernel_reasons`)."""
+        return row_book.kernel_reasons(bad, self.agents, self.v, self.v_ref, self.band_lo, self.band_hi)
 
     def failures(self):
-        """(terminated (n_envs,), reasons) for non-finite states or voltages outside the failure band."""
-        finite = (np.isfinite(self.v).all(1) & np.isfinite(self.omega).all(1) & np.isfinite(self.p).all(1)
-                  & np.isfinite(self.q).all(1))
-        ratio = self.v / self.v_ref
-        out = (ratio < self.band_lo[:, None]) | (ratio > self.band_hi[:, None])
-        terminated = ~finite | out.any(axis=1)
-        reasons: list[str | None] = [None] * self.n_envs
-        for r in np.flatnonzero(terminated).tolist():
-            reasons[r] = self._reason(r, not finite[r])
-        return terminated, reasons
+        """(terminated (n_envs,), reasons) for non-finite states or voltages outside the failure band
+        (the numpy twin of the kernel's codes, :func:`mg_envs.sim.rows.failures`)."""
+        return row_book.failures(self.agents, self.v, self.omega, self.p, self.q, self.v_ref, self.band_lo,
+                                 self.band_hi)
 
     # ------------------------------------------------------------------ observation / info
     def observations(self) -> np.ndarray:
-        """(n_envs, n_inv, OBS_DIM) float32 observations (see :mod:`mg_envs.observation`).
+        """(n_envs, n_inv, OBS_DIM) float32 observations (see :mod:`mg_envs.sim.observation`).
 
         Computed by the numba post-step kernel (during ``step``, or here after a reset), or by the
         numpy reference :meth:`observations_numpy` when ``backend="numpy"``.
@@ -617,27 +464,9 @@ class MicrogridCore:
 
     def observations_numpy(self) -> np.ndarray:
         """The numpy reference of the observation (the kernel's twin; the tests compare them)."""
-        v = self.v
-        vs = 0.05 * self.v_ref
-        deg = self.degree
-        nbr_sum = np.einsum("bij,bj->bi", self.adjacency, v)
-        v_nbr = np.where(deg > 0, nbr_sum / np.maximum(deg, 1.0), v)
-        lv = deg * v - nbr_sum
-        nq = self.params.n_v_per_var * self.q
-        qs = np.einsum("bij,bj->bi", self.lap, nq)
-        obs = np.empty((self.n_envs, self.n_inv, OBS_DIM))
-        obs[..., 0] = (v - self.v_ref) / vs
-        obs[..., 1] = self.p / P_SCALE_W
-        obs[..., 2] = self.q / Q_SCALE_VAR
-        obs[..., 3] = self.omega / OMEGA_SCALE_RAD_S
-        obs[..., 4] = self.u / self.u_max
-        obs[..., 5] = (v_nbr - self.v_ref) / vs
-        obs[..., 6] = lv / vs
-        obs[..., 7] = qs / vs
-        obs[..., 8] = deg / max(1, self.n_inv - 1)
-        np.nan_to_num(obs, copy=False, nan=0.0, posinf=OBS_CLIP, neginf=-OBS_CLIP)
-        np.clip(obs, -OBS_CLIP, OBS_CLIP, out=obs)
-        return obs.astype(np.float32)
+        net = self.networks
+        return observe_numpy(self.v, self.p, self.q, self.omega, self.u, net.adjacency, net.lap, net.degree,
+                             self.params.n_v_per_var, self.v_ref, self.u_max)
 
     def time_s(self, r: int) -> float:
         return float(self.steps[r]) * self.dt

@@ -18,7 +18,7 @@ import math
 
 import numpy as np
 
-from mg_envs.physics import DroopParams, droop_rhs, pack_params
+from mg_envs.sim.physics import DroopParams, droop_rhs, pack_params
 from mg_envs.grids.presets import V_REF_PAPER_V
 from mg_envs.grids.sparse_network import SparseNetwork
 from mg_envs.validate import checked_substeps
@@ -66,7 +66,7 @@ def substep_for(lam: float, v_ref_v: float) -> float:
 def fastest_eigenvalue(g: np.ndarray, b: np.ndarray, params: DroopParams, phasor: bool) -> float:
     """|lambda|_max (1/s) of the droop dynamics linearised at the flat start (V = V_ref, theta = 0).
 
-    A central-difference Jacobian of :func:`mg_envs.physics.droop_rhs` in (theta, omega, V), its
+    A central-difference Jacobian of :func:`mg_envs.sim.physics.droop_rhs` in (theta, omega, V), its
     6 n perturbed states evaluated as one batch (:func:`fastest_eigenvalues` of one network).
     """
     return float(fastest_eigenvalues(g[None], b[None], params, phasor, central=True)[0])
@@ -81,7 +81,7 @@ def fastest_eigenvalues(g: np.ndarray, b: np.ndarray, params: DroopParams, phaso
 
 class StiffnessModel:
     """|lambda|_max (1/s) of many networks of one grid and preset, for the check of every network
-    change (:attr:`mg_envs.core.MicrogridCore.row_sub`).
+    change (:attr:`mg_envs.sim.core.MicrogridCore.row_sub`).
 
     At the flat start P and Q are linear in the network's G and B, and so is the Jacobian of the
     droop dynamics: J(G, B) = J_0 + sum_ij (G_ij J^G_ij + B_ij J^B_ij). The 2 n^2 + 1 matrices
@@ -141,7 +141,7 @@ class StiffnessModel:
 
 
 def jacobians(g: np.ndarray, b: np.ndarray, params: DroopParams, phasor: bool, central: bool) -> np.ndarray:
-    """(k, 3n, 3n) Jacobians in (theta, omega, V) of :func:`mg_envs.physics.droop_rhs` at the flat
+    """(k, 3n, 3n) Jacobians in (theta, omega, V) of :func:`mg_envs.sim.physics.droop_rhs` at the flat
     start of the k networks ``g``, ``b`` (k, n, n), all perturbed states in one batch."""
     k, n = g.shape[0], g.shape[1]
     x0 = np.concatenate([np.zeros(n), np.zeros(n), np.asarray(params.v_ref_v, dtype=float)])
@@ -170,7 +170,7 @@ def fastest_eigenvalue_sparse(net: SparseNetwork, params: DroopParams, phasor: b
     """
     from scipy.sparse.linalg import ArpackNoConvergence, LinearOperator, eigs
 
-    from mg_envs._sparse_kernel import evaluate
+    from mg_envs.sim.sparse_kernels import evaluate
 
     n = net.n_inv
     par = pack_params(params)

@@ -83,3 +83,34 @@ class ObservationSpec:
             "q_share_err": phys[..., 7],
             "degree": np.rint(phys[..., 8]),
         }
+
+
+def observe_numpy(v, p, q, omega, u, adjacency, lap, degree, n_v_per_var, v_ref_v, u_max_v) -> np.ndarray:
+    """(n_envs, n_inv, OBS_DIM) float32 observations of the true state, in numpy.
+
+    The reference of the post-step kernel (:func:`mg_envs.sim.kernels.post_step`, which the env
+    runs; the tests compare the two) and the observation of ``backend="numpy"``. State arrays
+    (n_envs, n_inv) in V, W, var, rad/s and V; ``adjacency``, ``lap`` (n_envs, n_inv, n_inv) the
+    communication graph in force and its Laplacian; ``degree`` (n_envs, n_inv); the parameters
+    (n_inv,).
+    """
+    vs = 0.05 * v_ref_v
+    nbr_sum = np.einsum("bij,bj->bi", adjacency, v)
+    v_nbr = np.where(degree > 0, nbr_sum / np.maximum(degree, 1.0), v)
+    lv = degree * v - nbr_sum
+    nq = n_v_per_var * q
+    qs = np.einsum("bij,bj->bi", lap, nq)
+    n_envs, n_inv = v.shape
+    obs = np.empty((n_envs, n_inv, OBS_DIM))
+    obs[..., 0] = (v - v_ref_v) / vs
+    obs[..., 1] = p / P_SCALE_W
+    obs[..., 2] = q / Q_SCALE_VAR
+    obs[..., 3] = omega / OMEGA_SCALE_RAD_S
+    obs[..., 4] = u / u_max_v
+    obs[..., 5] = (v_nbr - v_ref_v) / vs
+    obs[..., 6] = lv / vs
+    obs[..., 7] = qs / vs
+    obs[..., 8] = degree / max(1, n_inv - 1)
+    np.nan_to_num(obs, copy=False, nan=0.0, posinf=OBS_CLIP, neginf=-OBS_CLIP)
+    np.clip(obs, -OBS_CLIP, OBS_CLIP, out=obs)
+    return obs.astype(np.float32)

@@ -77,7 +77,7 @@ def quadratic_cost(dv, inp, lv, q, r, s):
     """Q dv^2 + R inp^2 + S lv^2, elementwise (V^2).
 
     Plain arithmetic on purpose: numpy evaluates it on arrays here, and the env's numba kernel
-    (:mod:`mg_envs._kernel`) compiles this very function, so the cost exists once.
+    (:mod:`mg_envs.sim.kernels`) compiles this very function, so the cost exists once.
     """
     return q * dv * dv + r * inp * inp + s * lv * lv
 

@@ -1,6 +1,6 @@
 """numba kernels of the droop RK4 on a factored sparse network (:mod:`mg_envs.grids.sparse_network`).
 
-The same RK4 as :func:`mg_envs.physics.rk4_step_numpy` (classical four stages per substep, the
+The same RK4 as :func:`mg_envs.sim.physics.rk4_step_numpy` (classical four stages per substep, the
 unit phasor renormalised at the end of the interval, P and Q at the end); only the inverter
 currents come from two sparse products and two sparse triangular solves instead of a dense
 Kron-reduced matrix, so one evaluation costs O(nnz) instead of O(n_inv^2).
@@ -14,7 +14,7 @@ it is in, so serial and parallel results are bit-identical.
 Compile time: numba compiles a kernel together with everything it calls, so the network's
 products are written once, inside the RK4 kernel, which also evaluates a state (the reset, the
 stiffness estimate); the one helper, :func:`_spmv`, is compiled once (one signature) and marked
-for LLVM to inline (:data:`mg_envs._kernel.HELPER`). Each variant of the kernel (chunk width,
+for LLVM to inline (:data:`mg_envs.sim.kernels.HELPER`). Each variant of the kernel (chunk width,
 serial or parallel) is a closure of its own, compiled and cached on its first call
 (:func:`_rk4_kernel`), so a run compiles only what it uses: a single env the serial kernel of
 width 1.
@@ -24,7 +24,7 @@ import numba
 import numpy as np
 from numba import types as nt
 
-from mg_envs._kernel import HELPER, _domega, _dv
+from mg_envs.sim.kernels import HELPER, _domega, _dv
 
 #: At most this many rows share one chunk of local buffers.
 CHUNK = 32
@@ -68,7 +68,7 @@ def _rk4_kernel(width: int, parallel: bool):
     p_out, q_out, rates, chunk)`` advances, in place, ``rows`` of the state (n_envs, n_inv) by
     ``dt`` with ``n_sub`` RK4 substeps on the network (``ints``, ``vals``, ``meta``, ``m``
     internal buses); P and Q at the end go to ``p_out``, ``q_out``; ``par`` (6, n_inv) as
-    :func:`mg_envs.physics.pack_params`. With ``n_sub = 0`` it only evaluates (:func:`evaluate`):
+    :func:`mg_envs.sim.physics.pack_params`. With ``n_sub = 0`` it only evaluates (:func:`evaluate`):
     P and Q of the state as it is, and ``rates`` (3, n_envs, n_inv) receives the droop
     right-hand side there, d(theta)/dt, d(omega)/dt, dV/dt (the first RK4 stage); ``rates`` is
     not read otherwise (an empty (3, 0, 0) array will do).

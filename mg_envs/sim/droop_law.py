@@ -1,9 +1,9 @@
 """The droop laws of one inverter, written once for every evaluator of the model.
 
 Elementwise arithmetic only, so the same two functions serve numpy arrays (the reference in
-:mod:`mg_envs.physics`), CasADi columns (the NMPC's prediction model, through
-:func:`mg_envs.physics.voltage_rate`) and scalars inside the numba kernels
-(:mod:`mg_envs._kernel`, :mod:`mg_envs._sparse_kernel`, which compile them, as they do the
+:mod:`mg_envs.sim.physics`), CasADi columns (the NMPC's prediction model, through
+:func:`mg_envs.sim.physics.voltage_rate`) and scalars inside the numba kernels
+(:mod:`mg_envs.sim.kernels`, :mod:`mg_envs.sim.sparse_kernels`, which compile them, as they do the
 stage cost, into helpers that LLVM inlines into every kernel). The operation order is fixed
 here, so every evaluator computes the same rounding.
 """

@@ -1,4 +1,4 @@
-"""numba kernels of :func:`mg_envs.physics.rk4_step_numpy` (the same arithmetic, in loops).
+"""numba kernels of :func:`mg_envs.sim.physics.rk4_step_numpy` (the same arithmetic, in loops).
 
 Kept apart so that ``import mg_envs`` stays light: numba compiles these on first use and caches
 the machine code next to the module.
@@ -17,8 +17,8 @@ import numba
 import numpy as np
 from numba.core import event
 
-from mg_envs.droop_law import frequency_law, voltage_law
-from mg_envs.reward import quadratic_cost, scaled_reward
+from mg_envs.sim.droop_law import frequency_law, voltage_law
+from mg_envs.sim.reward import quadratic_cost, scaled_reward
 
 #: What a process says, once, when numba compiles a kernel of mg_envs: a warning of the
 #: ``mg_envs`` logger, which Python prints on stderr when logging is not configured (silence it
@@ -265,7 +265,7 @@ def _row_powers(x, g, b, er, ei, p, q):
 def post_step(v, p, q, om, u, u_prev, adj, nbr, deg, nq, v_ref, u_max, consts, band_lo, band_hi,
               obs, rew, lv_out, bad):
     """Everything after the integration, for every row, in one call. Its numpy twins are
-    ``MicrogridCore.observations_numpy``, ``mg_envs.reward.reward`` and
+    ``MicrogridCore.observations_numpy``, ``mg_envs.sim.reward.reward`` and
     ``MicrogridCore.failures`` (tests/test_post_step.py compares them).
 
     The communication graph is the adjacency ``adj`` (n_rows, n_inv, n_inv), or, when the last
@@ -274,7 +274,7 @@ def post_step(v, p, q, om, u, u_prev, adj, nbr, deg, nq, v_ref, u_max, consts, b
     O(n_inv^2) per row, for the sparse network. The list sums skip only zero terms, so their
     finite results equal the adjacency's. One kernel for both, so that it compiles once.
 
-    Writes ``obs`` (n_rows, n_inv, 9) float32 (fields of :mod:`mg_envs.observation`, non-finite
+    Writes ``obs`` (n_rows, n_inv, 9) float32 (fields of :mod:`mg_envs.sim.observation`, non-finite
     values set to 0 / +-clip, then clipped), ``rew`` (n_rows, n_inv) (non-finite -> -1e6),
     ``lv_out`` = (L V)_i and ``bad`` per row: 0 fine, 1 non-finite state, 2 voltage outside
     [band_lo, band_hi] x V_ref. ``consts`` packs p_scale, q_scale, omega_scale, degree_scale,

@@ -1,10 +1,10 @@
 """Per-row RK4 substep counts that follow the network: the check of every network change.
 
-The env sizes its substep count n_sub once, on the initial network (:mod:`mg_envs.substep`).
+The env sizes its substep count n_sub once, on the initial network (:mod:`mg_envs.sim.substep`).
 Every network a row moves to later (an event, a trip or reconnection, a configuration drawn at
 reset) is checked here against the stiffness n_sub was sized for: within
-:data:`mg_envs.substep.CHANGE_SLACK` the row keeps n_sub, above it the row gets more substeps
-(:func:`mg_envs.substep.substeps_after_change`), and a count above
+:data:`mg_envs.sim.substep.CHANGE_SLACK` the row keeps n_sub, above it the row gets more substeps
+(:func:`mg_envs.sim.substep.substeps_after_change`), and a count above
 :data:`mg_envs.validate.MAX_SUBSTEPS` means the row is not stepped (the core ends its episode).
 Counts are cached per network; the networks that are new at one reset or event step are checked
 in one batch (:meth:`RowSubsteps.flush`).
@@ -17,16 +17,16 @@ from collections.abc import Callable
 
 import numpy as np
 
-from mg_envs.physics import DroopParams
+from mg_envs.sim.physics import DroopParams
 from mg_envs.scenarios.schedule import NetworkConfig
 from mg_envs.grids.sparse_network import SparseNetwork
-from mg_envs.substep import (
-    CHANGE_SLACK, CHANGE_TOL, StiffnessModel, fastest_eigenvalue_sparse, fastest_eigenvalues, sized_stiffness,
-    substeps_after_change,
+from mg_envs.sim.substep import (
+    CHANGE_SLACK, CHANGE_TOL, StiffnessModel, fastest_eigenvalue_sparse, fastest_eigenvalues,
+    sized_stiffness, substeps_after_change,
 )
 
 #: Dense networks up to this many inverters are checked with the linear Jacobian model
-#: (:class:`mg_envs.substep.StiffnessModel`, 2 n^2 + 1 Jacobians at the first check); larger ones
+#: (:class:`mg_envs.sim.substep.StiffnessModel`, 2 n^2 + 1 Jacobians at the first check); larger ones
 #: take one finite-difference Jacobian per new network.
 STIFFNESS_MODEL_MAX_INVERTERS = 16
 #: Networks whose substep count is remembered.
