@@ -30,7 +30,7 @@ import numpy as np
 from gymnasium import spaces
 from stable_baselines3.common.vec_env.base_vec_env import VecEnv
 
-from mg_envs._faces import check_keywords
+from mg_envs.envs.faces import check_keywords
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import ActionError
 from mg_envs.sim.observation import OBS_CLIP, OBS_DIM

@@ -410,7 +410,7 @@ def bench_breakdown(n: int, reps: int, seed: int) -> dict:
     and the reward sum). ``observations_cached`` is ``core.observations()`` after a step: it only
     returns the kernel's array, and its time is inside ``face_own_work``.
     """
-    from mg_envs._faces import agent_infos, row_info
+    from mg_envs.envs.faces import agent_infos, row_info
     from mg_envs.microgrid_v0 import parallel_env
 
     c = kernel_state(n)

@@ -57,7 +57,7 @@ ROOT = Path(__file__).resolve().parents[1]
 if str(ROOT) not in sys.path:
     sys.path.insert(0, str(ROOT))
 
-from mg_envs.vector_env import MicrogridVectorEnv  # noqa: E402
+from mg_envs.envs.vector_env import MicrogridVectorEnv  # noqa: E402
 
 SCENARIOS = ("random_train", "faults/random_train")
 DOC = ROOT / "docs" / "performance.md"

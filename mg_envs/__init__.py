@@ -19,8 +19,8 @@ def _register() -> None:
     if ENV_ID not in gymnasium.registry:
         gymnasium.register(
             id=ENV_ID,
-            entry_point="mg_envs.gym_env:MicrogridEnv",
-            vector_entry_point="mg_envs.vector_env:MicrogridVectorEnv",
+            entry_point="mg_envs.envs.gym_env:MicrogridEnv",
+            vector_entry_point="mg_envs.envs.vector_env:MicrogridVectorEnv",
         )
     try:
         import pettingzoo
@@ -28,9 +28,9 @@ def _register() -> None:
     except ImportError:  # pragma: no cover - PettingZoo < 1.27 has no registry
         return
     if ENV_ID not in parallel_registry:
-        pettingzoo.register("parallel", ENV_ID, entry_point="mg_envs.microgrid_v0:parallel_env")
+        pettingzoo.register("parallel", ENV_ID, entry_point="mg_envs.envs.pettingzoo_env:parallel_env")
     if ENV_ID not in aec_registry:
-        pettingzoo.register("aec", ENV_ID, entry_point="mg_envs.microgrid_v0:env")
+        pettingzoo.register("aec", ENV_ID, entry_point="mg_envs.envs.pettingzoo_env:env")
 
 
 _register()

@@ -462,7 +462,7 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
     not timed); per-inverter cycle and solver times only from a :class:`DistributedPolicy`.
     """
     if env is None:
-        from mg_envs.microgrid_v0 import parallel_env
+        from mg_envs.envs.pettingzoo_env import parallel_env
 
         env = parallel_env(**env_kwargs)
     elif env_kwargs:

@@ -17,9 +17,9 @@ from mg_envs import microgrid_v0
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import ActionError, GridError, PresetError, ScenarioError
 from mg_envs.grids.grid_io import load_grid
-from mg_envs.gym_env import MicrogridEnv
+from mg_envs.envs.gym_env import MicrogridEnv
 from mg_envs.scenarios import load_scenario, scenario_path
-from mg_envs.vector_env import MicrogridVectorEnv
+from mg_envs.envs.vector_env import MicrogridVectorEnv
 
 ENV_ID = "mg_envs/Microgrid-v0"
 AGENTS = [f"inverter_{k}" for k in range(1, 6)]

@@ -34,7 +34,7 @@ from mg_envs.evaluation import PolicyRequest
 from mg_envs.microgrid_v0 import parallel_env
 from mg_envs.policy import make_context, rollout
 from mg_envs.scenarios import load_scenario
-from mg_envs.vector_env import MicrogridVectorEnv
+from mg_envs.envs.vector_env import MicrogridVectorEnv
 
 ACTION_ATOL = 1e-5
 

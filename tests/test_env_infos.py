@@ -15,8 +15,8 @@ from pettingzoo.test import render_test, state_test
 
 import mg_envs  # noqa: F401 - registers the envs
 from mg_envs import microgrid_v0
-from mg_envs.gym_env import MicrogridEnv
-from mg_envs.vector_env import MicrogridVectorEnv
+from mg_envs.envs.gym_env import MicrogridEnv
+from mg_envs.envs.vector_env import MicrogridVectorEnv
 
 ENV_ID = "mg_envs/Microgrid-v0"
 REPO = Path(__file__).resolve().parents[1]
@@ -164,7 +164,7 @@ def test_without_matplotlib_rgb_array_is_not_offered():
         "import functools\n"
         "from pettingzoo.test import render_test\n"
         "from mg_envs import microgrid_v0\n"
-        "from mg_envs.gym_env import MicrogridEnv\n"
+        "from mg_envs.envs.gym_env import MicrogridEnv\n"
         "print('modes:', microgrid_v0.raw_env.metadata['render_modes'], MicrogridEnv.metadata['render_modes'])\n"
         "render_test(functools.partial(microgrid_v0.env, max_cycles=5))\n"
         "try:\n"

@@ -21,9 +21,9 @@ from pettingzoo.test import (
 import mg_envs  # noqa: F401 - registers the envs
 from mg_envs import microgrid_v0
 from mg_envs.sim.core import MicrogridCore
-from mg_envs.gym_env import MicrogridEnv
+from mg_envs.envs.gym_env import MicrogridEnv
 from mg_envs.grids.network import laplacian
-from mg_envs.vector_env import MicrogridVectorEnv
+from mg_envs.envs.vector_env import MicrogridVectorEnv
 
 ENV_ID = "mg_envs/Microgrid-v0"
 REPO = Path(__file__).resolve().parents[1]

@@ -11,11 +11,11 @@ from pettingzoo.test import api_test, parallel_api_test
 from mg_envs import microgrid_v0
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import ScenarioError
-from mg_envs.gym_env import MicrogridEnv
+from mg_envs.envs.gym_env import MicrogridEnv
 from mg_envs.grids.network import admittance_matrix, load_admittances
 from mg_envs.policy import DistributedPolicy, rollout
 from mg_envs.scenarios import scenario_path
-from mg_envs.vector_env import MicrogridVectorEnv
+from mg_envs.envs.vector_env import MicrogridVectorEnv
 
 FAULTS = ["faults/link_loss", "faults/packet_drop", "faults/comm_delay", "faults/noise",
           "faults/measurement_delay", "faults/trip", "faults/no_spanning_tree", "faults/random_train",

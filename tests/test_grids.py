@@ -15,13 +15,13 @@ from mg_envs import microgrid_v0
 from mg_envs.errors import GridError, PresetError, ScenarioError
 from mg_envs.grids.grid import Grid, Line, electrical_neighbours
 from mg_envs.grids.grid_io import grid_from_dict, grid_to_dict, load_grid
-from mg_envs.gym_env import MicrogridEnv
+from mg_envs.envs.gym_env import MicrogridEnv
 from mg_envs.grids.network import admittance_matrix, base_loads, load_admittances, reduce_network
 from mg_envs.grids.pandapower_export import bus_voltages
 from mg_envs.grids.presets import get_preset
 from mg_envs.scenarios import load_scenario, shipped_scenarios
 from mg_envs.scenarios.schedule import apply_event, compile_scenario
-from mg_envs.vector_env import MicrogridVectorEnv
+from mg_envs.envs.vector_env import MicrogridVectorEnv
 
 BENCHMARKS = {  # name: (buses, inverters, load buses, nominal voltage V, f0 Hz)
     "cigre_lv": (54, 13, 15, 400.0, 50.0),

@@ -15,7 +15,7 @@ from mg_envs import microgrid_v0
 from mg_envs.sim import physics
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.grids.grid_io import grid_from_dict, load_grid
-from mg_envs.gym_env import MicrogridEnv
+from mg_envs.envs.gym_env import MicrogridEnv
 from mg_envs.grids.network import reduce_network
 from mg_envs.sim.physics import HAVE_NUMBA, PARALLEL_MIN_ROWS, bus_powers, rk4_step
 from mg_envs.grids.presets import get_preset

@@ -40,12 +40,14 @@ from mg_envs.messages import Endpoint, PlanChannel
 from mg_envs.microgrid_v0 import parallel_env
 from mg_envs.policy import rollout
 
-#: Every class of these modules is the simulator's or the scenario's, never a policy's business.
-SIM_MODULES = ("mg_envs.sim.core", "mg_envs.scenarios.scenario", "mg_envs.scenarios.schedule", "mg_envs.scenarios.faults",
-               "mg_envs.sim.fault_channel",
-               "mg_envs.grids.grid", "mg_envs.microgrid_v0", "mg_envs.gym_env", "mg_envs.vector_env",
-               "mg_envs.sim.row_substeps", "mg_envs.grids.sparse_network", "mg_envs.grids.network", "mg_envs.sim.substep",
-               "mg_envs.grids.presets")
+#: Every class of these modules is the simulator's, the scenario's or an env face's, never a policy's
+#: business (the value types a policy is given, DroopParams, ObservationSpec and RewardWeights, live
+#: in mg_envs.sim.physics, .observation and .reward, which are not listed).
+SIM_MODULES = ("mg_envs.sim.core", "mg_envs.sim.networks", "mg_envs.sim.rows", "mg_envs.sim.fault_channel",
+               "mg_envs.sim.row_substeps", "mg_envs.sim.substep", "mg_envs.scenarios.scenario",
+               "mg_envs.scenarios.schedule", "mg_envs.scenarios.faults", "mg_envs.grids.grid",
+               "mg_envs.grids.sparse_network", "mg_envs.grids.network", "mg_envs.grids.presets",
+               "mg_envs.envs.pettingzoo_env", "mg_envs.envs.gym_env", "mg_envs.envs.vector_env")
 
 
 def _classes(module_name: str) -> list[type]:
@@ -213,7 +215,7 @@ def _planted(sim) -> dict[str, tuple[object, str]]:
         "builtin bound method": ([core.rngs[0]].append, "arg.__self__[0]: a numpy.random._generator.Generator"),
         "the bit generator": (core.rngs[0].bit_generator, "arg: a numpy.random._pcg64.PCG64"),
         "the harness's channel": ((channel,), "arg[0]: a mg_envs.messages.PlanChannel"),
-        "an env": ({"env": sim}, "arg['env']: a mg_envs.microgrid_v0.raw_env"),
+        "an env": ({"env": sim}, "arg['env']: a mg_envs.envs.pettingzoo_env.raw_env"),
     }
 
 

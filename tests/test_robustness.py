@@ -24,9 +24,9 @@ import mg_envs.sim.row_substeps as row_substeps
 from mg_envs import microgrid_v0
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import ActionError, GridError, PresetError
-from mg_envs.gym_env import MicrogridEnv
+from mg_envs.envs.gym_env import MicrogridEnv
 from mg_envs.validate import MAX_SUBSTEPS
-from mg_envs.vector_env import MicrogridVectorEnv
+from mg_envs.envs.vector_env import MicrogridVectorEnv
 
 AGENTS = [f"inverter_{k}" for k in range(1, 6)]
 DATA = Path(mg_envs.__file__).parent / "data"

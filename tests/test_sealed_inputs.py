@@ -13,8 +13,8 @@ import pytest
 import mg_envs  # noqa: F401 - registers the env ids
 from mg_envs import microgrid_v0
 from mg_envs.errors import ActionError
-from mg_envs.gym_env import MicrogridEnv
-from mg_envs.vector_env import MicrogridVectorEnv
+from mg_envs.envs.gym_env import MicrogridEnv
+from mg_envs.envs.vector_env import MicrogridVectorEnv
 
 SEED_ERROR = r"seed=.*; expected None or an integer >= 0 \(a Python int, a numpy integer or a 0-d integer array\)"
 

@@ -172,7 +172,7 @@ def check_seed(seed: Any, where: str = "reset(seed=...)") -> int | None:
     The one seed rule of every face: None, an ``int`` or a numpy integer scalar (``np.int64(5)``)
     or 0-d integer array (``np.array(5)``), >= 0. Booleans, floats (even ``5.0``), strings, numpy
     datetimes and timedeltas (numpy counts them as integers) and sequences are refused; a vector
-    env takes a sequence of such seeds, one per row (:class:`mg_envs.vector_env.MicrogridVectorEnv`).
+    env takes a sequence of such seeds, one per row (:class:`mg_envs.envs.vector_env.MicrogridVectorEnv`).
     """
     if seed is None:
         return None

@@ -21,12 +21,12 @@ from gymnasium.error import ResetNeeded
 from gymnasium.vector import VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from mg_envs._faces import check_keywords, check_render_mode
+from mg_envs.envs.faces import check_keywords, check_render_mode
 from mg_envs.sim.actions import check_seed, joint_actions
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.sim.fault_channel import fault_status
 from mg_envs.sim.observation import OBS_CLIP, OBS_DIM
-from mg_envs.render import ansi_table
+from mg_envs.envs.render import ansi_table
 
 try:
     from gymnasium.vector import AutoresetMode

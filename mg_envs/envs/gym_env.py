@@ -37,12 +37,12 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
-from mg_envs._faces import RENDER_MODES, check_keywords, check_render_mode, row_info
+from mg_envs.envs.faces import RENDER_MODES, check_keywords, check_render_mode, row_info
 from mg_envs.sim.actions import check_seed, joint_actions
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.sim.fault_channel import fault_status
 from mg_envs.sim.observation import OBS_CLIP, OBS_DIM
-from mg_envs.render import ansi_table, rgb_plot
+from mg_envs.envs.render import ansi_table, rgb_plot
 
 
 def time_limit_of_make(depth: int = 8) -> int | None:

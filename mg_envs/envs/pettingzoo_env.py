@@ -1,0 +1,308 @@
+"""PettingZoo environment ``mg_envs/Microgrid-v0``: every droop-controlled inverter is an agent.
+
+Description:
+    Five grid-forming inverters with P-f / Q-V droop on the IEEE 14-bus topology (Toro et al.,
+    "Data-Driven Distributed Voltage Control for Microgrids: A Koopman-based Approach").
+    Each agent sets its own secondary voltage input u_i; the goal is to bring every voltage
+    back to V_ref after load steps, line switching and communication-graph changes, while the
+    voltages agree with the neighbours' (consensus) and reactive power stays shared.
+
+Agents:
+    ``inverter_1`` ... ``inverter_N`` (N = 5 on the paper's grid), in the paper's numbering.
+
+Action space (per agent):
+    ``Box(-1, 1, (1,), float32)``; u_i = u_max * a_i with u_max = 0.1 V_ref (about 17 V).
+    Out-of-range values are clipped and counted in ``infos[agent]["clip_count"]``; NaN/inf,
+    a value that is not a real number (a string, bool, complex number, datetime, object), a
+    wrong shape or a missing agent raise :class:`mg_envs.errors.ActionError` and change nothing.
+    The AEC form (:func:`env`) checks each action at ``env.step(action)``.
+
+Observation space (per agent):
+    ``Box(-100, 100, (9,), float32)``: v_dev, p, q, omega, u_last, v_nbr_dev, consensus_err,
+    q_share_err, degree (table with units and scales in :mod:`mg_envs.sim.observation` and
+    docs/env_api.md). ``env.obs_spec.decode(obs)`` returns physical quantities.
+
+Reward (per agent):
+    -(Q (V_i - V_ref)^2 + R (u_i - u_i,prev)^2 + S ((L V)_i)^2) / 2.88 V^2, minus 10 while V_i is
+    outside 0.95-1.05 V_ref (:mod:`mg_envs.sim.reward`; weights via ``reward_weights``).
+
+Termination and truncation:
+    Terminated when the state is non-finite or a voltage leaves 0.5-1.5 V_ref
+    (``infos[agent]["failed"]`` is True, the reason in ``env.failure_reason()``); truncated after
+    ``max_cycles`` steps (default: the scenario's duration / T_s, 100 steps of 0.1 s).
+
+Infos (per agent, the same keys and types on every reset and step):
+    ``v`` (V), ``p`` (W), ``q`` (var), ``omega`` (rad/s), ``u`` (V), ``t`` (s) floats;
+    ``clipped`` bool, ``clip_count`` int; ``event_fired`` bool, ``failed`` bool,
+    ``n_dropped_buses`` int. The text behind the last three comes from the env:
+    ``last_events()`` (labels), ``failure_reason()`` (str or None), ``dropped_buses()``.
+
+State:
+    ``state()`` is every agent's observation concatenated, in ``state_space`` =
+    ``Box(-100, 100, (9 N,), float32)``.
+
+Arguments:
+    scenario, preset, physics, grid, max_cycles (or its synonym max_episode_steps),
+    reward_weights, u_max_frac, max_substep_s ("auto": from the grid's stiffness), backend,
+    network ("auto": the sparse factored network from 10 inverters on),
+    render_mode (see :class:`mg_envs.sim.core.MicrogridCore`). Unknown keywords are an error.
+
+Faults (scenarios with a ``faults`` block or fault events, :mod:`mg_envs.faults`):
+    A tripped inverter's agent is terminated (``terminations[agent] = True``) and leaves
+    ``env.agents``. A reconnection starts a new life under a new name: ``inverter_2`` trips,
+    ``inverter_2.r1`` enters ``env.agents`` at the step of the reconnection (it is in that
+    step's dicts, not terminated), ``inverter_2.r2`` after a second reconnection. The lives a
+    scenario can need are in ``possible_agents``; ``live_names()`` gives the current name of
+    every inverter. ``fault_status()`` reports trips, lost links, drop probability, delays,
+    noise and whether the communication graph has a spanning tree.
+
+Version history:
+    v0: first release.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+from gymnasium.error import ResetNeeded
+from pettingzoo import ParallelEnv
+from pettingzoo.utils.conversions import parallel_to_aec_wrapper
+from pettingzoo.utils.wrappers import OrderEnforcingWrapper
+
+from mg_envs.envs.faces import (
+    RENDER_MODES, agent_action_space, agent_infos, agent_observation_space, check_keywords,
+    check_render_mode, state_space,
+)
+from mg_envs.sim.actions import F32, F64, agent_action, check_seed, show_value
+from mg_envs.sim.core import MicrogridCore
+from mg_envs.errors import ActionError, did_you_mean
+from mg_envs.sim.fault_channel import fault_status
+from mg_envs.scenarios.faults import max_reconnections
+from mg_envs.envs.render import ansi_table, rgb_plot
+
+ENV_ID = "mg_envs/Microgrid-v0"
+
+
+class raw_env(ParallelEnv):
+    """The PettingZoo ParallelEnv (see the module docstring for spaces, reward and arguments)."""
+
+    metadata = {"name": "microgrid_v0", "render_modes": list(RENDER_MODES),
+                "is_parallelizable": True, "render_fps": 10}
+
+    def __init__(self, render_mode: str | None = None, **kwargs):
+        check_keywords(kwargs, "mg_envs.microgrid_v0")
+        check_render_mode(render_mode)
+        self.render_mode = render_mode
+        self.core = MicrogridCore(1, **kwargs)
+        base = list(self.core.agents)
+        caps = max_reconnections(self.core.scenario, self.core.n_inv)
+        self._lives = [[a] + [f"{a}.r{k}" for k in range(1, int(caps[i]) + 1)] for i, a in enumerate(base)]
+        self._life = [0] * self.core.n_inv
+        self.possible_agents = base + [name for lives in self._lives for name in lives[1:]]
+        self.agents: list[str] = []
+        self._index = {a: i for i, lives in enumerate(self._lives) for a in lives}
+        self._obs_space = agent_observation_space()
+        self._act_space = agent_action_space()
+        self.state_space = state_space(self.core.n_inv)
+        self._last_events: list[str] = []
+        self._actions = np.zeros((1, self.core.n_inv))
+        self._history: list[tuple[float, np.ndarray]] = []
+        self.obs_spec = self.core.obs_spec
+
+    # spaces: the same object every call (PettingZoo caches them)
+    def observation_space(self, agent):
+        return self._obs_space
+
+    def action_space(self, agent):
+        return self._act_space
+
+    @property
+    def max_cycles(self) -> int:
+        return self.core.max_cycles
+
+    @max_cycles.setter
+    def max_cycles(self, value: int) -> None:
+        self.core.max_cycles = value
+
+    def _observe(self) -> dict:
+        obs = self.core.observations()[0]
+        if self.core.faults is None:
+            return {a: obs[i] for i, a in enumerate(self.possible_agents)}
+        return {a: obs[self._index[a]] for a in self.agents}
+
+    def live_names(self) -> list[str]:
+        """The current PettingZoo name of every inverter, in inverter order (see Faults above)."""
+        return [lives[k] for lives, k in zip(self._lives, self._life)]
+
+    def _live(self) -> list[str]:
+        f = self.core.faults
+        names = self.live_names()
+        return names if f is None else [a for i, a in enumerate(names) if not f.tripped[0, i]]
+
+    def fault_status(self) -> dict:
+        """Trips, lost links, packet drop probability, delays, noise stds and ``spanning_tree``
+        (whether the communication graph without tripped inverters is connected)."""
+        return fault_status(self.core, 0)
+
+    def reset(self, seed=None, options=None):
+        labels = self.core.reset_row(0, check_seed(seed))
+        self._life = [0] * self.core.n_inv
+        self.agents = self._live()
+        self._history = [(0.0, self.core.v[0].copy())]
+        self._last_events = list(labels)
+        infos = dict(zip(self.possible_agents, agent_infos(self.core, 0, labels, None)))
+        if self.render_mode == "human":
+            self.render()
+        return self._observe(), infos
+
+    def step(self, actions):
+        if self.core.needs_reset[0] or not self.agents:
+            raise ResetNeeded("mg_envs/Microgrid-v0: call reset() before step() (the episode has ended or not started)")
+        if not isinstance(actions, dict):
+            raise ActionError(f"expected a dict {{agent: action}} for {self.agents}, got {type(actions).__name__}")
+        if self.core.faults is not None:
+            return self._step_with_faults(actions)
+        if len(actions) != len(self.possible_agents):
+            for agent in actions:
+                if agent not in self._index:
+                    raise ActionError(f"unknown agent {agent!r}{did_you_mean(str(agent), self.possible_agents)}; "
+                                      f"agents are {self.agents}")
+        buf = self._actions
+        for i, agent in enumerate(self.possible_agents):
+            try:
+                a = actions[agent]
+            except KeyError:
+                raise ActionError(f"missing action for agent {agent!r}; expected one action for each of "
+                                  f"{self.agents}") from None
+            if type(a) is np.ndarray and a.shape == (1,) and (a.dtype is F32 or a.dtype is F64):
+                buf[0, i] = a[0]  # the common case; the core refuses a non-finite value
+            else:
+                buf[0, i] = agent_action(a, agent)  # refuses "0.5", True, complex, objects by name
+        rew, term, trunc, events, clipped = self.core.step(buf)
+        obs = self._observe()
+        t, tr = bool(term[0]), bool(trunc[0])
+        agents = self.possible_agents
+        self._last_events = list(events.get(0, ()))
+        infos = dict(zip(agents, agent_infos(self.core, 0, self._last_events, clipped[0])))
+        rewards = dict(zip(agents, rew[0].tolist()))
+        terminations = dict.fromkeys(agents, t)
+        truncations = dict.fromkeys(agents, tr)
+        if self.render_mode is not None:
+            self._history.append((self.core.time_s(0), self.core.v[0].copy()))
+        if t or tr:
+            self.agents = []
+        if self.render_mode == "human":
+            self.render()
+        return obs, rewards, terminations, truncations, infos
+
+    def _step_with_faults(self, actions):
+        """The step of a fault scenario: actions of the live agents only; trips end a life,
+        reconnections start one (see Faults in the module docstring)."""
+        buf = self._actions
+        buf[:] = 0.0
+        live = set(self.agents)
+        for agent, a in actions.items():
+            if agent not in live:
+                raise ActionError(f"action for agent {agent!r}, which is not live{did_you_mean(str(agent), self.agents)}; "
+                                  f"live agents are {self.agents}")
+            buf[0, self._index[agent]] = agent_action(a, agent)
+        for agent in self.agents:
+            if agent not in actions:
+                raise ActionError(f"missing action for agent {agent!r}; expected one action for each of {self.agents}")
+        before = list(self.agents)
+        was = self.core.faults.tripped[0].copy()
+        rew, term, trunc, events, clipped = self.core.step(buf)
+        now = self.core.faults.tripped[0]
+        entered = []
+        for i in np.flatnonzero(was & ~now).tolist():
+            self._life[i] += 1
+            entered.append(self.live_names()[i])
+        keys = before + entered
+        idx = [self._index[a] for a in keys]
+        t, tr = bool(term[0]), bool(trunc[0])
+        obs_all = self.core.observations()[0]
+        self._last_events = list(events.get(0, ()))
+        info_all = agent_infos(self.core, 0, self._last_events, clipped[0])
+        obs = {a: obs_all[i] for a, i in zip(keys, idx)}
+        rewards = {a: float(rew[0, i]) for a, i in zip(keys, idx)}
+        infos = {a: info_all[i] for a, i in zip(keys, idx)}
+        terminations = {a: t or bool(now[i]) for a, i in zip(keys, idx)}
+        truncations = {a: tr and not terminations[a] for a in keys}
+        if self.render_mode is not None:
+            self._history.append((self.core.time_s(0), self.core.v[0].copy()))
+        self.agents = [] if (t or tr) else self._live()
+        if self.render_mode == "human":
+            self.render()
+        return obs, rewards, terminations, truncations, infos
+
+    def render(self):
+        if self.render_mode is None:
+            import gymnasium
+
+            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='ansi', 'human' or 'rgb_array'")
+            return None
+        if self.core.compiled[0] is None:
+            raise ResetNeeded("call reset() before render()")
+        if self.render_mode == "rgb_array":
+            return rgb_plot(self.core, self._history)
+        text = ansi_table(self.core)
+        if self.render_mode == "human":
+            print(text, end="")
+            return None
+        return text
+
+    def state(self) -> np.ndarray:
+        """Global state: every agent's observation, concatenated, (9 N,) float32 in ``state_space``."""
+        return self.core.observations()[0].reshape(-1)
+
+    # the text behind the infos' flags (kept out of the infos so that every library can batch them)
+    def last_events(self) -> list[str]:
+        """Labels of the events that fired at the start of the last step (after reset: at t = 0)."""
+        return list(self._last_events)
+
+    def failure_reason(self) -> str | None:
+        """Why the episode terminated at the last step, e.g. ``"voltage collapse: inverter_2 at
+        83.14 V is outside 0.5-1.5 x V_ref"``; None while it runs."""
+        return self.core.failure[0]
+
+    def dropped_buses(self) -> list[int]:
+        """1-based buses currently cut off from every inverter (dropped with their loads)."""
+        return list(self.core.dropped[0])
+
+    def close(self):
+        pass
+
+
+def parallel_env(**kwargs) -> raw_env:
+    """The PettingZoo ParallelEnv."""
+    return raw_env(**kwargs)
+
+
+class CheckedAecWrapper(parallel_to_aec_wrapper):
+    """PettingZoo's AEC form of :class:`raw_env`, with each action checked when it is given.
+
+    PettingZoo's conversion stores the actions of a cycle and steps the parallel env at the last
+    agent, so a NaN given by the first agent would raise only then, and at every later step of
+    that cycle. Here ``env.step(action)`` refuses it at once, naming the agent, and stores
+    nothing: the same agent may then give a valid action and the cycle goes on.
+
+    A terminated or truncated agent (a tripped inverter, or every agent at the end) steps with
+    ``None``, PettingZoo's convention. Any other action for it is an :class:`ActionError` that
+    changes nothing (PettingZoo's conversion would delete the agent's slot and then fail at every
+    later step); the agent then steps with ``None`` and the cycle goes on.
+    """
+
+    def step(self, action):
+        agent = self.agent_selection
+        if self.terminations.get(agent) or self.truncations.get(agent):
+            if action is not None:
+                ended = "terminated" if self.terminations.get(agent) else "truncated"
+                raise ActionError(f"action for agent {agent!r} is {show_value(action)}, but the agent is {ended}; "
+                                  "expected None (a terminated or truncated agent steps with None)")
+        else:
+            agent_action(action, agent)
+        super().step(action)
+
+
+def env(**kwargs):
+    """The AEC form (``parallel_to_aec``) of :func:`parallel_env`, each action checked at ``step``."""
+    return OrderEnforcingWrapper(CheckedAecWrapper(raw_env(**kwargs)))
