@@ -53,7 +53,7 @@ from baselines.identification import collect_identification_data
 from baselines.koopman import EXCITATION_V, identify
 from baselines.koopman_dmpc import EXCHANGE_ROUNDS, koopman_dmpc_policy
 from baselines.nmpc import nmpc_policy
-from mg_envs.metrics import format_table
+from mg_envs.evaluation.metrics import format_table
 
 #: Numbers printed in the paper, for the report.
 PAPER = {
@@ -398,7 +398,7 @@ def _rollout(ctx: _Ctx, policy, scenario, max_cycles, progress: bool = False):
 
 def _after_event_stats(traj, window_s: float = 1.0) -> dict:
     """Largest voltage change within ``window_s`` after the first event after t = 0, and the final error."""
-    from mg_envs.metrics import settling_times_s
+    from mg_envs.evaluation.metrics import settling_times_s
 
     ref = traj.v_ref_v
     out = {"final_max_dev_pct": float(np.max(np.abs(traj.v[-1] - ref) / ref) * 100.0)}

@@ -9,7 +9,7 @@ Run from the repository root (needs the ``rl`` extra)::
 Every policy runs the same episodes: scenario ``random_test`` (the test split of the training
 distribution, never trained on) reset with seeds 0..n-1, on the ``paper`` and ``stressed``
 presets, through :func:`mg_envs.policy.rollout` and scored by
-:func:`mg_envs.metrics.compute_metrics` (the env's default reward weights for the cost). The
+:func:`mg_envs.evaluation.metrics.compute_metrics` (the env's default reward weights for the cost). The
 shipped checkpoints of each preset are evaluated: ``ppo_shared_<preset>.zip`` (shared PPO) and
 ``ppo_central_<preset>.zip`` (shared actor trained with a centralised critic). Writes
 ``benchmarks/results_agents.json`` (with what each policy is held to: Koopman-DMPC its box,

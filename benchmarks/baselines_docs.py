@@ -205,7 +205,7 @@ def consensus(res: dict) -> list[str]:
     lines.append(f"- **k_q = {c['k_q']:g}**, after {c['long_run_s']:g} s: |mean(V − V_ref)| "
                  + ", ".join(f"{r['abs_mean_dev_v']:.0e} V ({p})" for p, r in k5.items())
                  + "; single voltages up to " + ", ".join(f"{r['max_abs_dev_v']:.2g} V ({p})" for p, r in k5.items())
-                 + f" off V_ref; the sharing error (`mg_envs.metrics.q_sharing_error`, last {c['sharing_window_s']:g} s) "
+                 + f" off V_ref; the sharing error (`mg_envs.evaluation.metrics.q_sharing_error`, last {c['sharing_window_s']:g} s) "
                  + ", ".join(f"{r['sharing_err_kq0_v']:.3g} V → {r['sharing_err_kq05_v']:.3g} V ({p})"
                              for p, r in k5.items()) + " from k_q = 0 to k_q = 0.5.")
     lines.append("- Largest |u| in these runs: " + ", ".join(f"{u:.2g} V ({p})" for p, u in c["largest_u_v"].items())

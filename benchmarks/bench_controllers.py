@@ -21,7 +21,7 @@ Times, all from ``time.perf_counter`` in this process, median and p99 in microse
 Closed loop (first episode; every episode of a controller is identical but for its timing):
 episode cost (the env's common cost, the same weights for every controller, with its voltage,
 input and consensus terms), RMS voltage deviation, settling time, the time outside the MPCs'
-voltage box (``mg_envs.metrics.time_outside_box_s``: the scenario's controller box, else
+voltage box (``mg_envs.evaluation.metrics.time_outside_box_s``: the scenario's controller box, else
 0.95-1.05 V_ref), solver failures and whether the run is *competent* (:func:`competence`).
 Each controller's ``held_to`` records what it is held to: the MPCs their box, horizon and cost
 weights (the controller block, else Koopman-DMPC's defaults), PPO its training reward (no box),
@@ -63,7 +63,7 @@ from baselines.droop import droop_policy  # noqa: E402
 from baselines.koopman import identify, load_bundle  # noqa: E402
 from baselines.koopman_dmpc import BOX_FRAC_OF_V_REF, KoopmanMpcController, koopman_dmpc_policy  # noqa: E402
 from baselines.nmpc import nmpc_policy  # noqa: E402
-from mg_envs.metrics import BOX_TOL_V, episode_cost, time_outside_box_s  # noqa: E402
+from mg_envs.evaluation.metrics import BOX_TOL_V, episode_cost, time_outside_box_s  # noqa: E402
 from mg_envs.policy import rollout  # noqa: E402
 from mg_envs.sim.reward import RewardWeights  # noqa: E402
 from mg_envs.scenarios import load_scenario  # noqa: E402

@@ -36,7 +36,7 @@ from pathlib import Path
 import numpy as np
 
 from baselines.koopman_dmpc import FORMULATIONS, koopman_dmpc_policy
-from mg_envs.metrics import timing_stats
+from mg_envs.evaluation.metrics import timing_stats
 from mg_envs.policy import rollout
 
 PAPER_CYCLE_S = 0.2098

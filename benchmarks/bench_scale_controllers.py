@@ -57,7 +57,7 @@ from baselines.droop import droop_policy  # noqa: E402
 from baselines.koopman import default_n_windows, identify  # noqa: E402
 from baselines.koopman_dmpc import koopman_dmpc_policy  # noqa: E402
 from benchmarks.bench_dmpc import load_average, machine_info  # noqa: E402
-from mg_envs.metrics import timing_stats  # noqa: E402
+from mg_envs.evaluation.metrics import timing_stats  # noqa: E402
 from mg_envs.policy import rollout  # noqa: E402
 from mg_envs.grids.synthetic import synthetic_grid  # noqa: E402
 

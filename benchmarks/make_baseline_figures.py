@@ -53,8 +53,8 @@ from baselines.koopman import EXCITATION_V, OBSERVABLE_SETS, load_bundle  # noqa
 from baselines.koopman_dmpc import koopman_dmpc_policy  # noqa: E402
 from baselines.nmpc import nmpc_policy  # noqa: E402
 from baselines.observables import get_observables  # noqa: E402
-from mg_envs.metrics import q_sharing_error  # noqa: E402
-from mg_envs.messages import GraphChannel  # noqa: E402
+from mg_envs.evaluation.metrics import q_sharing_error  # noqa: E402
+from mg_envs.policy.messages import GraphChannel  # noqa: E402
 from mg_envs.microgrid_v0 import parallel_env  # noqa: E402
 from mg_envs.policy import PolicyStepper, make_context, rollout  # noqa: E402
 from mg_envs.scenarios import load_scenario  # noqa: E402

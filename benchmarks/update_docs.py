@@ -127,7 +127,7 @@ def timing_markdown(bench: dict) -> list[str]:
                   f"{case['steps_per_episode']} steps). *Held to*: what each controller optimises or obeys. "
                   f"*Episode cost*: the common cost ({_weights(case['cost_weights'])}), total = voltage + input + "
                   f"consensus terms. *Outside {box}*: seconds in which any inverter is more than "
-                  f"{case['box_tol_v']:g} V outside the MPCs' box (`mg_envs.metrics.time_outside_box_s`).", "",
+                  f"{case['box_tol_v']:g} V outside the MPCs' box (`mg_envs.evaluation.metrics.time_outside_box_s`).", "",
                   "| controller | held to | solver (µs) | cycle per inverter (µs) | fleet act() (µs) "
                   f"| episode cost (V²) | RMS dev (%) | outside {box} (s) | settling (s) | competent |",
                   "|---|---|---|---|---|---|---|---|---|---|"]

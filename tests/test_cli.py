@@ -15,7 +15,7 @@ import numpy as np
 import pytest
 
 from mg_envs.evaluation.cli import main
-from mg_envs.metrics import METRIC_UNITS
+from mg_envs.evaluation.metrics import METRIC_UNITS
 
 REPO = Path(__file__).resolve().parents[1]
 N_INV = 5

@@ -17,7 +17,7 @@ import numpy as np
 import pytest
 
 from baselines.consensus import ConsensusVoltageController, consensus_policy
-from mg_envs.metrics import q_sharing_error
+from mg_envs.evaluation.metrics import q_sharing_error
 from mg_envs.microgrid_v0 import parallel_env
 from mg_envs.sim.observation import OBS_FIELDS
 from mg_envs.policy import make_context, rollout

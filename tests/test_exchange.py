@@ -13,7 +13,7 @@ import pytest
 from baselines.droop import droop_policy
 from baselines.koopman_dmpc import koopman_dmpc_policy
 from mg_envs.grids.grid_io import load_grid
-from mg_envs.messages import Endpoint
+from mg_envs.policy.messages import Endpoint
 from mg_envs.microgrid_v0 import parallel_env
 from mg_envs.policy import DistributedPolicy, rollout
 from mg_envs.scenarios import scenario_path
@@ -180,7 +180,7 @@ def test_a_policy_with_endpoints_is_checked_and_an_outbox_must_hold_numbers():
 
 def test_a_loop_of_your_own_exchanges_over_a_given_graph():
     """PolicyStepper with a GraphChannel: the same actions as rollout's on a fault-free scenario."""
-    from mg_envs.messages import GraphChannel
+    from mg_envs.policy.messages import GraphChannel
     from mg_envs.policy import PolicyStepper, make_context
 
     traj = rollout(koopman_dmpc_policy(preset="paper", exchange_rounds=2), scenario="load_step", seed=0,

@@ -8,7 +8,7 @@ import math
 import numpy as np
 import pytest
 
-from mg_envs import metrics
+from mg_envs.evaluation import metrics
 from mg_envs.sim.reward import RewardWeights
 
 V_REF = 100.0

@@ -22,9 +22,8 @@ pn = pytest.importorskip("pandapower.networks")
 
 from mg_envs.sim.core import MicrogridCore  # noqa: E402
 from mg_envs.errors import GridError  # noqa: E402
-from mg_envs.grids.pandapower_import import from_pandapower  # noqa: E402
-from mg_envs.grids.grid_io import load_grid
-from mg_envs.grids.pandapower_export import add_injections, bus_voltages, to_pandapower  # noqa: E402
+from mg_envs.grid import from_pandapower, to_pandapower  # noqa: E402 - the public face README names
+from mg_envs.grids.pandapower_export import add_injections, bus_voltages  # noqa: E402
 from mg_envs.grids.network import base_loads  # noqa: E402
 
 warnings.filterwarnings("ignore", category=FutureWarning)

@@ -36,7 +36,7 @@ import pytest
 import mg_envs
 from mg_envs.evaluation import cli, policies as evaluation_policies
 from mg_envs.evaluation.registry import PolicyRequest, ReportRequest, installed_policies
-from mg_envs.messages import Endpoint, PlanChannel
+from mg_envs.policy.messages import Endpoint, PlanChannel
 from mg_envs.microgrid_v0 import parallel_env
 from mg_envs.policy import rollout
 
@@ -214,7 +214,7 @@ def _planted(sim) -> dict[str, tuple[object, str]]:
         "generator frame": (g, "arg.<frame locals>['x']: a mg_envs.grids.grid.Grid"),
         "builtin bound method": ([core.rngs[0]].append, "arg.__self__[0]: a numpy.random._generator.Generator"),
         "the bit generator": (core.rngs[0].bit_generator, "arg: a numpy.random._pcg64.PCG64"),
-        "the harness's channel": ((channel,), "arg[0]: a mg_envs.messages.PlanChannel"),
+        "the harness's channel": ((channel,), "arg[0]: a mg_envs.policy.messages.PlanChannel"),
         "an env": ({"env": sim}, "arg['env']: a mg_envs.envs.pettingzoo_env.raw_env"),
     }
 

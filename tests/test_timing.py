@@ -14,9 +14,10 @@ import math
 import numpy as np
 import pytest
 
-import mg_envs.policy as policy_module
+import mg_envs.policy.protocol as protocol_module
+import mg_envs.policy.harness as harness_module
 from baselines.consensus import consensus_policy
-from mg_envs.metrics import TIMING_UNITS, format_table
+from mg_envs.evaluation.metrics import TIMING_UNITS, format_table
 from mg_envs.policy import DistributedPolicy, rollout
 
 STEPS = 6
@@ -39,7 +40,9 @@ class FakeClock:
 @pytest.fixture
 def clock(monkeypatch):
     fake = FakeClock()
-    monkeypatch.setattr(policy_module, "perf_counter", fake)
+    # the clock of DistributedPolicy (each local controller) and of the rollout's stepper (the fleet)
+    monkeypatch.setattr(protocol_module, "perf_counter", fake)
+    monkeypatch.setattr(harness_module, "perf_counter", fake)
     return fake
 
 

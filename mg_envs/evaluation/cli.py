@@ -81,7 +81,7 @@ from mg_envs.evaluation.policies import (
 )
 from mg_envs.evaluation.plots import PLOT_EXTRA_HINT
 from mg_envs.evaluation.registry import ReportRequest, installed_policies, installed_reports, policy_descriptions
-from mg_envs.metrics import METRIC_UNITS, format_table
+from mg_envs.evaluation.metrics import METRIC_UNITS, format_table
 from mg_envs.grids.presets import get_preset
 from mg_envs.scenarios.shipped import ALIASES, load_scenario, shipped_scenarios
 from mg_envs.scenarios.scenario import Scenario

@@ -41,7 +41,7 @@ import numpy as np
 from mg_envs import validate as check
 from mg_envs.errors import GridError
 from mg_envs.grids.grid import MAX_F0_HZ, MIN_F0_HZ, Grid, Line, check_grid_name, electrical_neighbours
-from mg_envs.grids.presets import Preset, get_preset
+from mg_envs.grids.presets import Preset
 
 
 def require_pandapower():

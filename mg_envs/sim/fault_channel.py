@@ -19,7 +19,7 @@ Per row and control step k (after the physics of step k):
 The drop draw of a link and step is made once, here, and kept in :attr:`FaultRuntime.delivered`
 (with the graph and the link state: the links whose message arrived). The plans a distributed
 policy exchanges during the next control step travel the same links with the same mask and the
-same delay (:mod:`mg_envs.messages`): no second draw, no generator of their own.
+same delay (:mod:`mg_envs.policy.messages`): no second draw, no generator of their own.
 
 The observation is then built from these values: fields v_dev, p, q, omega from the own
 measurement; v_nbr_dev, consensus_err and q_share_err from the received neighbour values; a
@@ -59,7 +59,7 @@ class FaultRuntime:
         link_up: (n_envs, n_inv, n_inv) bool, False for a lost link.
         delivered: (n_envs, n_inv, n_inv) bool, the links whose message arrived at the last step
             (edge of the graph in force, link up, packet not dropped); the plans of the next
-            control step use the same mask (:mod:`mg_envs.messages`).
+            control step use the same mask (:mod:`mg_envs.policy.messages`).
     """
 
     def __init__(self, core):

@@ -1,6 +1,9 @@
 """Evaluation metrics, defined once for the CLI, the tests and the RL evaluation.
 
-Pure numpy functions on one episode's arrays. Conventions (units in the names):
+Pure numpy functions on one episode's arrays. They sit in the policy layer, below the evaluation,
+because :meth:`mg_envs.policy.trajectory.Trajectory.metrics` computes them; the evaluation layer
+hands them on as :mod:`mg_envs.evaluation.metrics` (with the table that prints them), which is
+where users import them from. Conventions (units in the names):
 
 - ``t_s`` (T,): sample times in s on a uniform control grid. The value at ``t_s[k]`` is the state
   at the END of control step k, so ``t_s[0]`` is normally one control period. An event at time t
@@ -384,32 +387,3 @@ def compute_metrics(t_s, v_v, q_var, u_v, lv_v, v_ref_v, n_v_per_var, event_time
         "episode_cost": episode_cost(v[:n], u[:n], lv[:n], ref, w) if n else math.nan,
         **timing_metrics(act_time_fleet_s, cycle_time_per_inverter_s, solver_time_per_inverter_s),
     }
-
-
-def _cell(key: str, value) -> str:
-    if isinstance(value, (list, tuple, np.ndarray)):
-        return " / ".join(_cell(key, x) for x in value) or "-"
-    if isinstance(value, (bool, np.bool_)):
-        return "yes" if value else "no"
-    if value is None or (isinstance(value, float) and math.isnan(value)):
-        return "-"
-    if isinstance(value, float) and math.isinf(value):
-        return "never" if key.startswith("settling") and value > 0 else str(value)
-    return f"{value:.4g}" if isinstance(value, float) else str(value)
-
-
-def format_table(rows: dict[str, dict]) -> str:
-    """Plain-text table of metrics dicts side by side: one column per policy, one row per metric.
-
-    ``rows`` maps a policy name to a :func:`compute_metrics` dict. Metrics follow METRIC_UNITS's
-    order, then any other key; a missing value is "-", NaN is "-", an infinite settling time is
-    "never" (other infinities "inf"), lists are joined with " / ".
-    """
-    keys = [k for k in METRIC_UNITS if any(k in m for m in rows.values())]
-    keys += sorted({k for m in rows.values() for k in m} - set(keys))
-    header = ["metric", "unit", *rows]
-    body = [[k, METRIC_UNITS.get(k, ""), *(_cell(k, m[k]) if k in m else "-" for m in rows.values())] for k in keys]
-    widths = [max(len(str(r[c])) for r in [header, *body]) for c in range(len(header))]
-    lines = ["  ".join(str(c).ljust(wd) for c, wd in zip(r, widths)).rstrip() for r in [header, *body]]
-    lines.insert(1, "  ".join("-" * wd for wd in widths))
-    return "\n".join(lines)
