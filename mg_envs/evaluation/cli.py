@@ -17,7 +17,7 @@ policy, or a class or function called with no arguments that returns one). Every
 only through the Policy protocol and :func:`mg_envs.policy.rollout`; see
 :mod:`mg_envs.evaluation.registry` for how a package registers one.
 
-Files of ``run`` (and of ``compare``), in ``DIR/<policy>/<scenario>_<preset>_seed<N>.*``:
+Files of ``run`` (and of ``compare``), in ``DIR/<policy>/<scenario>_<preset>seed_argument<N>.*``:
 
 * ``.csv`` / ``.parquet``: one row per control step k = 1..T: ``t_s`` (end of step k), then
   ``v_``, ``p_``, ``q_``, ``omega_``, ``u_`` per inverter (state at the end of step k; u is the
@@ -62,133 +62,40 @@ from __future__ import annotations
 
 import argparse
 import csv
-import math
 import os
 import sys
 import time
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass
 from pathlib import Path
-from typing import Any
 
-from mg_envs.errors import PresetError, ScenarioError, did_you_mean
-from mg_envs.evaluation.output import (
-    EvaluationError, UsageError, clear_previous_run, ensure_writable_dir, json_safe, mean_metrics, one_line,
-    parquet_writer, write_json, write_signals,
+from mg_envs import __version__
+from mg_envs.errors import did_you_mean
+from mg_envs.evaluation.arguments import (
+    PRESET_NAMES, grid_argument, horizon_argument, positive_int, seed_argument, validate_presets, validate_scenarios,
 )
-from mg_envs.evaluation.policies import (
-    RL_EXTRA_HINT, PolicySource, RunSpec, resolve_policy, safe_name, scenario_labels, unique_labels,
-)
-from mg_envs.evaluation.plots import PLOT_EXTRA_HINT
-from mg_envs.evaluation.registry import ReportRequest, installed_policies, installed_reports, policy_descriptions
 from mg_envs.evaluation.metrics import METRIC_UNITS, format_table
-from mg_envs.grids.presets import get_preset
-from mg_envs.scenarios.shipped import ALIASES, load_scenario, shipped_scenarios
-from mg_envs.scenarios.scenario import Scenario
+from mg_envs.evaluation.output import (
+    EvaluationError, UsageError, ensure_writable_dir, mean_metrics, one_line, parquet_writer, write_json,
+)
+from mg_envs.evaluation.plots import PLOT_EXTRA_HINT, plot_comparison, require_matplotlib
+from mg_envs.evaluation.policies import RL_EXTRA_HINT, PolicySource, RunSpec, resolve_policy, safe_name, unique_labels
+from mg_envs.evaluation.registry import (
+    ReportRequest, installed_checkpoint_loaders, installed_policies, installed_reports, policy_descriptions,
+)
+from mg_envs.evaluation.runs import (
+    RunResult, build_policy, check_folders_free, clear_previous_comparison, comparison_rows, policy_identity, run_all,
+)
+from mg_envs.grids.grid_io import shipped_grids
+from mg_envs.scenarios.shipped import ALIASES, shipped_scenarios
 
 PROG = "mg-eval"
-PRESET_NAMES = ("paper", "stressed")
 
 
-# ------------------------------------------------------------------------ arguments
-def _load_grid(name: str | None):
-    """The Grid of ``--grid`` (None: the paper grid, left as None), or UsageError."""
-    if name is None:
-        return None
-    from mg_envs.errors import GridError
-    from mg_envs.grids.grid_io import load_grid
-
-    try:
-        return load_grid(name)
-    except GridError as exc:
-        raise UsageError(one_line(exc)) from None
-
-
-def _scenario_source(name: str, grid) -> str:
-    """Where scenario argument ``name`` is read from: its resolved file path (or the name itself)."""
-    from mg_envs.scenarios.shipped import is_file_argument, scenario_path
-
-    if is_file_argument(name, grid):
-        return str(Path(name).resolve())
-    try:
-        return str(Path(scenario_path(name, grid)).resolve())
-    except (ScenarioError, OSError, ValueError):
-        return name
-
-
-def _validate_scenarios(names: Sequence[str], grid=None,
-                        presets: Sequence[str] = ()) -> tuple[list[Scenario], list[str]]:
-    """Scenarios by name or file (on ``grid`` its own first, each checked against it) and their labels."""
-    from mg_envs.scenarios.schedule import compile_scenario
-
-    out = []
-    for name in names:
-        try:
-            sc = load_scenario(name, grid)
-            if grid is not None:
-                for preset in presets:
-                    compile_scenario(sc, grid, get_preset(preset, grid))
-        except ScenarioError as exc:
-            raise UsageError(one_line(exc) if grid is None else f"--grid {grid.name}: {one_line(exc)}") from None
-        out.append(sc)
-    return out, scenario_labels(out, [_scenario_source(n, grid) for n in names])
-
-
-def _validate_presets(names: Sequence[str] | None, grid=None) -> list[str]:
-    """Preset names (None: ``paper``, or the default preset of ``grid``), or UsageError."""
-    if grid is not None:
-        out = []
-        for name in names or [None]:
-            try:
-                out.append(get_preset(name, grid).name)
-            except PresetError as exc:
-                raise UsageError(one_line(exc)) from None
-        return out
-    names = ["paper"] if names is None else names
-    for name in names:
-        if name not in PRESET_NAMES:
-            raise UsageError(f"unknown preset {name!r}{did_you_mean(name, PRESET_NAMES)}; expected one of "
-                             f"{', '.join(PRESET_NAMES)}")
-        try:
-            get_preset(name)
-        except PresetError as exc:
-            raise UsageError(one_line(exc)) from None
-    return list(names)
-
-
-def _int_at_least(text: str, low: int, what: str) -> int:
-    try:
-        value = int(text)
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"expected {what} >= {low} but got {text!r}") from None
-    if value < low:
-        raise argparse.ArgumentTypeError(f"expected {what} >= {low} but got {value}")
-    return value
-
-
-def _positive_int(text: str) -> int:
-    return _int_at_least(text, 1, "an integer")
-
-
-def _seed(text: str) -> int:
-    return _int_at_least(text, 0, "an integer seed")
-
-
-def _horizon(text: str) -> int:
-    from mg_envs.scenarios.reader import MAX_HORIZON
-
-    value = _int_at_least(text, 1, "an integer")
-    if value > MAX_HORIZON:
-        raise argparse.ArgumentTypeError(f"expected a horizon of at most {MAX_HORIZON} control steps but got {value}")
-    return value
-
-
+# ------------------------------------------------------------------------ commands
 def _can_plot(no_plots: bool) -> bool:
     """False with ``--no-plots``; without matplotlib also False, with one line saying what figures need."""
     if no_plots:
         return False
-    from mg_envs.evaluation.plots import require_matplotlib
-
     try:
         require_matplotlib()
     except ImportError:
@@ -198,165 +105,12 @@ def _can_plot(no_plots: bool) -> bool:
     return True
 
 
-# ------------------------------------------------------------------------ running
-def run_record(traj, metrics: dict, *, label: str, spec: str, run: RunSpec, files: dict) -> dict:
-    """The JSON description of one run."""
-    from mg_envs import __version__
-
-    return {
-        "policy": label, "policy_spec": spec, "grid": run.grid or "ieee14_paper",
-        "scenario": traj.scenario, "scenario_key": run.label, "preset": traj.preset,
-        "physics": traj.physics, "seed": traj.seed, "max_cycles": run.max_cycles,
-        "horizon": run.horizon, "n_steps": int(traj.actions.shape[0]),
-        "control_period_s": float(traj.t_s[1] - traj.t_s[0]) if len(traj.t_s) > 1 else None,
-        "failure": traj.failure, "events": [{"t_s": t, "label": e} for t, e in traj.events],
-        "never_settled": any(math.isinf(x) for x in metrics.get("settling_time_s", ())),
-        "metrics": metrics, "files": files, "mg_envs_version": __version__,
-    }
-
-
-def _build(src: PolicySource, run: RunSpec):
-    """``src.make(run)``, with any failure as one EvaluationError naming the policy."""
-    try:
-        return src.make(run)
-    except EvaluationError:
-        raise
-    except ImportError as exc:
-        raise EvaluationError(f"policy {src.spec}: a package it needs is missing: {one_line(exc)}; nothing was "
-                              "run or written") from None
-    except Exception as exc:  # noqa: BLE001 - a policy may fail in any way; say which
-        if os.environ.get("MG_EVAL_DEBUG"):
-            raise
-        raise EvaluationError(f"policy {src.spec} cannot be built for {run.key}: {type(exc).__name__}: "
-                              f"{one_line(exc)}; nothing was run or written") from None
-
-
-@dataclass
-class RunResult:
-    source: PolicySource
-    run: RunSpec
-    traj: Any
-    metrics: dict
-    record: dict
-
-
-def _run_all(sources: list[PolicySource], runs: list[RunSpec], out: Path, *, fmt: str, plots: bool,
-             progress: bool, per_run_plots: bool = True, first: dict | None = None) -> list[RunResult]:
-    """Run every source on every run; ``first`` maps ``id(source)`` to its policy already built
-    for ``runs[0]`` (:func:`_prepare` builds them before anything is written)."""
-    from mg_envs.policy import rollout
-
-    first = dict(first or {})
-    results = []
-    bar = None
-    if progress:
-        from tqdm.auto import tqdm
-
-        bar = tqdm(total=len(sources) * len(runs), desc="runs", unit="run")
-    try:
-        for src in sources:
-            folder = out / safe_name(src.label)
-            clear_previous_run(folder)
-            folder.mkdir(parents=True, exist_ok=True)
-            for k, run in enumerate(runs):
-                where = f"{src.label} on {run.key}"
-                try:
-                    policy = first.pop(id(src)) if k == 0 and id(src) in first else src.make(run)
-                    traj = rollout(policy, seed=run.seed, progress=progress, scenario=run.scenario,
-                                   preset=run.preset, physics=run.physics, max_cycles=run.max_cycles,
-                                   grid=run.grid)
-                    metrics = traj.metrics()
-                except EvaluationError:
-                    raise
-                except Exception as exc:  # noqa: BLE001 - a policy may fail in any way; say where
-                    if os.environ.get("MG_EVAL_DEBUG"):
-                        raise
-                    raise EvaluationError(f"{where}: {type(exc).__name__}: {one_line(exc)}") from None
-                ext = "parquet" if fmt == "parquet" else "csv"
-                files = {"signals": f"{run.stem}.{ext}", "metrics": f"{run.stem}.json"}
-                write_signals(traj, folder / files["signals"], fmt)
-                if plots and per_run_plots:
-                    from mg_envs.evaluation.plots import plot_trajectory
-
-                    files["plot"] = f"{run.stem}.png"
-                    plot_trajectory(traj, folder / files["plot"], title=f"{src.label} on {run.key} ({run.physics})")
-                record = run_record(traj, metrics, label=src.label, spec=src.spec, run=run, files=files)
-                write_json(folder / files["metrics"], {**record, "metric_units": METRIC_UNITS})
-                results.append(RunResult(src, run, traj, metrics, record))
-                if bar is not None:
-                    bar.update(1)
-    finally:
-        if bar is not None:
-            bar.close()
-    for src in sources:
-        mine = [r for r in results if r.source is src]
-        write_json(out / safe_name(src.label) / "summary.json", {
-            "policy": src.label, "policy_spec": src.spec, "policy_identity": policy_identity(src.spec),
-            "runs": [r.record for r in mine],
-            "mean": mean_metrics([r.metrics for r in mine]), "metric_units": METRIC_UNITS,
-        })
-    return results
-
-
-def policy_identity(spec: str) -> str:
-    """What a POLICY argument is, independent of how it was typed: a registered name, a checkpoint
-    file's resolved path, else the spec (``module:object``)."""
-    if spec in installed_policies():
-        return spec
-    try:
-        path = Path(spec)
-        if path.exists():
-            return str(path.resolve())
-    except (OSError, ValueError):
-        pass
-    return spec
-
-
-def _read_index(path: Path) -> dict:
-    import json
-
-    try:
-        data = json.loads(path.read_text()) if path.is_file() else {}
-    except (OSError, ValueError):
-        return {}
-    return data if isinstance(data, dict) and "metric_units" in data else {}  # only indexes mg-eval wrote
-
-
-def check_folders_free(sources: Sequence[PolicySource], out: Path, *, overwrite: bool, in_comparison: bool) -> None:
-    """EvaluationError unless each source's folder in ``out`` is free, or its own from an earlier run.
-
-    A folder is taken when its ``summary.json`` was written by another policy (its
-    ``policy_identity``, or for older files its ``policy_spec``), and, with ``in_comparison``
-    (``run``), when ``out/comparison.json`` lists it. ``overwrite`` allows both.
-    """
-    if overwrite:
-        return
-    listed = {entry.get("label") for entry in _read_index(out / "comparison.json").get("policies", [])
-              if isinstance(entry, dict)} if in_comparison else set()
-    for src in sources:
-        folder = out / safe_name(src.label)
-        old = _read_index(folder / "summary.json")
-        if old:
-            old_spec = str(old.get("policy_spec", "?"))
-            theirs = old.get("policy_identity") or policy_identity(old_spec)
-            if theirs != policy_identity(src.spec):
-                raise EvaluationError(
-                    f"{folder} holds the runs of policy {old_spec!r} (its summary.json), not of {src.spec!r}, "
-                    f"whose runs are named {src.label!r} too; pass --overwrite to replace them, or choose "
-                    "another --out")
-        if safe_name(src.label) in listed:
-            raise EvaluationError(
-                f"{folder} is part of the comparison {out / 'comparison.json'} (policy {src.label!r}); running "
-                f"{src.spec!r} alone would replace runs that comparison.csv lists; pass --overwrite to replace "
-                "them, or choose another --out")
-
-
 def _prepare(args, policies: Sequence[str], log) -> tuple[list[PolicySource], list[RunSpec], Path, dict]:
     """Check every argument, resolve every policy and build each for its first run, check the
     output folder; nothing is written before this returns."""
-    grid_obj = _load_grid(args.grid)
-    presets = args.preset = _validate_presets(args.preset, grid_obj)
-    scenarios, labels = _validate_scenarios(args.scenario, grid_obj, presets)
+    grid_obj = grid_argument(args.grid)
+    presets = args.preset = validate_presets(args.preset, grid_obj)
+    scenarios, labels = validate_scenarios(args.scenario, grid_obj, presets)
     grid = None if grid_obj is None else args.grid
     if args.format == "parquet":
         parquet_writer()  # refused here, before any folder exists
@@ -374,7 +128,7 @@ def _prepare(args, policies: Sequence[str], log) -> tuple[list[PolicySource], li
     check_folders_free(sources, out, overwrite=args.overwrite, in_comparison=args.command == "run")
     # every policy built for its first run before anything is written: a missing extra, a broken
     # checkpoint or a factory that fails stops the command with every folder as it was
-    first = {id(src): _build(src, runs[0]) for src in sources} if runs else {}
+    first = {id(src): build_policy(src, runs[0]) for src in sources} if runs else {}
     return sources, runs, out, first
 
 
@@ -387,7 +141,7 @@ def _logger(quiet: bool) -> Callable[[str], None]:
 def cmd_run(args) -> int:
     log = _logger(args.quiet)
     sources, runs, out, first = _prepare(args, [args.policy], log)
-    results = _run_all(sources, runs, out, fmt=args.format, plots=args.plots, progress=not args.quiet, first=first)
+    results = run_all(sources, runs, out, fmt=args.format, plots=args.plots, progress=not args.quiet, first=first)
     src = sources[0]
     print(f"policy: {src.label} ({args.physics} physics)")
     print(format_table({r.run.key: r.metrics for r in results}))
@@ -395,44 +149,11 @@ def cmd_run(args) -> int:
     return 0
 
 
-def _comparison_rows(results: list[RunResult]) -> tuple[list[str], list[list]]:
-    keys = list(METRIC_UNITS)
-    header = ["policy", "scenario", "preset", "physics", "seed", *keys]
-    rows = []
-    for r in results:
-        cells = []
-        for k in keys:
-            v = json_safe(r.metrics.get(k))
-            cells.append(" ".join(str(x) for x in v) if isinstance(v, list) else ("" if v is None else v))
-        rows.append([r.source.label, r.run.label, r.run.preset, r.run.physics, r.run.seed, *cells])
-    return header, rows
-
-
-def _clear_previous_comparison(out: Path) -> None:
-    """Remove what an earlier ``compare`` into ``out`` wrote (its comparison.json lists it)."""
-    import json
-
-    index = out / "comparison.json"
-    try:
-        old = json.loads(index.read_text()) if index.is_file() else {}
-    except (OSError, ValueError):
-        old = {}
-    policies = old.get("policies") if isinstance(old, dict) else None
-    for entry in policies if isinstance(policies, list) else []:
-        label = entry.get("label") if isinstance(entry, dict) else None
-        if isinstance(label, str) and safe_name(label) == label:
-            folder = out / label
-            clear_previous_run(folder)
-            if folder.is_dir() and not any(folder.iterdir()):
-                folder.rmdir()
-    clear_previous_run(out, "comparison.json", ("figures", "files"), runs=False)
-
-
 def cmd_compare(args) -> int:
     log = _logger(args.quiet)
     sources, runs, out, first = _prepare(args, args.policies, log)
-    _clear_previous_comparison(out)
-    results = _run_all(sources, runs, out, fmt=args.format, plots=args.plots,
+    clear_previous_comparison(out)
+    results = run_all(sources, runs, out, fmt=args.format, plots=args.plots,
                        progress=not args.quiet, per_run_plots=False, first=first)
     groups: dict[tuple[str, str], list[RunResult]] = {}
     for r in results:
@@ -448,13 +169,11 @@ def cmd_compare(args) -> int:
         print(format_table(table))
         print()
         if args.plots:
-            from mg_envs.evaluation.plots import plot_comparison
-
             first = {r.source.label: r.traj for r in group if r.run.seed == seeds[0]}
             name = f"comparison_{safe_name(scenario)}_{preset}.png"
             plot_comparison(first, out / name, title=f"{key} ({args.physics}, seed {seeds[0]})")
             figures[key] = name
-    header, rows = _comparison_rows(results)
+    header, rows = comparison_rows(results)
     with open(out / "comparison.csv", "w", newline="") as fh:
         writer = csv.writer(fh)
         writer.writerow(header)
@@ -474,8 +193,6 @@ def cmd_list(args) -> int:
     print("policies (mg-eval run NAME):")
     for name, text in policy_descriptions().items():
         print(f"  {name:<{width}}  {text}")
-    from mg_envs.evaluation.registry import installed_checkpoint_loaders
-
     loaders = installed_checkpoint_loaders()
     print("checkpoint loaders (mg-eval run FILE_OR_FOLDER): " + (", ".join(loaders) or f"none ({RL_EXTRA_HINT})"))
     print("reports (mg-eval reproduce NAME): " + (", ".join(installed_reports()) or "none"))
@@ -488,10 +205,8 @@ def cmd_reproduce(args) -> int:
         names = list(reports)
         raise UsageError(f"unknown report {args.report_name!r}{did_you_mean(args.report_name, names)}; installed: "
                          f"{', '.join(names) or 'none (the baselines package provides paper)'}")
-    _validate_presets([args.preset])
+    validate_presets([args.preset])
     if not args.no_plots:
-        from mg_envs.evaluation.plots import require_matplotlib
-
         try:
             require_matplotlib()
         except ImportError as exc:
@@ -532,8 +247,6 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     scen = ", ".join(shipped_scenarios() + list(ALIASES))
     p.add_argument("--scenario", nargs="+", default=["load_step"], metavar="S",
                    help=f"scenario names or JSON files (default: load_step); shipped: {scen}")
-    from mg_envs.grids.grid_io import shipped_grids
-
     p.add_argument("--grid", default=None, metavar="NAME",
                    help=f"the microgrid: a shipped grid ({', '.join(shipped_grids())}), a synthetic one "
                         "(synthetic_meshed_100) or a grid JSON file (default: the paper's ieee14_paper); "
@@ -541,17 +254,17 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--preset", nargs="+", default=None, metavar="P",
                    help=f"parameter presets: {', '.join(PRESET_NAMES)} (default: paper), or on --grid the "
                         "grid's own presets (default: the grid's default preset)")
-    p.add_argument("--seed", nargs="+", type=_seed, default=[0], metavar="N", help="reset seeds (default: 0)")
+    p.add_argument("--seed", nargs="+", type=seed_argument, default=[0], metavar="N", help="reset seeds (default: 0)")
     p.add_argument("--physics", choices=("phasor", "paper"), default="phasor",
                    help="phasor: full droop model (default); paper: the paper's voltage-only model")
     p.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
                    help="output folder, created if missing (default: results)")
     p.add_argument("--format", choices=("csv", "parquet"), default="csv",
                    help="per-step signals file format (parquet needs pyarrow; default: csv)")
-    p.add_argument("--horizon", type=_horizon, default=None, metavar="H",
+    p.add_argument("--horizon", type=horizon_argument, default=None, metavar="H",
                    help="prediction horizon H_p of MPC policies (default: the scenario's controller block, "
                         "else 3)")
-    p.add_argument("--max-cycles", type=_positive_int, default=None, metavar="K",
+    p.add_argument("--max-cycles", type=positive_int, default=None, metavar="K",
                    help="stop each episode after K control steps (default: the scenario's duration)")
     p.add_argument("--no-plots", action="store_true", help="do not write PNG figures")
     p.add_argument("--overwrite", action="store_true",
@@ -567,8 +280,6 @@ def build_parser() -> argparse.ArgumentParser:
         epilog="Run 'mg-eval list' for the installed policies, 'mg-eval COMMAND --help' for the options "
                "of a command.")
     parser.lists_policies = True
-    from mg_envs import __version__
-
     parser.add_argument("--version", action="version", version=f"{PROG} (mg-envs) {__version__}")
     sub = parser.add_subparsers(dest="command", metavar="COMMAND", required=True, parser_class=_Parser)
     names = ", ".join(installed_policies()) or "none installed"
@@ -610,7 +321,7 @@ def build_parser() -> argparse.ArgumentParser:
                        help="output folder (default: results)")
     p_rep.add_argument("--preset", default="paper", metavar="P", help="paper (default) or stressed")
     p_rep.add_argument("--physics", choices=("phasor", "paper"), default="phasor", help="plant model (default: phasor)")
-    p_rep.add_argument("--seed", type=_seed, default=0, metavar="N", help="seed of data and episodes (default: 0)")
+    p_rep.add_argument("--seed", type=seed_argument, default=0, metavar="N", help="seed of data and episodes (default: 0)")
     p_rep.add_argument("--quick", action="store_true",
                        help="same code path on fewer identification windows, shorter episodes and fewer "
                             "horizons (for tests; numbers are not the paper's)")

@@ -26,6 +26,7 @@ from mg_envs.errors import did_you_mean
 from mg_envs.evaluation.output import EvaluationError, UsageError, one_line
 from mg_envs.evaluation.registry import PolicyRequest, installed_checkpoint_loaders, installed_policies
 from mg_envs.scenarios.scenario import Scenario
+from mg_envs.scenarios.shipped import scenario_path
 
 RL_EXTRA_HINT = "pip install 'mg-envs[rl]'"
 RLLIB_EXTRA_HINT = "pip install 'mg-envs[rllib]'"
@@ -45,8 +46,6 @@ def scenario_labels(scenarios: Sequence[Scenario], sources: Sequence[str]) -> li
     labelled ``name-`` plus the first 8 hex digits of the SHA-1 of its path, so no two runs share
     a table row or a file. The same file given twice is a UsageError.
     """
-    from mg_envs.scenarios.shipped import scenario_path
-
     seen: dict[str, str] = {}
     for sc, src in zip(scenarios, sources):
         if src in seen:
