@@ -19,8 +19,8 @@ def _register() -> None:
     if ENV_ID not in gymnasium.registry:
         gymnasium.register(
             id=ENV_ID,
-            entry_point="mg_envs.gym_env:MicrogridEnv",
-            vector_entry_point="mg_envs.vector_env:MicrogridVectorEnv",
+            entry_point="mg_envs.envs.gym_env:MicrogridEnv",
+            vector_entry_point="mg_envs.envs.vector_env:MicrogridVectorEnv",
         )
     try:
         import pettingzoo
@@ -28,16 +28,18 @@ def _register() -> None:
     except ImportError:  # pragma: no cover - PettingZoo < 1.27 has no registry
         return
     if ENV_ID not in parallel_registry:
-        pettingzoo.register("parallel", ENV_ID, entry_point="mg_envs.microgrid_v0:parallel_env")
+        pettingzoo.register("parallel", ENV_ID, entry_point="mg_envs.envs.pettingzoo_env:parallel_env")
     if ENV_ID not in aec_registry:
-        pettingzoo.register("aec", ENV_ID, entry_point="mg_envs.microgrid_v0:env")
+        pettingzoo.register("aec", ENV_ID, entry_point="mg_envs.envs.pettingzoo_env:env")
 
 
 _register()
 
-from mg_envs.grid import Grid, load_grid  # noqa: E402
-from mg_envs.presets import PRESETS, Preset, get_preset  # noqa: E402
-from mg_envs.scenarios import Scenario, load_scenario, scenario_path, shipped_scenarios  # noqa: E402
+from mg_envs.grids.grid import Grid  # noqa: E402
+from mg_envs.grids.grid_io import load_grid  # noqa: E402
+from mg_envs.grids.presets import PRESETS, Preset, get_preset  # noqa: E402
+from mg_envs.scenarios.scenario import Scenario  # noqa: E402
+from mg_envs.scenarios.shipped import load_scenario, scenario_path, shipped_scenarios  # noqa: E402
 
 __all__ = [
     "ENV_ID", "Grid", "load_grid", "PRESETS", "Preset", "get_preset", "Scenario", "load_scenario",

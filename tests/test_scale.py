@@ -8,12 +8,14 @@ import pytest
 from pettingzoo.test import parallel_api_test
 
 from mg_envs import microgrid_v0
-from mg_envs.core import SPARSE_MIN_INVERTERS, MicrogridCore, fastest_eigenvalue, fastest_eigenvalue_sparse
-from mg_envs.grid import load_grid, shipped_grids
-from mg_envs.network import energized_buses, reduce_network
-from mg_envs.physics import HAVE_NUMBA
-from mg_envs.sparse_network import sparse_network
-from mg_envs.synthetic import synthetic_grid
+from mg_envs.sim.networks import SPARSE_MIN_INVERTERS
+from mg_envs.sim.core import MicrogridCore
+from mg_envs.sim.substep import fastest_eigenvalue, fastest_eigenvalue_sparse
+from mg_envs.grids.grid_io import load_grid, shipped_grids
+from mg_envs.grids.network import energized_buses, reduce_network
+from mg_envs.sim.physics import HAVE_NUMBA
+from mg_envs.grids.sparse_network import sparse_network
+from mg_envs.grids.synthetic import synthetic_grid
 
 needs_numba = pytest.mark.skipif(not HAVE_NUMBA, reason="the sparse kernels need numba")
 
@@ -212,7 +214,7 @@ def test_sparse_rows_are_bit_identical_alone_and_in_batches(rows):
 def test_probe_keeps_the_paper_substeps_and_refines_a_lossy_grid():
     """The eigenvalue rule's n_sub on the paper grid passes the probe (unchanged: 23 and 36
     substeps of load_step); on a lossy synthetic grid the probe adds substeps to the rule's."""
-    from mg_envs.core import PROBE_TOL_V, substep_for
+    from mg_envs.sim.substep import PROBE_TOL_V, substep_for
 
     for preset, n_sub in (("paper", 23), ("stressed", 35)):
         core = MicrogridCore(1, scenario="load_step", preset=preset)
@@ -256,7 +258,7 @@ def _connected(n, edges):
 
 @pytest.mark.parametrize("n", [3, 5, 64, 65, 300, 5000])
 def test_random_connected_graphs_are_connected_with_the_extra_edges_asked_for(n):
-    from mg_envs.schedule import random_connected_edges
+    from mg_envs.scenarios.sampling import random_connected_edges
 
     pairs = n * (n - 1) // 2
     for seed in range(4):
@@ -272,7 +274,7 @@ def test_random_connected_graphs_are_connected_with_the_extra_edges_asked_for(n)
 def test_the_extra_edges_of_a_large_graph_are_uniform_over_the_missing_pairs():
     """Beyond DENSE_EDGE_DRAW_MAX_INVERTERS the extra edges are drawn pair by pair: each inverter is
     an end of the one extra edge with probability 2/n, as with the permutation of missing pairs."""
-    from mg_envs.schedule import DENSE_EDGE_DRAW_MAX_INVERTERS, random_connected_edges
+    from mg_envs.scenarios.sampling import DENSE_EDGE_DRAW_MAX_INVERTERS, random_connected_edges
 
     n, draws = DENSE_EDGE_DRAW_MAX_INVERTERS + 6, 4000
     counts = np.zeros(n + 1)
@@ -289,10 +291,11 @@ def test_the_extra_edges_of_a_large_graph_are_uniform_over_the_missing_pairs():
 
 @needs_numba
 def test_auto_network_keeps_every_shipped_grid_and_builds_few_inverters_on_many_buses_by_a_sparse_lu():
-    from mg_envs.core import auto_network
-    from mg_envs.grid import Grid, Line
-    from mg_envs.network import (DENSE_SOLVE_MAX_BUSES, admittance_matrix, kron_reduce, load_admittances,
-                                 reduce_network)
+    from mg_envs.sim.networks import auto_network
+    from mg_envs.grids.grid import Grid, Line
+    from mg_envs.grids.network import (
+        DENSE_SOLVE_MAX_BUSES, admittance_matrix, kron_reduce, load_admittances, reduce_network,
+    )
 
     assert auto_network(SPARSE_MIN_INVERTERS, True) == "sparse" and auto_network(9, True) == "dense"
     assert auto_network(500, False) == "dense"  # no numba, the numpy backend or trips
@@ -331,7 +334,7 @@ def test_auto_network_keeps_every_shipped_grid_and_builds_few_inverters_on_many_
 
 def test_the_largest_synthetic_name_is_accepted_and_one_more_is_refused_by_name():
     from mg_envs.errors import GridError
-    from mg_envs.grid_io import MAX_SYNTHETIC_INVERTERS
+    from mg_envs.grids.grid_io import MAX_SYNTHETIC_INVERTERS
 
     grid = load_grid(f"synthetic_meshed_{MAX_SYNTHETIC_INVERTERS}_seed1")
     assert grid.n_inverters == MAX_SYNTHETIC_INVERTERS and grid.n_buses == 2 * MAX_SYNTHETIC_INVERTERS

@@ -13,8 +13,8 @@ import pytest
 import mg_envs  # noqa: F401 - registers the env ids
 from mg_envs import microgrid_v0
 from mg_envs.errors import ActionError
-from mg_envs.gym_env import MicrogridEnv
-from mg_envs.vector_env import MicrogridVectorEnv
+from mg_envs.envs.gym_env import MicrogridEnv
+from mg_envs.envs.vector_env import MicrogridVectorEnv
 
 SEED_ERROR = r"seed=.*; expected None or an integer >= 0 \(a Python int, a numpy integer or a 0-d integer array\)"
 
@@ -95,7 +95,7 @@ def test_vector_seed_lists_follow_gymnasium():
 
 
 def test_core_entropy_seeds_refuse_none_inside_by_name():
-    from mg_envs.core import MicrogridCore
+    from mg_envs.sim.core import MicrogridCore
 
     core = MicrogridCore(1)
     with pytest.raises(ValueError, match=r"reset\(seed=\.\.\.\) for row 0 \[1\]: seed=None inside a sequence"):
@@ -300,7 +300,7 @@ def test_pettingzoos_api_test_passes_on_the_aec_form_with_a_trip_after_a_refused
 
 # --------------------------------------------------------------------------- edges in either order
 def _voltages(scenario, grid=None, steps=80):
-    from mg_envs.core import MicrogridCore
+    from mg_envs.sim.core import MicrogridCore
 
     core = MicrogridCore(1, scenario=scenario, grid=grid)
     core.reset_row(0, seed=0)
@@ -316,7 +316,7 @@ def _with_events(events):
 
 
 def test_event_edges_are_accepted_in_either_order_as_graph_edges_are():
-    from mg_envs.grid import grid_from_dict, grid_to_dict, load_grid
+    from mg_envs.grids.grid_io import grid_from_dict, grid_to_dict, load_grid
     from mg_envs.scenarios import scenario_from_dict
 
     low = [[1, 2], [2, 3], [3, 4], [4, 5]]

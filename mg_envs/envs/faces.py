@@ -1,0 +1,104 @@
+"""Helpers shared by the three env faces: keyword checking, spaces and per-agent infos."""
+
+from __future__ import annotations
+
+import importlib.util
+import inspect
+
+import numpy as np
+from gymnasium import spaces
+
+from mg_envs.sim.core import MicrogridCore
+from mg_envs.errors import did_you_mean
+from mg_envs.sim.observation import OBS_CLIP, OBS_DIM
+
+#: The keywords every face accepts (those of :class:`MicrogridCore`, plus ``render_mode``).
+CORE_KEYWORDS = tuple(
+    name for name, p in inspect.signature(MicrogridCore.__init__).parameters.items()
+    if p.kind is inspect.Parameter.KEYWORD_ONLY
+)
+#: ``rgb_array`` draws with matplotlib, so it is offered only where matplotlib is installed
+#: (looked up without importing it); ``human`` prints the ``ansi`` table.
+HAVE_MATPLOTLIB = importlib.util.find_spec("matplotlib") is not None
+RENDER_MODES = ("human", "ansi", "rgb_array") if HAVE_MATPLOTLIB else ("human", "ansi")
+
+
+def check_keywords(kwargs: dict, face: str, extra: tuple[str, ...] = ()) -> None:
+    """Reject unknown keywords with a 'did you mean' (a misspelling must not pass silently)."""
+    allowed = CORE_KEYWORDS + extra
+    for key in kwargs:
+        if key not in allowed:
+            raise TypeError(
+                f"{face}: unknown keyword {key!r}{did_you_mean(key, allowed)}; "
+                f"accepted keywords are {sorted(allowed)}"
+            )
+
+
+def check_render_mode(render_mode) -> None:
+    if render_mode == "rgb_array" and not HAVE_MATPLOTLIB:
+        raise ValueError("render_mode='rgb_array' draws with matplotlib, which is not installed: "
+                         "pip install 'mg-envs[plot]', or use render_mode='ansi'")
+    if render_mode is not None and render_mode not in RENDER_MODES:
+        raise ValueError(
+            f"render_mode={render_mode!r}{did_you_mean(str(render_mode), RENDER_MODES)}; "
+            f"expected None or one of {RENDER_MODES}"
+        )
+
+
+def agent_observation_space() -> spaces.Box:
+    return spaces.Box(-OBS_CLIP, OBS_CLIP, (OBS_DIM,), np.float32)
+
+
+def agent_action_space() -> spaces.Box:
+    return spaces.Box(-1.0, 1.0, (1,), np.float32)
+
+
+def state_space(n_inv: int) -> spaces.Box:
+    """The space of ``state()``: every agent's observation, concatenated, (9 N,) float32."""
+    return spaces.Box(-OBS_CLIP, OBS_CLIP, (n_inv * OBS_DIM,), np.float32)
+
+
+#: Per-agent info keys and their types (the same on every reset and step, so RL libraries can
+#: stack them): the physical signals of the inverter (float, SI units), the clipping flags and
+#: three flags/counts whose text lives in the env's ``last_events()``, ``failure_reason()`` and
+#: ``dropped_buses()``.
+INFO_KEYS = {"v": float, "p": float, "q": float, "omega": float, "u": float, "t": float,
+             "clipped": bool, "clip_count": int, "event_fired": bool, "failed": bool, "n_dropped_buses": int}
+
+
+def agent_infos(core: MicrogridCore, r: int, events, clipped) -> list[dict]:
+    """The physical signals of every inverter of row ``r``: one fresh dict per inverter.
+
+    ``events`` are the labels that fired (only their presence is reported, as ``event_fired``);
+    ``clipped`` is (n_inv,) bool or None (nothing clipped, as after a reset).
+    """
+    v, p, q, om, u = (a[r].tolist() for a in (core.v, core.p, core.q, core.omega, core.u))
+    counts = core.clip_total[r].tolist()
+    flags = [False] * core.n_inv if clipped is None else np.asarray(clipped, dtype=bool).tolist()
+    t = core.time_s(r)
+    fired = bool(events)
+    failed = core.failure[r] is not None
+    n_dropped = len(core.dropped[r])
+    return [
+        {"v": v[i], "p": p[i], "q": q[i], "omega": om[i], "u": u[i], "t": t, "clipped": flags[i],
+         "clip_count": counts[i], "event_fired": fired, "failed": failed, "n_dropped_buses": n_dropped}
+        for i in range(core.n_inv)
+    ]
+
+
+def row_info(core: MicrogridCore, r: int, events, clipped) -> dict:
+    """The physical signals of row ``r`` as arrays over inverters (Gymnasium face): the keys of
+    :data:`INFO_KEYS`, ``v`` ... ``u``, ``clipped`` and ``clip_count`` as (n_inv,) arrays."""
+    return {
+        "v": core.v[r].copy(),
+        "p": core.p[r].copy(),
+        "q": core.q[r].copy(),
+        "omega": core.omega[r].copy(),
+        "u": core.u[r].copy(),
+        "t": core.time_s(r),
+        "clipped": np.asarray(clipped, dtype=bool).copy(),
+        "clip_count": core.clip_total[r].copy(),
+        "event_fired": bool(events),
+        "failed": core.failure[r] is not None,
+        "n_dropped_buses": len(core.dropped[r]),
+    }
