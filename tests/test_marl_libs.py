@@ -1,7 +1,9 @@
-"""Other MARL libraries on the env as shipped (no user-side wrapper): TorchRL and Tianshou.
+"""Other MARL libraries on the env as shipped (no user-side wrapper): TorchRL's PettingZoo wrapper,
+Tianshou 2.x, SuperSuit and skrl.
 
-Each test runs the recipe of docs/agents.md; they skip when the library is not installed
-(``pip install 'mg-envs[marl]'``).
+Each test runs the recipe of docs/marl.md; they skip when the library is not installed
+(``pip install 'mg-envs[marl]'``; Tianshou 2 pins deepdiff < 8, which pandapower >= 3.2 refuses,
+so the ``all`` extra leaves it out and CI runs it in the BenchMARL venv, see .ci/test).
 """
 
 from __future__ import annotations
@@ -45,42 +47,112 @@ def test_torchrl_pettingzoo_wrapper_rollout_and_specs(scenario):
         np.testing.assert_array_equal(td["next", "state"][k].numpy(), pz.state())
 
 
-def test_tianshou_collector_and_one_ppo_update():
-    pytest.importorskip("tianshou")
+def test_tianshou_2_collector_and_one_ppo_update():
+    """Tianshou 2.x: the AEC env through its PettingZooEnv, one PPO shared by every inverter
+    (MultiAgentOnPolicyAlgorithm given the same algorithm for each agent), a collector over two
+    envs and one update that moves the actor's weights."""
+    pytest.importorskip("tianshou", minversion="2.0")
     import torch
-    from torch.distributions import Independent, Normal
+    from tianshou.algorithm import PPO
+    from tianshou.algorithm.modelfree.reinforce import ProbabilisticActorPolicy
+    from tianshou.algorithm.multiagent.marl import MultiAgentOnPolicyAlgorithm
+    from tianshou.algorithm.optim import AdamOptimizerFactory
     from tianshou.data import Collector, VectorReplayBuffer
     from tianshou.env import DummyVectorEnv, PettingZooEnv
-    from tianshou.policy import MultiAgentPolicyManager, PPOPolicy
-    from tianshou.utils.net.common import ActorCritic, Net
-    from tianshou.utils.net.continuous import ActorProb, Critic
+    from tianshou.utils.net.common import Net
+    from tianshou.utils.net.continuous import ContinuousActorProbabilistic, ContinuousCritic
+    from tianshou.utils.torch_utils import policy_within_training_step, torch_train_mode
+    from torch.distributions import Independent, Normal
 
     def make_env():
         return PettingZooEnv(microgrid_v0.env(scenario="random_train", max_cycles=20))
 
+    def dist(loc_scale):
+        loc, scale = loc_scale
+        return Independent(Normal(loc, scale), 1)
+
     env = make_env()
     obs_dim, act_dim = env.observation_space.shape[0], env.action_space.shape[0]
     torch.manual_seed(0)
-    actor = ActorProb(Net(obs_dim, hidden_sizes=[32]), act_dim, unbounded=True)
-    critic = Critic(Net(obs_dim, hidden_sizes=[32]))
-    optim = torch.optim.Adam(ActorCritic(actor, critic).parameters(), lr=3e-4)
-
-    def dist(*logits):
-        return Independent(Normal(*logits), 1)
-
-    shared = PPOPolicy(actor, critic, optim, dist, action_space=env.action_space, action_scaling=True)
-    policy = MultiAgentPolicyManager([shared] * len(env.agents), env)  # one network for every inverter
+    actor = ContinuousActorProbabilistic(preprocess_net=Net(state_shape=obs_dim, hidden_sizes=[32]),
+                                         action_shape=act_dim, unbounded=True)
+    critic = ContinuousCritic(preprocess_net=Net(state_shape=obs_dim, hidden_sizes=[32]))
+    # the env's actions already are [-1, 1]: no scaling, Gaussian samples clipped into the box
+    policy = ProbabilisticActorPolicy(actor=actor, dist_fn=dist, action_space=env.action_space, action_scaling=False)
+    shared = PPO(policy=policy, critic=critic, optim=AdamOptimizerFactory(lr=3e-4))
+    algorithm = MultiAgentOnPolicyAlgorithm(algorithms=[shared] * len(env.agents), env=env)
     envs = DummyVectorEnv([make_env for _ in range(2)])
     envs.seed(0)
-    collector = Collector(policy, envs, VectorReplayBuffer(1000, 2))
+    collector = Collector(algorithm, envs, VectorReplayBuffer(1000, 2))
+    collector.reset()
     result = collector.collect(n_step=400)
     # 20 cycles of 5 agents: each episode is 100 AEC steps, so 400 steps are 4 whole episodes
-    assert result["n/st"] == 400 and result["n/ep"] == 4
-    assert result["lens"].tolist() == [100] * 4 and result["rews"].shape == (4, 5)
+    assert result.n_collected_steps == 400 and result.n_collected_episodes == 4
+    assert result.lens.tolist() == [100] * 4 and result.returns.shape == (4, 5)
+    assert (result.returns < 0).all()  # minus a cost at every step
     buf = collector.buffer
     assert set(buf.info.keys()) == set(microgrid_v0.INFO_KEYS) | {"env_id"}
     assert len(buf) == 400 and buf.obs.obs.shape[1:] == (9,) and buf.rew.shape[1:] == (5,)
+    # PettingZoo's AEC form fills the rewards at the last agent's turn of a cycle and clears them at
+    # the next turn, and Tianshou stores that dict: only inverter_5's transitions carry rewards
+    ids, rew = buf.obs.agent_id[:100], buf.rew[:100]  # the first episode of env 0
+    last = ids == "inverter_5"
+    assert last.sum() == 20 and (rew[~last] == 0).all() and (rew[last] < 0).all()
     before = [p.detach().clone() for p in actor.parameters()]
-    losses = policy.update(0, buf, batch_size=64, repeat=1)
-    assert all(np.isfinite(v).all() for v in losses.values())
+    with policy_within_training_step(algorithm.policy), torch_train_mode(algorithm):
+        algorithm.update(buffer=buf, batch_size=64, repeat=1)
+    assert all(torch.isfinite(p).all() for p in actor.parameters())
     assert any(not torch.equal(a, b) for a, b in zip(before, actor.parameters()))
+
+
+def test_supersuit_vector_env_is_the_pettingzoo_env_with_truncation():
+    """SuperSuit's vector env (every agent of two copies one Gymnasium sub-env): the same
+    observations and rewards as the PettingZoo env, truncated (not terminated) at max_cycles
+    and reset automatically."""
+    ss = pytest.importorskip("supersuit")
+    cycles = 6
+    venv = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(microgrid_v0.parallel_env(max_cycles=cycles)), 2,
+                                 num_cpus=0, base_class="gymnasium")
+    assert venv.num_envs == 10
+    obs, _ = venv.reset(seed=0)
+    pz = microgrid_v0.parallel_env(max_cycles=cycles)
+    ref, _ = pz.reset(seed=0)
+    actions = np.random.default_rng(0).uniform(-1, 1, (cycles + 2, 10, 1)).astype(np.float32)
+    for t, a in enumerate(actions):
+        np.testing.assert_array_equal(obs[:5], np.stack(list(ref.values())))
+        obs, rew, term, trunc, _ = venv.step(a)
+        ref, r, _, tr, _ = pz.step({agent: a[i] for i, agent in enumerate(pz.possible_agents)})
+        np.testing.assert_allclose(rew[:5], list(r.values()), rtol=1e-6)
+        ended = t + 1 == cycles
+        assert trunc.tolist() == [ended] * 10 and not term.any()
+        if ended:
+            ref, _ = pz.reset()  # SuperSuit's reset draws no seed: the load_step episode is fixed
+
+
+def test_skrl_pettingzoo_wrapper_steps_the_env():
+    """skrl's PettingZoo wrapper reads the ``observation_spaces`` / ``action_spaces`` dicts (the
+    PettingZoo convention since 1.22). Until the env has them the wrapper fails at reset, with
+    the error pinned here; once they exist the test checks rewards and the state against the
+    env."""
+    pytest.importorskip("skrl")
+    import torch
+    from skrl.envs.wrappers.torch import wrap_env
+
+    pz = microgrid_v0.parallel_env(max_cycles=5)
+    env = wrap_env(pz, wrapper="pettingzoo")
+    if not hasattr(pz, "observation_spaces"):
+        with pytest.raises(AttributeError, match="does not have attribute 'observation_spaces'"):
+            env.reset()
+        pytest.xfail("the PettingZoo env has no observation_spaces / action_spaces dicts yet (skrl reads them)")
+    obs, _ = env.reset()
+    ref = microgrid_v0.parallel_env(max_cycles=5)
+    ref.reset(seed=None)
+    assert {a: o.shape for a, o in obs.items()} == {a: torch.Size([1, 9]) for a in pz.possible_agents}
+    for _ in range(5):
+        actions = {a: torch.full((1, 1), 0.3) for a in pz.possible_agents}
+        _, rew, term, trunc, _ = env.step(actions)
+        _, r, *_ = ref.step({a: np.full(1, 0.3, np.float32) for a in pz.possible_agents})
+        for a in pz.possible_agents:
+            assert rew[a].item() == pytest.approx(r[a], rel=1e-6)
+        np.testing.assert_array_equal(env.state()[pz.possible_agents[0]].numpy()[0], ref.state())
+    assert all(t.item() for t in trunc.values()) and not any(t.item() for t in term.values())
