@@ -53,17 +53,25 @@ try:  # torchrl >= 0.12 (BenchMARL's torchrl < 0.12 has the older name)
 except ImportError:  # pragma: no cover - exercised in the BenchMARL venv
     from torchrl.collectors import SyncDataCollector as SyncCollector
 
-from mg_envs._faces import check_keywords
+from mg_envs._faces import CORE_KEYWORDS, check_keywords
 from mg_envs.actions import check_seed
 from mg_envs.core import MicrogridCore
 from mg_envs.errors import ActionError
 from mg_envs.observation import OBS_CLIP, OBS_DIM
 
-__all__ = ["MicrogridTorchRLEnv", "SyncCollector", "INFO_KEYS"]
+__all__ = ["MicrogridTorchRLEnv", "SyncCollector", "INFO_KEYS", "ENV_KEYWORDS", "check_env_keywords"]
+
+#: The env keywords the TorchRL env (and the BenchMARL tasks) accept: those of the PettingZoo env.
+ENV_KEYWORDS = CORE_KEYWORDS
 
 #: The physical signals of ``("agents", "info")`` (``info=True``): the simulator's arrays, SI units.
 INFO_KEYS = ("v", "p", "q", "omega", "u")
 FLAG_KEYS = ("done", "terminated", "truncated")
+
+
+def check_env_keywords(kwargs: dict, where: str) -> None:
+    """Refuse a key of ``kwargs`` that is not in :data:`ENV_KEYWORDS`, with a "did you mean"."""
+    check_keywords(kwargs, where)
 
 
 class MicrogridTorchRLEnv(EnvBase):
@@ -81,7 +89,7 @@ class MicrogridTorchRLEnv(EnvBase):
 
     def __init__(self, num_envs: int = 1, *, group: str = "agents", info: bool = False, device="cpu",
                  **env_keywords):
-        check_keywords(env_keywords, "MicrogridTorchRLEnv")
+        check_env_keywords(env_keywords, "MicrogridTorchRLEnv")
         if torch.device(device).type != "cpu":
             raise ValueError(f"device={device!r}: the simulator runs on the CPU; expected 'cpu' (move the data "
                              "with a DeviceCastTransform or the collector's device arguments)")
