@@ -59,7 +59,7 @@ from mg_envs.core import MicrogridCore
 from mg_envs.errors import ActionError
 from mg_envs.observation import OBS_CLIP, OBS_DIM
 
-__all__ = ["MicrogridTorchRLEnv", "SyncCollector", "INFO_KEYS", "ENV_KEYWORDS", "check_env_keywords"]
+__all__ = ["MicrogridTorchRLEnv", "SyncCollector", "make_collector", "INFO_KEYS", "ENV_KEYWORDS", "check_env_keywords"]
 
 #: The env keywords the TorchRL env (and the BenchMARL tasks) accept: those of the PettingZoo env.
 ENV_KEYWORDS = CORE_KEYWORDS
@@ -67,6 +67,18 @@ ENV_KEYWORDS = CORE_KEYWORDS
 #: The physical signals of ``("agents", "info")`` (``info=True``): the simulator's arrays, SI units.
 INFO_KEYS = ("v", "p", "q", "omega", "u")
 FLAG_KEYS = ("done", "terminated", "truncated")
+
+
+def make_collector(env, policy, **kwargs):
+    """TorchRL's single-process collector of ``env`` and ``policy`` (``kwargs``: frames_per_batch,
+    total_frames, ...). torchrl 0.15 warns that any env without an ``is_init`` entry misses
+    transforms a policy needs (recurrent ones); these policies are not recurrent, so the collector
+    is told to add none where it has that switch."""
+    import inspect
+
+    if "auto_register_policy_transforms" in inspect.signature(SyncCollector.__init__).parameters:
+        kwargs.setdefault("auto_register_policy_transforms", False)
+    return SyncCollector(env, policy, **kwargs)
 
 
 def check_env_keywords(kwargs: dict, where: str) -> None:

@@ -1,0 +1,445 @@
+#!/usr/bin/env python
+"""Agent-steps per second of the MARL paths, measured in one run: the batched TorchRL env against the
+SB3 VecEnv, the generic wrappers as users run them, MAPPO on the TorchRL env and BenchMARL.
+
+    PYTHONPATH=. python benchmarks/bench_marl.py --out benchmarks/results_marl.json
+    PYTHONPATH=. python benchmarks/bench_marl.py --quick --out /tmp/results_marl.json   # a check that it runs
+    PYTHONPATH=. python benchmarks/bench_marl.py --table-from benchmarks/results_marl.json
+
+One JSON object goes to stdout (and ``--out``), progress to stderr. Every path steps the paper grid
+on the randomized training split (``random_train``) with a random policy, torch on one thread:
+
+* ``env_step``: the batched TorchRL env (:class:`agents.torchrl_env.MicrogridTorchRLEnv`, 64 rows:
+  ``rand_action`` then ``step_and_maybe_reset``, what ``rollout`` does) against the SB3 VecEnv over
+  the same simulator (:class:`agents.shared_vec_env.SharedPolicyVecEnv`, 64 grids, uniform actions),
+  the two measured in alternating trials so that both see the same load; the ratio of the medians
+  is the TorchRL env's share of the SB3 path (target at least 0.5);
+* ``torchrl_collector``: TorchRL's collector with ``RandomPolicy`` on the batched env;
+* ``wrappers``: the libraries' own PettingZoo wrappers on ``microgrid_v0`` as their docs run them:
+  TorchRL's ``PettingZooWrapper`` under a collector, Tianshou 2's ``PettingZooEnv`` (the AEC form)
+  in a ``DummyVectorEnv`` of 8 under its collector (``random=True``), SuperSuit's vector env as
+  an SB3 VecEnv of 64 copies, skrl's wrapper (it needs ``observation_spaces`` / ``action_spaces``
+  dicts: without them the error is recorded, and a subclass that adds them is measured beside it);
+  a library that is not installed is recorded as skipped;
+* ``mappo``: ``python -m agents.mappo``'s training loop (collection and update) with its defaults
+  for a few iterations, agent-steps per second from the second iteration on;
+* ``benchmarl``: BenchMARL's MAPPO on the batched env (:mod:`agents.benchmarl_task`), run with
+  ``--benchmarl-python`` (BenchMARL needs its own venv; default ``.venv-benchmarl/bin/python``
+  when it exists) as a subprocess of this run: ``--part benchmarl``.
+
+The SB3 *training* throughput is not measured here: ``bench_training.py`` measures it
+(``benchmarks/results_training.json``) and :func:`table` quotes it beside MAPPO's, so the docs show
+one SB3 training figure from one file. Benchmarks print numbers; they never assert.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import platform
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parents[1]
+if str(ROOT) not in sys.path:
+    sys.path.insert(0, str(ROOT))
+
+import numpy as np  # noqa: E402
+
+SCENARIO = "random_train"
+TARGET_RATIO = 0.5
+BENCHMARL_PYTHON = ROOT / ".venv-benchmarl" / "bin" / "python"
+
+
+def log(msg: str) -> None:
+    print(f"[bench_marl {time.strftime('%H:%M:%S')}] {msg}", file=sys.stderr, flush=True)
+
+
+def load() -> list[float]:
+    return [round(x, 2) for x in os.getloadavg()]
+
+
+def rate(steps: int, seconds: float) -> float:
+    return round(steps / seconds, 1)
+
+
+def summary(rates: list[float]) -> dict:
+    return {"trials": rates, "median_agent_steps_per_s": round(float(np.median(rates)), 1),
+            "range_agent_steps_per_s": [min(rates), max(rates)]}
+
+
+# ------------------------------------------------------------------ the batched env against the SB3 VecEnv
+def env_step(grids: int, steps: int, trials: int) -> dict:
+    from agents.shared_vec_env import SharedPolicyVecEnv
+    from agents.torchrl_env import MicrogridTorchRLEnv
+
+    sb3 = SharedPolicyVecEnv(grids, scenario=SCENARIO)
+    sb3.seed(0)
+    sb3.reset()
+    rng = np.random.default_rng(0)
+    trl = MicrogridTorchRLEnv(grids, scenario=SCENARIO)
+    trl.set_seed(0)
+    td = trl.reset()
+    n = trl.n_agents
+
+    def run_sb3(k: int) -> float:
+        t0 = time.perf_counter()
+        for _ in range(k):
+            sb3.step(rng.uniform(-1, 1, (sb3.num_envs, 1)).astype(np.float32))
+        return time.perf_counter() - t0
+
+    def run_trl(k: int) -> float:
+        nonlocal td
+        t0 = time.perf_counter()
+        for _ in range(k):
+            _, td = trl.step_and_maybe_reset(trl.rand_action(td))
+        return time.perf_counter() - t0
+
+    run_sb3(10), run_trl(10)  # warm-up
+    a, b = [], []
+    for _ in range(trials):  # alternating: both see the same load
+        a.append(rate(steps * grids * n, run_sb3(steps)))
+        b.append(rate(steps * grids * n, run_trl(steps)))
+    out = {"grids": grids, "agents": n, "steps_per_trial": steps, "sb3_vecenv": summary(a), "torchrl_env": summary(b)}
+    out["ratio_torchrl_to_sb3"] = round(out["torchrl_env"]["median_agent_steps_per_s"]
+                                        / out["sb3_vecenv"]["median_agent_steps_per_s"], 3)
+    out["target_ratio"] = TARGET_RATIO
+    out["met"] = out["ratio_torchrl_to_sb3"] >= TARGET_RATIO
+    return out
+
+
+def torchrl_collector(grids: int, batches: int, steps: int) -> dict:
+    from torchrl.envs.utils import RandomPolicy
+
+    from agents.torchrl_env import MicrogridTorchRLEnv, make_collector
+
+    env = MicrogridTorchRLEnv(grids, scenario=SCENARIO)
+    frames = grids * steps
+    collector = make_collector(env, RandomPolicy(env.full_action_spec), frames_per_batch=frames,
+                               total_frames=frames * (batches + 1))
+    collector.set_seed(0)
+    it = iter(collector)
+    next(it)  # warm-up
+    t0 = time.perf_counter()
+    for _ in range(batches):
+        next(it)
+    wall = time.perf_counter() - t0
+    collector.shutdown()
+    return {"grids": grids, "frames_per_batch": frames, "batches": batches,
+            "agent_steps_per_s": rate(batches * frames * env.n_agents, wall)}
+
+
+# ------------------------------------------------------------------ the generic wrappers
+def timed_wrapper(fn) -> dict:
+    """Run ``fn() -> (agent_steps, seconds)``; a missing library or a failure is recorded, not raised."""
+    try:
+        steps, seconds = fn()
+    except ImportError as e:
+        return {"skipped": f"not installed: {e}"}
+    except Exception as e:  # noqa: BLE001 - a benchmark records what a user would hit
+        return {"error": f"{type(e).__name__}: {e}"}
+    return {"agent_steps": steps, "agent_steps_per_s": rate(steps, seconds)}
+
+
+def torchrl_pettingzoo_wrapper(steps: int):
+    from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+    from torchrl.envs.utils import RandomPolicy
+
+    from agents.torchrl_env import make_collector
+    from mg_envs import microgrid_v0
+
+    env = PettingZooWrapper(env=microgrid_v0.parallel_env(scenario=SCENARIO), use_mask=False, return_state=True)
+    collector = make_collector(env, RandomPolicy(env.full_action_spec), frames_per_batch=steps,
+                               total_frames=2 * steps)
+    it = iter(collector)
+    next(it)
+    t0 = time.perf_counter()
+    next(it)
+    wall = time.perf_counter() - t0
+    collector.shutdown()
+    return steps * 5, wall
+
+
+def tianshou(steps: int):
+    import tianshou
+    from tianshou.algorithm import PPO
+    from tianshou.algorithm.modelfree.reinforce import ProbabilisticActorPolicy
+    from tianshou.algorithm.multiagent.marl import MultiAgentOnPolicyAlgorithm
+    from tianshou.algorithm.optim import AdamOptimizerFactory
+    from tianshou.data import Collector, VectorReplayBuffer
+    from tianshou.env import DummyVectorEnv, PettingZooEnv
+    from tianshou.utils.net.common import Net
+    from tianshou.utils.net.continuous import ContinuousActorProbabilistic, ContinuousCritic
+    from torch.distributions import Independent, Normal
+
+    from mg_envs import microgrid_v0
+
+    if int(tianshou.__version__.split(".")[0]) < 2:
+        raise ImportError(f"Tianshou {tianshou.__version__} (this benchmark runs Tianshou 2's API)")
+
+    def make_env():
+        return PettingZooEnv(microgrid_v0.env(scenario=SCENARIO))
+
+    env = make_env()
+    actor = ContinuousActorProbabilistic(preprocess_net=Net(state_shape=9, hidden_sizes=[64, 64]), action_shape=1,
+                                         unbounded=True)
+    policy = ProbabilisticActorPolicy(actor=actor, dist_fn=lambda ls: Independent(Normal(*ls), 1),
+                                      action_space=env.action_space, action_scaling=False)
+    shared = PPO(policy=policy, critic=ContinuousCritic(preprocess_net=Net(state_shape=9, hidden_sizes=[64, 64])),
+                 optim=AdamOptimizerFactory(lr=3e-4))
+    algorithm = MultiAgentOnPolicyAlgorithm(algorithms=[shared] * len(env.agents), env=env)
+    envs = DummyVectorEnv([make_env for _ in range(8)])
+    envs.seed(0)
+    collector = Collector(algorithm, envs, VectorReplayBuffer(2 * steps, 8))
+    collector.reset()
+    collector.collect(n_step=steps // 4, random=True)
+    t0 = time.perf_counter()
+    collector.collect(n_step=steps, random=True)
+    return steps, time.perf_counter() - t0  # an AEC step is one agent's step
+
+
+def supersuit_sb3(grids: int, steps: int):
+    import supersuit as ss
+
+    from mg_envs import microgrid_v0
+
+    venv = ss.concat_vec_envs_v1(ss.pettingzoo_env_to_vec_env_v1(microgrid_v0.parallel_env(scenario=SCENARIO)), grids,
+                                 num_cpus=0, base_class="stable_baselines3")
+    venv.reset()
+    rng = np.random.default_rng(0)
+    for _ in range(5):
+        venv.step(rng.uniform(-1, 1, (venv.num_envs, 1)).astype(np.float32))
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        venv.step(rng.uniform(-1, 1, (venv.num_envs, 1)).astype(np.float32))
+    return steps * venv.num_envs, time.perf_counter() - t0
+
+
+def skrl(steps: int, with_spaces: bool):
+    import torch
+    from skrl.envs.wrappers.torch import wrap_env
+
+    from mg_envs import microgrid_v0
+
+    cls = microgrid_v0.raw_env
+    if with_spaces:
+        class WithSpaces(microgrid_v0.raw_env):  # the face change skrl needs, added by a subclass
+            @property
+            def observation_spaces(self):
+                return {a: self.observation_space(a) for a in self.possible_agents}
+
+            @property
+            def action_spaces(self):
+                return {a: self.action_space(a) for a in self.possible_agents}
+
+        cls = WithSpaces
+    env = wrap_env(cls(scenario=SCENARIO), wrapper="pettingzoo", verbose=False)
+    env.reset()
+    agents = list(env.possible_agents)
+    t0 = time.perf_counter()
+    for _ in range(steps):
+        _, _, term, trunc, _ = env.step({a: torch.rand(1, 1) * 2 - 1 for a in agents})
+        if any(t.any() for t in term.values()) or any(t.any() for t in trunc.values()):
+            env.reset()
+    return steps * len(agents), time.perf_counter() - t0
+
+
+def wrappers(quick: bool) -> dict:
+    k = 1 if quick else 4
+    out = {
+        "torchrl_pettingzoo_wrapper": timed_wrapper(lambda: torchrl_pettingzoo_wrapper(100 * k)),
+        "tianshou_pettingzoo_env": timed_wrapper(lambda: tianshou(500 * k)),
+        "supersuit_sb3_vecenv": timed_wrapper(lambda: supersuit_sb3(64, 25 * k)),
+        "skrl_pettingzoo_wrapper": timed_wrapper(lambda: skrl(100 * k, with_spaces=False)),
+        "skrl_pettingzoo_wrapper_with_spaces": timed_wrapper(lambda: skrl(100 * k, with_spaces=True)),
+    }
+    return out
+
+
+# ------------------------------------------------------------------ training
+def mappo(quick: bool) -> dict:
+    from agents.mappo import MappoArgs, train
+
+    args = MappoArgs(scenario=SCENARIO, iterations=3 if quick else 5, n_envs=16 if quick else 64)
+    result = train(args, log=lambda line: log("mappo " + line))
+    keep = ("n_agents", "agent_steps_per_iteration", "agent_steps_per_s", "collection_share", "history")
+    return {"args": result["args"], **{k: result[k] for k in keep}}
+
+
+def benchmarl_part(quick: bool) -> dict:
+    """BenchMARL's MAPPO on the batched env (run inside BenchMARL's venv)."""
+    import csv
+
+    import benchmarl
+    import torchrl
+    from benchmarl.algorithms import MappoConfig
+    from benchmarl.experiment import Experiment, ExperimentConfig
+    from benchmarl.models.mlp import MlpConfig
+
+    from agents.benchmarl_task import MicrogridTask
+
+    rows, steps, iters = (16, 32, 3) if quick else (64, 64, 5)
+    folder = Path(tempfile.mkdtemp(prefix="bench_marl_benchmarl_"))
+    cfg = ExperimentConfig.get_from_yaml()
+    cfg.max_n_iters, cfg.max_n_frames = iters, None
+    cfg.on_policy_n_envs_per_worker = rows
+    cfg.on_policy_collected_frames_per_batch = rows * steps
+    cfg.on_policy_minibatch_size = 512
+    cfg.on_policy_n_minibatch_iters = 10 * rows * steps // 512  # 10 epochs, as agents.mappo
+    cfg.evaluation, cfg.loggers, cfg.render, cfg.checkpoint_interval, cfg.create_json = False, ["csv"], False, 0, False
+    cfg.save_folder = str(folder)
+    task = MicrogridTask.RANDOM_TRAIN.get_task({"reward_weights": {"r": 0.2}})
+    exp = Experiment(task=task, algorithm_config=MappoConfig.get_from_yaml(), model_config=MlpConfig.get_from_yaml(),
+                     critic_model_config=MlpConfig.get_from_yaml(), seed=0, config=cfg)
+    exp.run()
+    (path,) = folder.glob("*/*/scalars/timers_iteration_time.csv")
+    with path.open() as f:
+        times = [float(row[1]) for row in csv.reader(f)]
+    n = len(exp.group_map["agents"])
+    later = times[1:]
+    return {"benchmarl": benchmarl.__version__, "torchrl": torchrl.__version__, "rows": rows,
+            "frames_per_batch": rows * steps, "iterations": len(times), "iteration_s": [round(t, 3) for t in times],
+            "agent_steps_per_s": rate(len(later) * rows * steps * n, sum(later)) if later else None}
+
+
+def benchmarl(python: str, quick: bool) -> dict:
+    if not python:
+        return {"skipped": "no BenchMARL venv (--benchmarl-python; bash .ci/test builds .venv-benchmarl)"}
+    with tempfile.TemporaryDirectory() as tmp:
+        out = Path(tmp) / "benchmarl.json"
+        cmd = [python, str(Path(__file__).resolve()), "--part", "benchmarl", "--out", str(out)] + (
+            ["--quick"] if quick else [])
+        env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
+        done = subprocess.run(cmd, capture_output=True, text=True, cwd=str(ROOT), env=env)
+        if done.returncode != 0 or not out.is_file():
+            last = done.stderr.strip().splitlines()[-1] if done.stderr.strip() else f"exit status {done.returncode}"
+            return {"error": last}
+        return json.loads(out.read_text())
+
+
+def versions() -> dict:
+    from importlib.metadata import PackageNotFoundError, version
+
+    out = {"python": platform.python_version()}
+    for name in ("torch", "torchrl", "tensordict", "stable_baselines3", "pettingzoo", "tianshou", "supersuit", "skrl"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+# ------------------------------------------------------------------ the docs' table
+def _f(x) -> str:
+    return "-" if x is None else f"{x:,.0f}"
+
+
+def _wrapper_cell(row: dict) -> str:
+    if "agent_steps_per_s" in row:
+        return _f(row["agent_steps_per_s"])
+    return "skipped (not installed)" if "skipped" in row else f"fails: `{row['error'][:120]}`"
+
+
+def table(res: dict, training: dict | None = None) -> str:
+    """The docs' block: the throughput table of a results file (and SB3 training from ``training``)."""
+    e = res["env_step"]
+    sb3, trl = e["sb3_vecenv"], e["torchrl_env"]
+    lo = lambda s: "{:,.0f}–{:,.0f}".format(*s["range_agent_steps_per_s"])  # noqa: E731
+    lines = [
+        f"Paper grid, `{res['scenario']}`, random policy, {e['grids']} grids x {e['agents']} inverters, torch on one "
+        f"thread; {len(trl['trials'])} alternating trials of {e['steps_per_trial']} steps per env path (median, range):",
+        "",
+        "| path | agent-steps/s |",
+        "|---|---|",
+        f"| batched TorchRL env (`agents.torchrl_env`, `rand_action` + `step_and_maybe_reset`) | "
+        f"{_f(trl['median_agent_steps_per_s'])} ({lo(trl)}) |",
+        f"| SB3 VecEnv (`agents.shared_vec_env`) | {_f(sb3['median_agent_steps_per_s'])} ({lo(sb3)}) |",
+        f"| batched TorchRL env under TorchRL's collector (`RandomPolicy`) | "
+        f"{_f(res['torchrl_collector']['agent_steps_per_s'])} |",
+    ]
+    names = {"torchrl_pettingzoo_wrapper": "TorchRL `PettingZooWrapper` under a collector (one env)",
+             "tianshou_pettingzoo_env": "Tianshou 2 `PettingZooEnv` (AEC), `DummyVectorEnv` of 8, collector",
+             "supersuit_sb3_vecenv": "SuperSuit vector env as an SB3 VecEnv (64 copies)",
+             "skrl_pettingzoo_wrapper": "skrl PettingZoo wrapper",
+             "skrl_pettingzoo_wrapper_with_spaces": "skrl PettingZoo wrapper, the env given `observation_spaces` / "
+                                                    "`action_spaces` by a subclass"}
+    for key, name in names.items():
+        lines.append(f"| {name} | {_wrapper_cell(res['wrappers'][key])} |")
+    lines += ["", f"The batched TorchRL env steps **{e['ratio_torchrl_to_sb3']:.2f}x** the SB3 VecEnv's agent-steps/s "
+              f"in the same run (target at least {e['target_ratio']:g})."]
+    m = res["mappo"]
+    lines += ["", "Training, collection and update together:", "", "| trainer | agent-steps/s |", "|---|---|",
+              f"| MAPPO on the batched TorchRL env (`python -m agents.mappo`, {m['args']['n_envs']} grids, "
+              f"{m['args']['n_steps']} steps, minibatch {m['args']['minibatch']}, {m['args']['epochs']} epochs) | "
+              f"{_f(m['agent_steps_per_s'])} |"]
+    b = res["benchmarl"]
+    if "agent_steps_per_s" in b:
+        lines.append(f"| BenchMARL {b['benchmarl']} MAPPO on the batched env (torchrl {b['torchrl']}, {b['rows']} grids, "
+                     f"{b['frames_per_batch']} frames per batch) | {_f(b['agent_steps_per_s'])} |")
+    else:
+        lines.append(f"| BenchMARL MAPPO on the batched env | {b.get('skipped') or 'fails: ' + b['error'][:120]} |")
+    if training is not None:
+        s = training["shipped_shared"]
+        lines.append(f"| SB3 PPO (`python -m agents.train`, from `benchmarks/results_training.json`, "
+                     f"{training['generated']}) | {_f(s['trial_median_agent_steps_per_s'])} |")
+    la0, la1 = res["load_average_start"], res["load_average_end"]
+    v = res["versions"]
+    lines += ["", f"`benchmarks/bench_marl.py`, {res['generated']}{' (--quick)' if res['quick'] else ''}: torch "
+              f"{v['torch']}, torchrl {v['torchrl']}, {res['nproc']} cores, load average (1 min) {la0[0]:g} at the "
+              f"start, {la1[0]:g} at the end."]
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--quick", action="store_true", help="fewer trials, steps and iterations (a check, not a measurement)")
+    p.add_argument("--trials", type=int, default=5, help="alternating trials of the two env paths (default: 5)")
+    p.add_argument("--out", default="", help="also write the JSON to this file")
+    p.add_argument("--benchmarl-python", default=str(BENCHMARL_PYTHON) if BENCHMARL_PYTHON.exists() else "",
+                   help="the Python of a venv with BenchMARL ('' skips it; default: .venv-benchmarl/bin/python if it exists)")
+    p.add_argument("--part", choices=("all", "benchmarl"), default="all", help=argparse.SUPPRESS)
+    p.add_argument("--table-from", default="", help="print the docs' table of this results file instead of measuring")
+    p.add_argument("--training", default=str(ROOT / "benchmarks" / "results_training.json"),
+                   help="bench_training.py's results, for the table's SB3 training row ('' leaves it out)")
+    ns = p.parse_args(argv)
+    if ns.table_from:
+        training = json.loads(Path(ns.training).read_text()) if ns.training else None
+        print(table(json.loads(Path(ns.table_from).read_text()), training))
+        return 0
+    if ns.trials < 1:
+        p.error(f"--trials {ns.trials}: expected at least 1")
+    import torch
+
+    torch.set_num_threads(1)
+    if ns.part == "benchmarl":  # BenchMARL prints progress to stdout: the result goes to --out
+        Path(ns.out).write_text(json.dumps(benchmarl_part(ns.quick)))
+        return 0
+    res = {"quick": ns.quick, "scenario": SCENARIO, "generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+           "nproc": os.cpu_count(), "torch_threads": torch.get_num_threads(), "load_average_start": load(),
+           "versions": versions()}
+    trials = 2 if ns.quick else ns.trials
+    res["env_step"] = env_step(64, 50 if ns.quick else 200, trials)
+    log(f"env step: TorchRL {res['env_step']['torchrl_env']['median_agent_steps_per_s']:,.0f}, SB3 VecEnv "
+        f"{res['env_step']['sb3_vecenv']['median_agent_steps_per_s']:,.0f} agent-steps/s (load {load()})")
+    res["torchrl_collector"] = torchrl_collector(64, 2 if ns.quick else 5, 64)
+    log(f"TorchRL collector: {res['torchrl_collector']['agent_steps_per_s']:,.0f} agent-steps/s")
+    res["wrappers"] = wrappers(ns.quick)
+    log(f"wrappers: {json.dumps(res['wrappers'])}")
+    res["mappo"] = mappo(ns.quick)
+    log(f"MAPPO: {res['mappo']['agent_steps_per_s']} agent-steps/s")
+    res["benchmarl"] = benchmarl(ns.benchmarl_python, ns.quick)
+    log(f"BenchMARL: {res['benchmarl']}")
+    res["load_average_end"] = load()
+    text = json.dumps(res, indent=1)
+    print(text)
+    if ns.out:
+        Path(ns.out).write_text(text + "\n")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
