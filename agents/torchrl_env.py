@@ -48,9 +48,9 @@ from tensordict import TensorDict, TensorDictBase
 from torchrl.data import Bounded, Categorical, Composite, Unbounded
 from torchrl.envs import EnvBase
 
-try:  # torchrl >= 0.12 (BenchMARL's torchrl < 0.12 has the older name)
+try:  # the name since torchrl 0.11 (BenchMARL accepts torchrl 0.10, which has only the older one)
     from torchrl.collectors import Collector as SyncCollector
-except ImportError:  # pragma: no cover - exercised in the BenchMARL venv
+except ImportError:  # pragma: no cover - torchrl 0.10
     from torchrl.collectors import SyncDataCollector as SyncCollector
 
 from mg_envs._faces import CORE_KEYWORDS, check_keywords
@@ -105,9 +105,9 @@ class MicrogridTorchRLEnv(EnvBase):
         if torch.device(device).type != "cpu":
             raise ValueError(f"device={device!r}: the simulator runs on the CPU; expected 'cpu' (move the data "
                              "with a DeviceCastTransform or the collector's device arguments)")
-        if not isinstance(group, str) or not group or group.startswith("_") or group in ("done", "state"):
-            raise ValueError(f"group={group!r}: expected a non-empty name that is not 'done', 'state' and does "
-                             "not start with '_'")
+        if not isinstance(group, str) or not group or group.startswith("_") or group in (*FLAG_KEYS, "state"):
+            raise ValueError(f"group={group!r}: expected a non-empty name that is not a root key "
+                             f"({', '.join(map(repr, (*FLAG_KEYS, 'state')))}) and does not start with '_'")
         core = MicrogridCore(num_envs, **env_keywords)
         super().__init__(device="cpu", batch_size=torch.Size([core.n_envs]))
         self.core = core
@@ -192,6 +192,10 @@ class MicrogridTorchRLEnv(EnvBase):
         if action.shape != (nb, n, 1):
             raise ActionError(f"({self.group!r}, 'action') has shape {tuple(action.shape)}; expected {(nb, n, 1)} "
                               f"({nb} rows x {n} agents x 1)")
+        steps = tensordict.get("_step", None)
+        if steps is not None and not bool(steps.all()):
+            raise ValueError("MicrogridTorchRLEnv: partial steps (a '_step' mask with False rows) are not supported; "
+                             "every row steps together (reset the rows that should start over instead)")
         if core.needs_reset.any():
             rows = np.flatnonzero(core.needs_reset).tolist()
             raise ResetNeeded(f"MicrogridTorchRLEnv: rows {rows} have ended (or never started); reset them "

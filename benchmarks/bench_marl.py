@@ -10,8 +10,9 @@ One JSON object goes to stdout (and ``--out``), progress to stderr. Every path s
 on the randomized training split (``random_train``) with a random policy, torch on one thread:
 
 * ``env_step``: the batched TorchRL env (:class:`agents.torchrl_env.MicrogridTorchRLEnv`, 64 rows:
-  ``rand_action`` then ``step_and_maybe_reset``, what ``rollout`` does) against the SB3 VecEnv over
-  the same simulator (:class:`agents.shared_vec_env.SharedPolicyVecEnv`, 64 grids, uniform actions),
+  uniform actions from ``torch.rand`` set into the tensordict, then ``step_and_maybe_reset``, what
+  ``rollout`` does) against the SB3 VecEnv over the same simulator
+  (:class:`agents.shared_vec_env.SharedPolicyVecEnv`, 64 grids, uniform actions from numpy),
   the two measured in alternating trials so that both see the same load; the ratio of the medians
   is the TorchRL env's share of the SB3 path (target at least 0.5);
 * ``torchrl_collector``: TorchRL's collector with ``RandomPolicy`` on the batched env;
@@ -23,9 +24,12 @@ on the randomized training split (``random_train``) with a random policy, torch 
   a library that is not installed is recorded as skipped;
 * ``mappo``: ``python -m agents.mappo``'s training loop (collection and update) with its defaults
   for a few iterations, agent-steps per second from the second iteration on;
-* ``benchmarl``: BenchMARL's MAPPO on the batched env (:mod:`agents.benchmarl_task`), run with
-  ``--benchmarl-python`` (BenchMARL needs its own venv; default ``.venv-benchmarl/bin/python``
-  when it exists) as a subprocess of this run: ``--part benchmarl``.
+* ``benchmarl``: BenchMARL's MAPPO on the batched env (:mod:`agents.benchmarl_task`) and, for
+  comparison, on TorchRL's ``PettingZooWrapper`` (BenchMARL steps a non-batched env in a
+  SerialEnv), with MLPs of 64-64 and 10 epochs as ``agents.mappo``: run with ``--benchmarl-python``
+  (BenchMARL needs its own venv; default ``.venv-benchmarl/bin/python`` when it exists) as a
+  subprocess of this run (``--part own-venv``), which also measures Tianshou 2 when this venv
+  lacks it (the ``all`` extra leaves Tianshou out).
 
 The SB3 *training* throughput is not measured here: ``bench_training.py`` measures it
 (``benchmarks/results_training.json``) and :func:`table` quotes it beside MAPPO's, so the docs show
@@ -74,6 +78,8 @@ def summary(rates: list[float]) -> dict:
 
 # ------------------------------------------------------------------ the batched env against the SB3 VecEnv
 def env_step(grids: int, steps: int, trials: int) -> dict:
+    import torch
+
     from agents.shared_vec_env import SharedPolicyVecEnv
     from agents.torchrl_env import MicrogridTorchRLEnv
 
@@ -96,7 +102,8 @@ def env_step(grids: int, steps: int, trials: int) -> dict:
         nonlocal td
         t0 = time.perf_counter()
         for _ in range(k):
-            _, td = trl.step_and_maybe_reset(trl.rand_action(td))
+            td.set(("agents", "action"), torch.rand(grids, n, 1) * 2 - 1)
+            _, td = trl.step_and_maybe_reset(td)
         return time.perf_counter() - t0
 
     run_sb3(10), run_trl(10)  # warm-up
@@ -270,48 +277,95 @@ def mappo(quick: bool) -> dict:
     return {"args": result["args"], **{k: result[k] for k in keep}}
 
 
-def benchmarl_part(quick: bool) -> dict:
-    """BenchMARL's MAPPO on the batched env (run inside BenchMARL's venv)."""
+def _benchmarl_mappo(task, rows: int, steps: int, iters: int) -> dict:
+    """BenchMARL's MAPPO on ``task``: ``iters`` iterations of ``rows x steps`` frames, 10 epochs of
+    minibatches of at most 512 frames and MLPs of 64-64 (as agents.mappo), without evaluation."""
     import csv
 
-    import benchmarl
-    import torchrl
     from benchmarl.algorithms import MappoConfig
     from benchmarl.experiment import Experiment, ExperimentConfig
     from benchmarl.models.mlp import MlpConfig
 
-    from agents.benchmarl_task import MicrogridTask
-
-    rows, steps, iters = (16, 32, 3) if quick else (64, 64, 5)
     folder = Path(tempfile.mkdtemp(prefix="bench_marl_benchmarl_"))
     cfg = ExperimentConfig.get_from_yaml()
     cfg.max_n_iters, cfg.max_n_frames = iters, None
     cfg.on_policy_n_envs_per_worker = rows
     cfg.on_policy_collected_frames_per_batch = rows * steps
-    cfg.on_policy_minibatch_size = 512
-    cfg.on_policy_n_minibatch_iters = 10 * rows * steps // 512  # 10 epochs, as agents.mappo
+    cfg.on_policy_minibatch_size = min(512, rows * steps)
+    cfg.on_policy_n_minibatch_iters = 10 * rows * steps // cfg.on_policy_minibatch_size
     cfg.evaluation, cfg.loggers, cfg.render, cfg.checkpoint_interval, cfg.create_json = False, ["csv"], False, 0, False
     cfg.save_folder = str(folder)
-    task = MicrogridTask.RANDOM_TRAIN.get_task({"reward_weights": {"r": 0.2}})
-    exp = Experiment(task=task, algorithm_config=MappoConfig.get_from_yaml(), model_config=MlpConfig.get_from_yaml(),
-                     critic_model_config=MlpConfig.get_from_yaml(), seed=0, config=cfg)
+    model = MlpConfig.get_from_yaml()
+    model.num_cells = [64, 64]
+    exp = Experiment(task=task, algorithm_config=MappoConfig.get_from_yaml(), model_config=model,
+                     critic_model_config=model, seed=0, config=cfg)
     exp.run()
-    (path,) = folder.glob("*/*/scalars/timers_iteration_time.csv")
-    with path.open() as f:
-        times = [float(row[1]) for row in csv.reader(f)]
-    n = len(exp.group_map["agents"])
-    later = times[1:]
-    return {"benchmarl": benchmarl.__version__, "torchrl": torchrl.__version__, "rows": rows,
-            "frames_per_batch": rows * steps, "iterations": len(times), "iteration_s": [round(t, 3) for t in times],
-            "agent_steps_per_s": rate(len(later) * rows * steps * n, sum(later)) if later else None}
+
+    def timer(name: str) -> list[float]:
+        (path,) = folder.glob(f"*/*/scalars/timers_{name}_time.csv")
+        with path.open() as f:
+            return [round(float(row[1]), 3) for row in csv.reader(f)]
+
+    per_iter = rows * steps * len(exp.group_map["agents"])
+    it, coll = timer("iteration")[1:], timer("collection")[1:]  # the first iteration is warm-up
+    return {"rows": rows, "frames_per_batch": rows * steps, "iterations": iters, "iteration_s": it,
+            "collection_s": coll, "agent_steps_per_s": rate(len(it) * per_iter, sum(it)) if it else None,
+            "collection_agent_steps_per_s": rate(len(coll) * per_iter, sum(coll)) if coll else None}
 
 
-def benchmarl(python: str, quick: bool) -> dict:
+def wrapper_task_class():
+    """A BenchMARL task of the same scenario on TorchRL's ``PettingZooWrapper``, as a BenchMARL user
+    would write one without the batched env. BenchMARL pickles its task, so the class is made a
+    global of this module (benchmarl is imported only here, in its own venv)."""
+    from torchrl.envs.libs.pettingzoo import PettingZooWrapper
+
+    from agents.benchmarl_task import MicrogridTaskClass
+    from mg_envs import microgrid_v0
+
+    class PettingZooWrapperTask(MicrogridTaskClass):
+        def get_env_fun(self, num_envs, continuous_actions, seed, device):
+            config = dict(self.config)
+
+            def make():
+                pz = microgrid_v0.parallel_env(**config)
+                return PettingZooWrapper(env=pz, use_mask=False, return_state=True, seed=seed, device=device,
+                                         group_map={"agents": list(pz.possible_agents)})
+
+            return make
+
+        def max_steps(self, env):
+            return microgrid_v0.parallel_env(**self.config).max_cycles
+
+    PettingZooWrapperTask.__module__, PettingZooWrapperTask.__qualname__ = __name__, "PettingZooWrapperTask"
+    globals()["PettingZooWrapperTask"] = PettingZooWrapperTask
+    return PettingZooWrapperTask
+
+
+def own_venv_part(quick: bool) -> dict:
+    """What runs in BenchMARL's venv: BenchMARL's MAPPO on the batched env and, for comparison, on
+    TorchRL's PettingZooWrapper (not batched: BenchMARL steps it in a SerialEnv); Tianshou 2."""
+    import benchmarl
+    import torchrl
+
+    from agents.benchmarl_task import MicrogridTask
+
+    config = {"scenario": SCENARIO, "reward_weights": {"r": 0.2}}
+    rows, steps, iters = (16, 32, 3) if quick else (64, 64, 4)
+    out = {"benchmarl": benchmarl.__version__, "torchrl": torchrl.__version__}
+    out["batched_env"] = _benchmarl_mappo(MicrogridTask.RANDOM_TRAIN.get_task(config), rows, steps, iters)
+    wrapper_rows = 4 if quick else 8  # a SerialEnv of PettingZooWrappers: few rows, or it takes minutes
+    out["pettingzoo_wrapper"] = _benchmarl_mappo(wrapper_task_class()("RANDOM_TRAIN", config), wrapper_rows, steps, 3)
+    out["tianshou_pettingzoo_env"] = timed_wrapper(lambda: tianshou(500 if quick else 2000))
+    return out
+
+
+def own_venv(python: str, quick: bool) -> dict:
+    """:func:`own_venv_part` in BenchMARL's venv (``python``), as a subprocess of this run."""
     if not python:
         return {"skipped": "no BenchMARL venv (--benchmarl-python; bash .ci/test builds .venv-benchmarl)"}
     with tempfile.TemporaryDirectory() as tmp:
-        out = Path(tmp) / "benchmarl.json"
-        cmd = [python, str(Path(__file__).resolve()), "--part", "benchmarl", "--out", str(out)] + (
+        out = Path(tmp) / "own_venv.json"
+        cmd = [python, str(Path(__file__).resolve()), "--part", "own-venv", "--out", str(out)] + (
             ["--quick"] if quick else [])
         env = dict(os.environ, PYTHONPATH=str(ROOT) + os.pathsep + os.environ.get("PYTHONPATH", ""))
         done = subprocess.run(cmd, capture_output=True, text=True, cwd=str(ROOT), env=env)
@@ -355,7 +409,7 @@ def table(res: dict, training: dict | None = None) -> str:
         "",
         "| path | agent-steps/s |",
         "|---|---|",
-        f"| batched TorchRL env (`agents.torchrl_env`, `rand_action` + `step_and_maybe_reset`) | "
+        f"| batched TorchRL env (`agents.torchrl_env`: uniform actions, `step_and_maybe_reset`) | "
         f"{_f(trl['median_agent_steps_per_s'])} ({lo(trl)}) |",
         f"| SB3 VecEnv (`agents.shared_vec_env`) | {_f(sb3['median_agent_steps_per_s'])} ({lo(sb3)}) |",
         f"| batched TorchRL env under TorchRL's collector (`RandomPolicy`) | "
@@ -368,7 +422,9 @@ def table(res: dict, training: dict | None = None) -> str:
              "skrl_pettingzoo_wrapper_with_spaces": "skrl PettingZoo wrapper, the env given `observation_spaces` / "
                                                     "`action_spaces` by a subclass"}
     for key, name in names.items():
-        lines.append(f"| {name} | {_wrapper_cell(res['wrappers'][key])} |")
+        row = res["wrappers"][key]
+        where = " (in BenchMARL's venv)" if row.get("venv") == "benchmarl" else ""
+        lines.append(f"| {name}{where} | {_wrapper_cell(row)} |")
     lines += ["", f"The batched TorchRL env steps **{e['ratio_torchrl_to_sb3']:.2f}x** the SB3 VecEnv's agent-steps/s "
               f"in the same run (target at least {e['target_ratio']:g})."]
     m = res["mappo"]
@@ -377,11 +433,14 @@ def table(res: dict, training: dict | None = None) -> str:
               f"{m['args']['n_steps']} steps, minibatch {m['args']['minibatch']}, {m['args']['epochs']} epochs) | "
               f"{_f(m['agent_steps_per_s'])} |"]
     b = res["benchmarl"]
-    if "agent_steps_per_s" in b:
-        lines.append(f"| BenchMARL {b['benchmarl']} MAPPO on the batched env (torchrl {b['torchrl']}, {b['rows']} grids, "
-                     f"{b['frames_per_batch']} frames per batch) | {_f(b['agent_steps_per_s'])} |")
+    if "batched_env" in b:
+        for key, what in (("batched_env", "the batched env"), ("pettingzoo_wrapper", "TorchRL's `PettingZooWrapper` in a SerialEnv")):
+            r = b[key]
+            lines.append(f"| BenchMARL {b['benchmarl']} MAPPO on {what} (torchrl {b['torchrl']}, {r['rows']} grids x "
+                         f"{r['frames_per_batch'] // r['rows']} steps, MLPs 64-64; collection alone: "
+                         f"{_f(r['collection_agent_steps_per_s'])}) | {_f(r['agent_steps_per_s'])} |")
     else:
-        lines.append(f"| BenchMARL MAPPO on the batched env | {b.get('skipped') or 'fails: ' + b['error'][:120]} |")
+        lines.append(f"| BenchMARL MAPPO | {b.get('skipped') or 'fails: ' + b['error'][:120]} |")
     if training is not None:
         s = training["shipped_shared"]
         lines.append(f"| SB3 PPO (`python -m agents.train`, from `benchmarks/results_training.json`, "
@@ -401,7 +460,7 @@ def main(argv=None) -> int:
     p.add_argument("--out", default="", help="also write the JSON to this file")
     p.add_argument("--benchmarl-python", default=str(BENCHMARL_PYTHON) if BENCHMARL_PYTHON.exists() else "",
                    help="the Python of a venv with BenchMARL ('' skips it; default: .venv-benchmarl/bin/python if it exists)")
-    p.add_argument("--part", choices=("all", "benchmarl"), default="all", help=argparse.SUPPRESS)
+    p.add_argument("--part", choices=("all", "own-venv"), default="all", help=argparse.SUPPRESS)
     p.add_argument("--table-from", default="", help="print the docs' table of this results file instead of measuring")
     p.add_argument("--training", default=str(ROOT / "benchmarks" / "results_training.json"),
                    help="bench_training.py's results, for the table's SB3 training row ('' leaves it out)")
@@ -415,8 +474,8 @@ def main(argv=None) -> int:
     import torch
 
     torch.set_num_threads(1)
-    if ns.part == "benchmarl":  # BenchMARL prints progress to stdout: the result goes to --out
-        Path(ns.out).write_text(json.dumps(benchmarl_part(ns.quick)))
+    if ns.part == "own-venv":  # BenchMARL prints progress to stdout: the result goes to --out
+        Path(ns.out).write_text(json.dumps(own_venv_part(ns.quick)))
         return 0
     res = {"quick": ns.quick, "scenario": SCENARIO, "generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
            "nproc": os.cpu_count(), "torch_threads": torch.get_num_threads(), "load_average_start": load(),
@@ -431,8 +490,12 @@ def main(argv=None) -> int:
     log(f"wrappers: {json.dumps(res['wrappers'])}")
     res["mappo"] = mappo(ns.quick)
     log(f"MAPPO: {res['mappo']['agent_steps_per_s']} agent-steps/s")
-    res["benchmarl"] = benchmarl(ns.benchmarl_python, ns.quick)
-    log(f"BenchMARL: {res['benchmarl']}")
+    res["benchmarl"] = own_venv(ns.benchmarl_python, ns.quick)
+    log(f"BenchMARL venv: {res['benchmarl']}")
+    # Tianshou 2 is not in the all extra (deepdiff): measured in BenchMARL's venv when missing here
+    ts = res["benchmarl"].pop("tianshou_pettingzoo_env", None)
+    if "skipped" in res["wrappers"]["tianshou_pettingzoo_env"] and ts is not None:
+        res["wrappers"]["tianshou_pettingzoo_env"] = {**ts, "venv": "benchmarl"}
     res["load_average_end"] = load()
     text = json.dumps(res, indent=1)
     print(text)

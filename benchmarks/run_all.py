@@ -84,6 +84,9 @@ STEPS = (
          (f"{B}/bench_scale_controllers.py", "--quick", "--out", "{tmp}/results_scale_controllers.json")),
     Step("training", (f"{B}/bench_training.py", "--out", _r("training")),
          (f"{B}/bench_training.py", "--quick", "--out", "{tmp}/results_training.json")),
+    # the MARL paths in one run (its BenchMARL part in .venv-benchmarl when that venv exists)
+    Step("marl", (f"{B}/bench_marl.py", "--out", _r("marl")),
+         (f"{B}/bench_marl.py", "--quick", "--out", "{tmp}/results_marl.json")),
     Step("rllib", (f"{B}/bench_rllib.py", "--out", _r("rllib")),
          (f"{B}/bench_rllib.py", "--quick", "--out", "{tmp}/results_rllib.json"), python=RLLIB_PYTHON),
     Step("soak", (f"{B}/bench_soak.py", "--out", _r("soak")),

@@ -15,7 +15,7 @@ benchmarks and then this script regenerates every figure::
 whole by ``mg-eval reproduce``; the controller-timing block is appended to it when
 ``reproduce`` has removed it. The blocks' writers live beside their benchmarks
 (``envs_docs.py``, ``baselines_docs.py``, ``bench_dmpc.py``, ``bench_policies.py``,
-``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``agents_results.py``,
+``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``bench_marl.py``, ``agents_results.py``,
 ``bench_scale.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
 and the registry. Figures (PNG) are drawn by the benchmark scripts, not here.
 """
@@ -51,7 +51,7 @@ SOURCES = {
     "scale_controllers": "benchmarks/results_scale_controllers.json", "soak": "benchmarks/results_soak.json",
     "rllib": "benchmarks/results_rllib.json", "training": "benchmarks/results_training.json",
     "agents": "benchmarks/results_agents.json", "baselines": "benchmarks/results_baselines.json",
-    "ci": "benchmarks/results_ci.json",
+    "ci": "benchmarks/results_ci.json", "marl": "benchmarks/results_marl.json",
 }
 
 
@@ -267,6 +267,12 @@ def _rllib(res: dict, training: dict) -> list[str]:
     return bench_rllib.table(res, training).splitlines()
 
 
+def _marl(res: dict, training: dict) -> list[str]:
+    from benchmarks import bench_marl
+
+    return bench_marl.table(res, training).splitlines()
+
+
 def _ci_times(res: dict) -> list[str]:
     from benchmarks import ci_times
 
@@ -306,6 +312,7 @@ BLOCKS: tuple[Block, ...] = (
     Block("docs/agents.md", "sb3-training", ("training",), _sb3_training),
     Block("docs/scale-out.md", "rllib-throughput", ("rllib", "training"), _rllib),
     Block("docs/scale-out.md", "sb3-training", ("training",), _sb3_training),
+    Block("docs/marl.md", "marl-throughput", ("marl", "training"), _marl),
     *(Block("docs/model.md", k, ("scale",), _model(k)) for k in MODEL_KEYS),
 )
 

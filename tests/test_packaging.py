@@ -161,7 +161,8 @@ def _pins(path: Path) -> dict[str, str]:
 
 
 @pytest.mark.parametrize("constraints, extras", [("test.txt", ("all", "plot", "nmpc")),
-                                                 ("rllib.txt", ("test", "rllib"))])
+                                                 ("rllib.txt", ("test", "rllib")),
+                                                 ("benchmarl.txt", ("test", "benchmarl", "tianshou"))])
 def test_every_dependency_is_pinned_by_the_constraints_files_within_pyproject(constraints, extras):
     from packaging.requirements import Requirement
     from packaging.version import Version
@@ -187,7 +188,8 @@ def test_the_ci_scripts_install_from_the_constraints_files():
         text = (REPO / ".ci" / script).read_text()
         assert "pip install" not in text, f".ci/{script} calls pip directly; use install (.ci/lib.sh) with constraints"
         calls[script] = re.findall(r'\binstall "\$\w+" (\S+)', text)
-    assert calls == {"setup": ["constraints/test.txt", "constraints/test.txt"], "test": ["constraints/rllib.txt"]}
+    assert calls == {"setup": ["constraints/test.txt", "constraints/test.txt"],
+                     "test": ["constraints/rllib.txt", "constraints/benchmarl.txt"]}
     lib = (REPO / ".ci" / "lib.sh").read_text()
     assert lib.count('--constraint "$constraints"') == 2
 

@@ -201,11 +201,11 @@ def test_a_data_collector_runs_whole_episodes_with_non_positive_rewards():
     is the following step's observation except where the row was reset."""
     from torchrl.envs.utils import RandomPolicy
 
-    from agents.torchrl_env import SyncCollector
+    from agents.torchrl_env import make_collector
 
     rows, cycles = 4, 6
     env = MicrogridTorchRLEnv(rows, scenario="random_train", max_cycles=cycles)
-    collector = SyncCollector(env, RandomPolicy(env.full_action_spec), frames_per_batch=rows * 15,
+    collector = make_collector(env, RandomPolicy(env.full_action_spec), frames_per_batch=rows * 15,
                                   total_frames=rows * 30)
     collector.set_seed(0)
     batches = list(collector)
@@ -227,8 +227,10 @@ def test_bad_input_is_named():
         MicrogridTorchRLEnv(2, scenaro="load_step")
     with pytest.raises(ValueError, match=r"device='cuda': the simulator runs on the CPU; expected 'cpu'"):
         MicrogridTorchRLEnv(2, device="cuda")
-    with pytest.raises(ValueError, match=r"group='_x': expected a non-empty name"):
+    with pytest.raises(ValueError, match=r"group='_x': expected a non-empty name that is not a root key"):
         MicrogridTorchRLEnv(2, group="_x")
+    with pytest.raises(ValueError, match=r"group='state': expected a non-empty name"):
+        MicrogridTorchRLEnv(2, group="state")
     with pytest.raises(ValueError, match=r"n_envs=0: expected an integer >= 1"):
         MicrogridTorchRLEnv(0)
     env = MicrogridTorchRLEnv(2, max_cycles=2)
@@ -241,6 +243,9 @@ def test_bad_input_is_named():
     bad[1, 3] = float("nan")
     with pytest.raises(ActionError, match=r"action for row 1, agent 'inverter_4' is nan"):
         env.step(td.set(("agents", "action"), bad))
+    partial = td.clone().set(("agents", "action"), torch.zeros(2, N, 1)).set("_step", torch.tensor([True, False]))
+    with pytest.raises(ValueError, match=r"partial steps \(a '_step' mask with False rows\) are not supported"):
+        env.step(partial)
     for _ in range(2):
         td = env.step(td.set(("agents", "action"), torch.zeros(2, N, 1))).get("next")
     with pytest.raises(ResetNeeded, match=r"rows \[0, 1\] have ended"):
