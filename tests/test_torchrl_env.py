@@ -250,3 +250,22 @@ def test_bad_input_is_named():
         td = env.step(td.set(("agents", "action"), torch.zeros(2, N, 1))).get("next")
     with pytest.raises(ResetNeeded, match=r"rows \[0, 1\] have ended"):
         env.step(td.set(("agents", "action"), torch.zeros(2, N, 1)))
+
+
+def test_another_group_name_carries_the_same_data():
+    """``group="inverter"`` (the group TorchRL's PettingZooWrapper makes of this env) moves the
+    per-agent keys, and the reset keys, under that name; the data are those of the default group."""
+    env, other = MicrogridTorchRLEnv(2, scenario="random_train"), MicrogridTorchRLEnv(2, scenario="random_train",
+                                                                                        group="inverter")
+    check_env_specs(other, seed=0)
+    assert other.group_map == {"inverter": env.group_map["agents"]}
+    assert other.reset_keys == ["_reset", ("inverter", "_reset")]
+    actions = np.random.default_rng(1).uniform(-1, 1, (4, 2, N)).astype(np.float32)
+    env.set_seed(2)
+    other.set_seed(2)
+    a = replay(env, actions)
+    steps = iter(torch.from_numpy(actions)[..., None])
+    b = other.rollout(4, lambda td: td.set(("inverter", "action"), next(steps)), break_when_any_done=False,
+                      auto_reset=False, tensordict=other.reset())
+    assert torch.equal(a["next", "agents", "observation"], b["next", "inverter", "observation"])
+    assert torch.equal(a["next", "agents", "reward"], b["next", "inverter", "reward"])
