@@ -15,7 +15,7 @@ benchmarks and then this script regenerates every figure::
 whole by ``mg-eval reproduce``; the controller-timing block is appended to it when
 ``reproduce`` has removed it. The blocks' writers live beside their benchmarks
 (``envs_docs.py``, ``baselines_docs.py``, ``bench_dmpc.py``, ``bench_policies.py``,
-``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``agents_results.py``,
+``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``bench_marl.py``, ``agents_results.py``,
 ``bench_scale.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
 and the registry. Figures (PNG) are drawn by the benchmark scripts, not here.
 """
@@ -52,6 +52,7 @@ SOURCES = {
     "rllib": "benchmarks/results_rllib.json", "training": "benchmarks/results_training.json",
     "agents": "benchmarks/results_agents.json", "baselines": "benchmarks/results_baselines.json",
     "ci": "benchmarks/results_ci.json", "first_call": "benchmarks/results_first_call.json",
+    "marl": "benchmarks/results_marl.json",
 }
 
 
@@ -273,6 +274,12 @@ def _first_call(res: dict) -> list[str]:
     return bench_first_call.markdown_table(res)
 
 
+def _marl(res: dict, training: dict) -> list[str]:
+    from benchmarks import bench_marl
+
+    return bench_marl.table(res, training).splitlines()
+
+
 def _ci_times(res: dict) -> list[str]:
     from benchmarks import ci_times
 
@@ -313,6 +320,7 @@ BLOCKS: tuple[Block, ...] = (
     Block("docs/agents.md", "sb3-training", ("training",), _sb3_training),
     Block("docs/scale-out.md", "rllib-throughput", ("rllib", "training"), _rllib),
     Block("docs/scale-out.md", "sb3-training", ("training",), _sb3_training),
+    Block("docs/marl.md", "marl-throughput", ("marl", "training"), _marl),
     *(Block("docs/model.md", k, ("scale",), _model(k)) for k in MODEL_KEYS),
 )
 

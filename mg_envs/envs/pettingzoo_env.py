@@ -47,7 +47,7 @@ Arguments:
     network ("auto": the sparse factored network from 10 inverters on),
     render_mode (see :class:`mg_envs.sim.core.MicrogridCore`). Unknown keywords are an error.
 
-Faults (scenarios with a ``faults`` block or fault events, :mod:`mg_envs.faults`):
+Faults (scenarios with a ``faults`` block or fault events, :mod:`mg_envs.scenarios.faults`):
     A tripped inverter's agent is terminated (``terminations[agent] = True``) and leaves
     ``env.agents``. A reconnection starts a new life under a new name: ``inverter_2`` trips,
     ``inverter_2.r1`` enters ``env.agents`` at the step of the reconnection (it is in that
