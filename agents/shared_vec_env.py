@@ -69,6 +69,7 @@ class SharedPolicyVecEnv(VecEnv):
         self._actions = np.zeros((self.n_grids, n))
         self._episode_return = np.zeros(self.num_envs)
         self._episode_len = np.zeros(self.num_envs, dtype=np.int64)
+        self.last_failures: list[str | None] = [None] * self.n_grids
 
     def _obs(self) -> np.ndarray:
         """(num_envs, dim) float32, a fresh array (SB3 keeps the previous one)."""
@@ -91,6 +92,18 @@ class SharedPolicyVecEnv(VecEnv):
         self._episode_len[:] = 0
         return self._obs()
 
+    def reset_seeded(self, seeds) -> np.ndarray:
+        """Reset every grid, grid r from ``seeds[r]`` (one integer per grid: the episode that
+        ``microgrid_v0.parallel_env(...).reset(seed=seeds[r])`` runs); returns the observations.
+        For evaluation on fixed episodes (:func:`agents.evaluation.episode_returns`)."""
+        seeds = [int(s) for s in seeds]
+        if len(seeds) != self.n_grids:
+            raise ValueError(f"expected {self.n_grids} seeds (one per grid) but found {len(seeds)}")
+        self.core.reset_rows(np.arange(self.n_grids), seeds)
+        self._episode_return[:] = 0.0
+        self._episode_len[:] = 0
+        return self._obs()
+
     def step_async(self, actions) -> None:
         a = np.asarray(actions, dtype=np.float64)
         if a.size != self.num_envs:
@@ -98,10 +111,37 @@ class SharedPolicyVecEnv(VecEnv):
                               f"{self.n_inv} inverters) but found shape {a.shape}")
         self._actions = a.reshape(self.n_grids, self.n_inv)
 
-    def step_wait(self):
-        rew, term, trunc, _, _ = self.core.step(self._actions)
+    def step_arrays(self, actions: np.ndarray):
+        """One step of every grid on plain arrays, without SB3's per-env info dicts.
+
+        ``actions``: (n_grids, N) or (num_envs, 1) normalised actions (float32 or float64).
+        Returns ``(obs, rewards, terminated, truncated, terminal_obs)``: ``obs`` (num_envs, dim)
+        float32, the new episode's first observation for rows that ended (they are reset here);
+        ``rewards`` (num_envs,) float32; ``terminated`` and ``truncated`` (n_grids,) bool per row
+        (a failure terminates, the scenario's end truncates; never both); ``terminal_obs``
+        (n_ended, N, dim) float32, the last observation of each ended row in ``np.flatnonzero(
+        terminated | truncated)`` order; :attr:`last_failures` holds each row's failure reason
+        of this step (None where it did not fail). :meth:`step_wait` is this plus the info dicts; the lean
+        PPO loop (:mod:`agents.lean_ppo`) and the imitation loop call it directly.
+        """
+        a = np.asarray(actions, dtype=np.float64)
+        if a.size != self.num_envs:
+            raise ActionError(f"expected {self.num_envs} actions (shape ({self.num_envs}, 1): {self.n_grids} grids x "
+                              f"{self.n_inv} inverters) but found shape {a.shape}")
+        rew, term, trunc, _, _ = self.core.step(a.reshape(self.n_grids, self.n_inv))
         obs = self._obs()
         rewards = rew.reshape(-1).astype(np.float32)
+        trunc = trunc & ~term
+        rows = np.flatnonzero(term | trunc)
+        terminal = obs.reshape(self.n_grids, self.n_inv, -1)[rows]
+        self.last_failures = list(self.core.failure)  # the reasons, before the reset clears them
+        if rows.size:
+            self.core.reset_rows(rows)
+            obs = self._obs()
+        return obs, rewards, term, trunc, terminal
+
+    def step_wait(self):
+        obs, rewards, term, trunc, terminal = self.step_arrays(self._actions)
         done_rows = term | trunc
         dones = np.repeat(done_rows, self.n_inv)
         self._episode_return += rewards
@@ -111,21 +151,20 @@ class SharedPolicyVecEnv(VecEnv):
         if rows.size:
             n = self.n_inv
             envs = (rows[:, None] * n + np.arange(n)).reshape(-1)
-            truncated = np.repeat(trunc[rows] & ~term[rows], n).tolist()
+            truncated = np.repeat(trunc[rows], n).tolist()
             returns = self._episode_return[envs].tolist()
             lengths = self._episode_len[envs].tolist()
-            failures = [self.core.failure[r] for r in rows.tolist() for _ in range(n)]
+            failures = [self.last_failures[r] for r in rows.tolist() for _ in range(n)]
+            terminal = terminal.reshape(-1, terminal.shape[-1])
             for j, k in enumerate(envs.tolist()):
                 info = infos[k]
-                info["terminal_observation"] = obs[k]
+                info["terminal_observation"] = terminal[j]
                 info["TimeLimit.truncated"] = truncated[j]
                 info["episode"] = {"r": returns[j], "l": lengths[j]}
                 if failures[j] is not None:
                     info["failure"] = failures[j]
             self._episode_return[envs] = 0.0
             self._episode_len[envs] = 0
-            self.core.reset_rows(rows)
-            obs = self._obs()
         return obs, rewards, dones, infos
 
     def close(self) -> None:
