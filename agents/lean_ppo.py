@@ -80,7 +80,8 @@ class LeanPPO:
     ``model.save`` writes an ordinary SB3 checkpoint.
 
     Attributes:
-        timing: seconds of wall time by part (:data:`TIMING_PARTS`), summed over every :meth:`learn`.
+        timing: seconds of wall time by part (:data:`TIMING_PARTS`, and ``expert`` for the time an
+            imitation expert took in :meth:`collect`), summed over every call.
         episode_returns: the returns (training reward, per inverter) of the last 100 episodes that
             ended, as SB3's ``ep_info_buffer``.
     """
@@ -145,11 +146,21 @@ class LeanPPO:
         self._starts[:] = 1.0
         self._ep_ret[:] = 0.0
 
-    def collect(self, on_step: Callable[[int], None] | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """Fill the rollout buffer (``n_steps`` steps of every agent); returns (last values, last dones)."""
+    def collect(self, on_step: Callable[[int], None] | None = None, expert=None,
+                expert_acts: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
+        """Fill the rollout buffer (``n_steps`` steps of every agent); returns (last values, last dones).
+
+        ``expert`` (imitation, :class:`agents.imitation.DmpcExpert`) labels every state visited:
+        ``expert.label(obs)`` before each step fills :attr:`buf_label` (n_steps, num_envs) and
+        ``expert.after_step(ended_rows)`` follows the step. With ``expert_acts`` the expert's
+        labels are the actions taken (no exploration noise; ``buf_logp`` is then meaningless),
+        otherwise the policy's own Gaussian acts, as in PPO.
+        """
         if self._obs is None:
             self.reset()
         env, timing = self.env, self.timing
+        if expert is not None and not hasattr(self, "buf_label"):
+            self.buf_label = torch.zeros_like(self.buf_act)
         n = env.n_inv
         log_std = self.policy.log_std.detach().reshape(())
         std = float(log_std.exp())
@@ -163,6 +174,15 @@ class LeanPPO:
                 mu, v = self._mean_and_value(obs_t)
                 eps = torch.randn(mu.shape, generator=self.gen)
                 act = mu + std * eps
+            if expert is not None:
+                te = time.perf_counter()
+                label = torch.from_numpy(expert.label(self._obs))
+                self.buf_label[t] = label
+                timing["expert"] = timing.get("expert", 0.0) + time.perf_counter() - te
+                t0 += time.perf_counter() - te
+                if expert_acts:
+                    act = label
+                    eps = (act - mu) / std
             self.buf_act[t] = act
             self.buf_logp[t] = -0.5 * eps * eps - logp_const
             self.buf_val[t] = v
@@ -172,6 +192,11 @@ class LeanPPO:
             obs, rew, term, trunc, terminal = env.step_arrays(a)
             t2 = time.perf_counter()
             ended = term | trunc
+            if expert is not None:
+                expert.after_step(ended)
+                te = time.perf_counter()
+                timing["expert"] = timing.get("expert", 0.0) + te - t2
+                t2 = te
             self._ep_ret += rew
             if ended.any():
                 rows = np.flatnonzero(ended)

@@ -23,6 +23,15 @@ inverter has only its own observation, so the critic is not part of the policy.
 The defaults are the settings that learn here: the training reward with R = 0.2, an initial
 log-std of -1.5, and PPO with rollouts of 64 steps over 64 grids (20 480 agent-steps) and
 minibatches of 2048, large enough that the update keeps up with the batched simulator.
+
+PPO trains with the lean loop of :mod:`agents.lean_ppo` by default (``--trainer auto`` or
+``lean``): SB3's algorithm and checkpoint format on the simulator's arrays, several times
+faster than SB3's own ``learn`` (``--trainer sb3``; SAC and TD3 always use it).
+``--pretrain dmpc`` first clones the batched Koopman-DMPC into the actor and refines it with
+DAgger (:mod:`agents.imitation`; the ``--bc-*``, ``--dagger-*``, ``--critic-epochs`` and
+``--pretrain-log-std`` options), then PPO fine-tunes it; the pretraining's env steps count in
+``--timesteps``. ``--eval-every N`` evaluates the deterministic actor every N agent-steps on
+fixed episodes of ``--eval-scenario`` (the test split) and writes the curve into the summary.
 """
 
 from __future__ import annotations
@@ -36,6 +45,8 @@ from pathlib import Path
 
 ALGOS = ("ppo", "sac", "td3")
 CRITICS = ("shared", "central")
+TRAINERS = ("auto", "lean", "sb3")
+PRETRAIN = ("none", "dmpc")
 
 
 @dataclass(frozen=True)
@@ -56,7 +67,21 @@ class TrainArgs:
     seed: int = field(default=0, metadata={"help": "seed of the env generators and of the network initialisation"})
     r_weight: float = field(default=0.2, metadata={"help": "weight R of the (u_k - u_{k-1})^2 term of the training reward (the env default is 5: with exploration noise that large a penalty teaches PPO to park u at a bound, where clipping makes u constant; evaluation always reports the common metrics)"})
     log_std_init: float = field(default=-1.5, metadata={"help": "initial log standard deviation of PPO's Gaussian actions (exp(-1.5) = 0.22, about 3.8 V)"})
+    net_arch: str = field(default="64,64", metadata={"help": "hidden layer sizes of PPO's actor and critic MLPs (tanh), comma-separated"})
+    trainer: str = field(default="auto", metadata={"help": "PPO's training loop: lean (agents.lean_ppo: SB3's algorithm on the simulator's arrays), sb3 (SB3's own learn) or auto (lean for PPO, sb3 for SAC and TD3)"})
     torch_threads: int = field(default=1, metadata={"help": "torch's intra-op threads (torch.set_num_threads); 1: more gain little for these small networks and slow training down badly when other processes share the cores"})
+    pretrain: str = field(default="none", metadata={"help": "none, or dmpc: behaviour cloning and DAgger of the batched Koopman-DMPC into the actor before PPO (agents.imitation)"})
+    bc_steps: int = field(default=61_440, metadata={"help": "--pretrain dmpc: agent-steps of DMPC-driven rollouts whose states and DMPC actions form the cloning dataset"})
+    dagger_rounds: int = field(default=2, metadata={"help": "--pretrain dmpc: DAgger rounds after cloning (the actor drives, the DMPC labels the states it visits, the actor is refitted on everything)"})
+    dagger_steps: int = field(default=40_960, metadata={"help": "--pretrain dmpc: agent-steps of the actor's own rollouts per DAgger round"})
+    bc_epochs: int = field(default=20, metadata={"help": "--pretrain dmpc: passes over the dataset per fit of the actor"})
+    bc_batch_size: int = field(default=4096, metadata={"help": "--pretrain dmpc: minibatch of the actor's and the critic's fits"})
+    bc_lr: float = field(default=1e-3, metadata={"help": "--pretrain dmpc: Adam learning rate of the actor's and the critic's fits"})
+    critic_epochs: int = field(default=10, metadata={"help": "--pretrain dmpc: passes over each pretraining rollout fitting the critic to its returns (0: no warm-up)"})
+    pretrain_log_std: float = field(default=-3.0, metadata={"help": "--pretrain dmpc: log standard deviation of the actions from the pretraining on (replaces --log-std-init; exp(-3) = 0.05, about 0.8 V: the cloned actor needs far less exploration than a random one)"})
+    eval_every: int = field(default=0, metadata={"help": "evaluate the deterministic actor every this many agent-steps (and at the start and the end) on --eval-episodes fixed episodes of --eval-scenario; 0: no evaluation"})
+    eval_episodes: int = field(default=32, metadata={"help": "episodes of each evaluation (seeds 0, 1, ...)"})
+    eval_scenario: str = field(default="random_test", metadata={"help": "scenario of the evaluations (the test split by default)"})
     out: str = field(default="", metadata={"help": "checkpoint path (empty: checkpoints/<algo>_<critic>[_<scenario>]_<preset>.zip in the current directory); the policy is named by the file"})
 
     @property
@@ -78,6 +103,24 @@ class TrainArgs:
         """The policy's name: the checkpoint file's stem (``my_ppo`` for ``--out my_ppo.zip``)."""
         return self.checkpoint_path().stem
 
+    @property
+    def loop(self) -> str:
+        """The training loop that runs: ``"lean"`` or ``"sb3"`` (``trainer="auto"``: lean for PPO)."""
+        if self.trainer == "auto":
+            return "lean" if self.algo == "ppo" else "sb3"
+        return self.trainer
+
+    @property
+    def hidden_sizes(self) -> list[int]:
+        """``net_arch`` as a list of layer sizes; ValueError naming it when it is not one."""
+        try:
+            sizes = [int(x) for x in self.net_arch.split(",")]
+        except ValueError:
+            sizes = []
+        if not sizes or min(sizes) < 1:
+            raise ValueError(f"net_arch={self.net_arch!r}: expected comma-separated layer sizes >= 1, e.g. '64,64'")
+        return sizes
+
 
 def check_args(args: TrainArgs) -> None:
     """Raise ValueError naming the field for an argument out of range."""
@@ -87,10 +130,29 @@ def check_args(args: TrainArgs) -> None:
         raise ValueError(f"critic={args.critic!r}: expected one of {CRITICS}")
     if args.critic == "central" and args.algo != "ppo":
         raise ValueError(f"critic='central' needs algo='ppo' (got algo={args.algo!r})")
-    for name in ("timesteps", "n_grids", "n_steps", "batch_size", "n_epochs", "torch_threads"):
+    if args.trainer not in TRAINERS:
+        raise ValueError(f"trainer={args.trainer!r}: expected one of {TRAINERS}")
+    if args.trainer == "lean" and args.algo != "ppo":
+        raise ValueError(f"trainer='lean' trains PPO only (got algo={args.algo!r}); use trainer='sb3' or 'auto'")
+    if args.pretrain not in PRETRAIN:
+        raise ValueError(f"pretrain={args.pretrain!r}: expected one of {PRETRAIN}")
+    if args.pretrain != "none" and args.algo != "ppo":
+        raise ValueError(f"pretrain={args.pretrain!r} needs algo='ppo' (got algo={args.algo!r})")
+    for name in ("timesteps", "n_grids", "n_steps", "batch_size", "n_epochs", "torch_threads", "bc_steps",
+                 "bc_epochs", "bc_batch_size", "eval_episodes"):
         value = getattr(args, name)
         if value < 1:
             raise ValueError(f"{name}={value!r}: expected an integer >= 1")
+    for name in ("dagger_rounds", "dagger_steps", "critic_epochs", "eval_every"):
+        value = getattr(args, name)
+        if value < 0:
+            raise ValueError(f"{name}={value!r}: expected an integer >= 0")
+    if args.pretrain != "none" and args.dagger_rounds > 0 and args.dagger_steps < 1:
+        raise ValueError(f"dagger_steps={args.dagger_steps!r}: expected an integer >= 1 with dagger_rounds="
+                         f"{args.dagger_rounds}")
+    if not args.bc_lr > 0:
+        raise ValueError(f"bc_lr={args.bc_lr!r}: expected a positive number")
+    args.hidden_sizes  # noqa: B018 (raises for a bad net_arch)
     if not (0 < args.gamma <= 1):
         raise ValueError(f"gamma={args.gamma!r}: expected a number in (0, 1]")
     if not args.learning_rate > 0:
@@ -105,7 +167,7 @@ def make_model(args: TrainArgs, env):
     from stable_baselines3 import PPO, SAC, TD3
 
     if args.algo == "ppo":
-        policy_kwargs = {"net_arch": [64, 64], "log_std_init": args.log_std_init}
+        policy_kwargs = {"net_arch": args.hidden_sizes, "log_std_init": args.log_std_init}
         policy = "MlpPolicy"
         if args.critic == "central":
             from agents.central_critic import CentralCriticPolicy
@@ -149,44 +211,128 @@ def deployable_actor(model, args: TrainArgs):
     return plain
 
 
-def _progress_callback(args: TrainArgs, curve: list):
-    """An SB3 callback that records the mean training return of each rollout in ``curve`` and,
-    unless None is returned for ``progress=False``, shows a tqdm bar on stderr."""
+class Progress:
+    """The training's bar on stderr (agent-steps, their rate, the mean episode return) and its
+    curve: the mean training return of the last 100 episodes (per inverter) after each rollout.
+    ``show=False`` records the curve without a bar."""
+
+    def __init__(self, args: TrainArgs, show: bool):
+        self.args, self.curve, self.bar = args, [], None
+        if show:
+            from tqdm.auto import tqdm
+
+            self.bar = tqdm(total=args.timesteps, desc=f"training {args.name}", unit=" agent-steps",
+                            unit_scale=True, mininterval=1.0, dynamic_ncols=True)
+
+    def steps(self, n: int) -> None:
+        if self.bar is not None:
+            self.bar.update(n)
+
+    def phase(self, name: str | None) -> None:
+        """Show the pretraining phase in the bar's description (None: PPO, the plain description)."""
+        if self.bar is not None:
+            self.bar.set_description(f"training {self.args.name}" + (f" [{name}]" if name else ""))
+
+    def rollout_end(self, agent_steps: int, mean_return: float | None) -> None:
+        if mean_return is None:
+            return
+        self.curve.append([int(agent_steps), float(mean_return)])
+        if self.bar is not None:
+            self.bar.set_postfix_str(f"mean episode return {mean_return:.4g}", refresh=False)
+
+    def close(self) -> None:
+        if self.bar is not None:
+            self.bar.close()
+
+
+def _sb3_callback(progress: Progress):
+    """An SB3 callback feeding ``progress`` from SB3's own loop."""
     from stable_baselines3.common.callbacks import BaseCallback
 
-    class Progress(BaseCallback):
-        """Mean return of the episodes finished in each rollout (per inverter, training reward)
-        into ``curve``; a bar of agent-steps with their rate and that mean."""
-
-        def __init__(self, show: bool):
-            super().__init__()
-            self.show = show
-            self.bar = None
-
-        def _on_training_start(self) -> None:
-            if self.show:
-                from tqdm.auto import tqdm
-
-                self.bar = tqdm(total=args.timesteps, desc=f"training {args.name}", unit=" agent-steps",
-                                unit_scale=True, mininterval=1.0, dynamic_ncols=True)
-
+    class Feed(BaseCallback):
         def _on_rollout_end(self) -> None:
-            if self.model.ep_info_buffer:
-                returns = [ep["r"] for ep in self.model.ep_info_buffer]
-                curve.append([int(self.num_timesteps), float(sum(returns) / len(returns))])
-                if self.bar is not None:
-                    self.bar.set_postfix_str(f"mean episode return {curve[-1][1]:.4g}", refresh=False)
+            buf = self.model.ep_info_buffer
+            progress.rollout_end(self.num_timesteps, sum(ep["r"] for ep in buf) / len(buf) if buf else None)
 
         def _on_step(self) -> bool:
-            if self.bar is not None:
-                self.bar.update(self.training_env.num_envs)
+            progress.steps(self.training_env.num_envs)
             return True
 
-        def _on_training_end(self) -> None:
-            if self.bar is not None:
-                self.bar.close()
+    return Feed()
 
-    return Progress
+
+class Evaluator:
+    """The deterministic actor's mean return on fixed episodes of ``args.eval_scenario`` (training
+    reward), recorded as ``[agent_steps, mean return, failed episodes]``; seconds in ``seconds``."""
+
+    def __init__(self, args: TrainArgs):
+        from agents.evaluation import EvalSpec
+
+        self.spec = EvalSpec(args.eval_scenario, args.eval_episodes, global_state=args.critic == "central",
+                             preset=args.preset, reward_weights={"r": args.r_weight})
+        self.curve: list[list] = []
+        self.seconds = 0.0
+
+    def __call__(self, model, label: str = "") -> None:
+        t0 = time.perf_counter()
+        out = self.spec(model.policy)
+        self.curve.append([int(model.num_timesteps), float(out["returns"].mean()), int(out["failed"].sum()), label])
+        self.seconds += time.perf_counter() - t0
+
+
+def _train_lean(args: TrainArgs, model, env, progress: Progress, evaluate: Evaluator | None) -> dict:
+    """PPO with :class:`agents.lean_ppo.LeanPPO` (after the DMPC pretraining when asked); the summary's extras."""
+    from agents.lean_ppo import LeanPPO
+
+    lean = LeanPPO(model, env, seed=args.seed)
+    extra: dict = {}
+    if evaluate is not None:
+        evaluate(model, "start")
+    if args.pretrain == "dmpc":
+        from agents.imitation import pretrain
+
+        def after_phase(record: dict) -> None:
+            if evaluate is not None:
+                evaluate(model, record["phase"])
+
+        extra["pretrain"] = pretrain(lean, args, on_step=progress.steps, on_phase=progress.phase, log=after_phase)
+        progress.phase(None)
+    while model.num_timesteps < args.timesteps:
+        chunk = args.timesteps - model.num_timesteps
+        if evaluate is not None and args.eval_every:
+            chunk = min(chunk, args.eval_every)
+        lean.learn(chunk, on_step=progress.steps, on_rollout_end=progress.rollout_end)
+        if evaluate is not None:
+            evaluate(model, "ppo")
+    extra["timing_s"] = {k: round(v, 3) for k, v in lean.timing.items()}
+    return extra
+
+
+def _train_sb3(args: TrainArgs, model, env, progress: Progress, evaluate: Evaluator | None) -> dict:
+    """SB3's own ``learn`` (after the DMPC pretraining, run by the lean loop's collection, when asked)."""
+    extra: dict = {}
+    if evaluate is not None:
+        evaluate(model, "start")
+    if args.pretrain == "dmpc":
+        from agents.imitation import pretrain
+        from agents.lean_ppo import LeanPPO
+
+        def after_phase(record: dict) -> None:
+            if evaluate is not None:
+                evaluate(model, record["phase"])
+
+        extra["pretrain"] = pretrain(LeanPPO(model, env.venv, seed=args.seed), args, on_step=progress.steps,
+                                     on_phase=progress.phase, log=after_phase)
+        progress.phase(None)
+    callback = _sb3_callback(progress)
+    while model.num_timesteps < args.timesteps:
+        chunk = args.timesteps - model.num_timesteps
+        if evaluate is not None and args.eval_every:
+            chunk = min(chunk, args.eval_every)
+        model.learn(total_timesteps=chunk, progress_bar=False, callback=callback, reset_num_timesteps=False)
+        if evaluate is not None:
+            evaluate(model, args.algo)
+    return extra
 
 
 def train(args: TrainArgs, progress: bool = True) -> Path:
@@ -198,13 +344,22 @@ def train(args: TrainArgs, progress: bool = True) -> Path:
 
     check_args(args)
     torch.set_num_threads(args.torch_threads)
-    env = make_env(args)
-    model = make_model(args, env)
+    if args.loop == "lean":
+        from agents.shared_vec_env import SharedPolicyVecEnv
 
-    curve: list[list[float]] = []
-    callback = _progress_callback(args, curve)(progress)
+        env = SharedPolicyVecEnv(args.n_grids, global_state=args.critic == "central", scenario=args.scenario,
+                                 preset=args.preset, reward_weights={"r": args.r_weight})
+        env.seed(args.seed)
+    else:
+        env = make_env(args)
+    model = make_model(args, env)
+    evaluate = Evaluator(args) if args.eval_every else None
+    bar = Progress(args, progress)
     t0 = time.perf_counter()
-    model.learn(total_timesteps=args.timesteps, progress_bar=False, callback=callback)
+    try:
+        extra = (_train_lean if args.loop == "lean" else _train_sb3)(args, model, env, bar, evaluate)
+    finally:
+        bar.close()
     wall = time.perf_counter() - t0
     out = args.checkpoint_path()
     out.parent.mkdir(parents=True, exist_ok=True)
@@ -215,10 +370,16 @@ def train(args: TrainArgs, progress: bool = True) -> Path:
     with zipfile.ZipFile(out, "a") as zf:
         zf.writestr("mg_envs.json", json.dumps(meta))
     export_actor(out)
+    eval_s = evaluate.seconds if evaluate is not None else 0.0
     summary = {"name": out.stem, "settings": args.settings_tag, "checkpoint": out.name, "train": meta["train"],
-               "agent_steps": int(model.num_timesteps), "wall_s": round(wall, 2),
-               "agent_steps_per_s": round(model.num_timesteps / wall, 1),
-               "mean_episode_return_per_rollout": curve}
+               "loop": args.loop, "agent_steps": int(model.num_timesteps), "wall_s": round(wall, 2),
+               "evaluation_s": round(eval_s, 2),
+               "agent_steps_per_s": round(model.num_timesteps / max(wall - eval_s, 1e-9), 1),
+               "mean_episode_return_per_rollout": bar.curve, **extra}
+    if evaluate is not None:
+        summary["evaluation"] = {"scenario": args.eval_scenario, "seeds": evaluate.spec.seeds,
+                                 "columns": ["agent_steps", "mean_return", "failed_episodes", "after"],
+                                 "curve": evaluate.curve}
     out.with_suffix(".train.json").write_text(json.dumps(summary, indent=1) + "\n")
     return out
 
