@@ -31,21 +31,25 @@ _A5, _A3, _A1 = _F(1.48572235717979e-05), _F(6.37261928875436e-04), _F(4.8935245
 _B6, _B4, _B2, _B0 = _F(1.19825839466702e-06), _F(1.18534705686654e-04), _F(2.26843463243900e-03), _F(4.89352518554385e-03)
 
 
-@numba.njit(fastmath=True, nogil=True, cache=True, error_model="numpy")
+# fast-math without "nnan" / "ninf", so that the NaN test below is kept
+_FASTMATH = {"nsz", "arcp", "contract", "afn", "reassoc"}
+
+
+@numba.njit(fastmath=_FASTMATH, nogil=True, cache=True, error_model="numpy")
 def tanh_into(x: np.ndarray, out: np.ndarray) -> None:
     """``out[k] = tanh(x[k])`` for flat float32 arrays of the same size (``out`` may be ``x``).
 
     The comparisons are written as selections (not ``min``/``max``, whose NaN handling keeps
-    LLVM from vectorising the loop); a NaN input gives NaN.
+    LLVM from vectorising the loop); a NaN input gives NaN, as torch's tanh.
     """
     for k in range(x.size):
-        v = x[k]
-        v = v if v < _LIM else _LIM
+        x0 = x[k]
+        v = x0 if x0 < _LIM else _LIM
         v = v if v > -_LIM else -_LIM
         x2 = v * v
         p = ((((((_A13 * x2 + _A11) * x2 + _A9) * x2 + _A7) * x2 + _A5) * x2 + _A3) * x2 + _A1) * v
         q = ((_B6 * x2 + _B4) * x2 + _B2) * x2 + _B0
-        out[k] = p / q
+        out[k] = p / q if x0 == x0 else x0
 
 
 def _tanh_tensor(x: torch.Tensor) -> torch.Tensor:
@@ -77,15 +81,16 @@ def fast_tanh(x: torch.Tensor) -> torch.Tensor:
     return _tanh_tensor(x)
 
 
-def sequential_forward(module: nn.Module, x: torch.Tensor) -> torch.Tensor:
+def sequential_forward(module: nn.Module, x: torch.Tensor, fast: bool = True) -> torch.Tensor:
     """``module(x)`` for a ``Linear`` or an ``nn.Sequential`` of ``Linear`` / activation layers,
-    with :func:`fast_tanh` for every ``nn.Tanh``; any other layer is called as it is."""
+    with :func:`fast_tanh` for every ``nn.Tanh`` (torch's own with ``fast=False``); any other
+    layer is called as it is."""
     mods = module if isinstance(module, nn.Sequential) else (module,)
     for m in mods:
         if type(m) is nn.Linear:
             x = nn.functional.linear(x, m.weight, m.bias)
         elif type(m) is nn.Tanh:
-            x = fast_tanh(x)
+            x = fast_tanh(x) if fast else torch.tanh(x)
         else:
             x = m(x)
     return x

@@ -70,6 +70,7 @@ class TrainArgs:
     net_arch: str = field(default="64,64", metadata={"help": "hidden layer sizes of PPO's actor and critic MLPs (tanh), comma-separated"})
     trainer: str = field(default="auto", metadata={"help": "PPO's training loop: lean (agents.lean_ppo: SB3's algorithm on the simulator's arrays), sb3 (SB3's own learn) or auto (lean for PPO, sb3 for SAC and TD3)"})
     torch_threads: int = field(default=1, metadata={"help": "torch's intra-op threads (torch.set_num_threads); 1: more gain little for these small networks and slow training down badly when other processes share the cores"})
+    reuse_memory: bool = field(default=True, metadata={"help": "let glibc's malloc keep freed large blocks for torch's next tensors instead of an mmap per tensor (agents.lean_ppo.reuse_freed_memory: fewer page faults, faster updates)"})
     pretrain: str = field(default="none", metadata={"help": "none, or dmpc: behaviour cloning and DAgger of the batched Koopman-DMPC into the actor before PPO (agents.imitation)"})
     bc_steps: int = field(default=61_440, metadata={"help": "--pretrain dmpc: agent-steps of DMPC-driven rollouts whose states and DMPC actions form the cloning dataset"})
     dagger_rounds: int = field(default=2, metadata={"help": "--pretrain dmpc: DAgger rounds after cloning (the actor drives, the DMPC labels the states it visits, the actor is refitted on everything)"})
@@ -344,6 +345,10 @@ def train(args: TrainArgs, progress: bool = True) -> Path:
 
     check_args(args)
     torch.set_num_threads(args.torch_threads)
+    if args.reuse_memory:
+        from agents.lean_ppo import reuse_freed_memory
+
+        reuse_freed_memory()
     if args.loop == "lean":
         from agents.shared_vec_env import SharedPolicyVecEnv
 
@@ -387,7 +392,12 @@ def train(args: TrainArgs, progress: bool = True) -> Path:
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m agents.train", description=__doc__.splitlines()[0])
     for f in fields(TrainArgs):
-        parser.add_argument(f"--{f.name.replace('_', '-')}", type=type(f.default), default=f.default,
+        flag = f"--{f.name.replace('_', '-')}"
+        if isinstance(f.default, bool):
+            parser.add_argument(flag, action=argparse.BooleanOptionalAction, default=f.default,
+                                help=f"{f.metadata['help']} (default: {f.default!r})")
+            continue
+        parser.add_argument(flag, type=type(f.default), default=f.default,
                             help=f"{f.metadata['help']} (default: {f.default!r})")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar on stderr")
     ns = vars(parser.parse_args(argv))

@@ -1,39 +1,56 @@
 #!/usr/bin/env python
-"""Agent-steps per second of PPO training on the parameter-sharing VecEnv (collection + update).
+"""PPO training throughput on the paper grid (collection + update), where its time goes, and what each knob buys.
 
 Run from the repository root::
 
-    PYTHONPATH=. python benchmarks/bench_training.py            # 6 timed rollouts per configuration
-    PYTHONPATH=. python benchmarks/bench_training.py --quick    # 2 timed rollouts, 32 grids instead of 64
+    OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_training.py --out benchmarks/results_training.json
+    PYTHONPATH=. python benchmarks/bench_training.py --quick --out /tmp/results_training.json   # a smoke test
+    PYTHONPATH=. python benchmarks/bench_training.py --docs-from benchmarks/results_training.json  # the docs block only
 
-One JSON object goes to stdout, progress to stderr. Configurations (same env, reward and policy
-settings as ``python -m agents.train``: training split, ``reward_weights={"r": 0.2}``,
-``log_std_init=-1.5``, MLP 64-64, gamma 0.98):
+One JSON object goes to stdout (and ``--out``), progress to stderr; benchmarks print numbers,
+they never assert. Everything trains PPO on the randomized training split of the paper grid
+with the settings of ``python -m agents.train`` unless a row says otherwise (the training
+reward with R = 0.2, initial log-std -1.5, gamma 0.98, Adam at 3e-4; 64 grids x 5 inverters,
+rollouts of 64 steps, minibatches of 2048, 10 epochs, MLPs of 64-64). What it measures:
 
-* ``shipped_shared`` / ``shipped_central``: the defaults of :class:`agents.train.TrainArgs`
-  (64 grids x 5 inverters, ``n_steps`` 64, minibatch 2048, 10 epochs), plain and centralised critic;
-* ``previous_shared``: the settings the checkpoints were first trained with (16 grids,
-  ``n_steps`` 128, minibatch 256, 10 epochs) on the same VecEnv, for comparison;
-* ``env_only``: the VecEnv stepped with zero actions (no policy), the ceiling of collection.
+* ``micro``: the operations the profile pointed at, each alone: torch's tanh against the numba
+  tanh of :mod:`agents.fast_tanh` (ns per element), Adam's step for the policy's parameters
+  (for-loop, foreach, fused), and one PPO gradient step against the minibatch size.
+* ``env_only``: the VecEnv stepped with zero actions through ``step_arrays`` (no SB3 dicts),
+  split into the simulator's step, the resets of the rows whose episode ended (a new random
+  scenario drawn and compiled for each), and the observation's assembly.
+* ``shipped_shared``: SB3's own ``learn`` (``--trainer sb3``) at those settings, the loop the
+  shipped checkpoints were trained with: ``--trials`` trials of ``--trial-steps`` agent-steps
+  each (one long run, timed chunk by chunk after a warm-up rollout), and where each microsecond
+  per agent-step goes (timers around the simulator, the VecEnv's info dicts, VecMonitor, the
+  policy's forward pass, SB3's collection loop, the rollout buffer, GAE and the update).
+* ``lean``: the lean loop (:mod:`agents.lean_ppo`) in a ladder of configurations, each changing
+  one knob of the one before (torch's tanh -> the numba tanh -> fewer epochs -> larger
+  minibatches -> more grids per step), then single changes of the last (torch threads, network
+  size, centralised critic): agent-steps per second over ``--knob-trials`` trials of
+  ``--knob-steps`` (the headline configuration, ``headline``, over ``--trials`` x
+  ``--trial-steps`` like SB3), split into env, inference, rollout bookkeeping and update, and
+  the update's cost per sample and epoch.
+* ``update_profile``: one rollout's update under torch's profiler, its self time grouped into
+  matrix products, tanh, the optimizer and gradient clipping, copies and indexing, and the rest
+  (µs per sample and epoch), for the default and the headline configurations.
+* ``learning``: what a knob costs in learning: the deterministic actor's mean return (training
+  reward, per inverter) on 32 fixed episodes of ``random_test`` and on ``load_step`` after
+  ``--learn-steps`` agent-steps, over ``--learn-seeds`` seeds with 95 % confidence intervals,
+  for SB3's loop, the lean loop at the same settings and the headline configuration.
 
-For each: ``agent_steps_per_s`` on the wall clock and ``agent_steps_per_cpu_s`` on this process's
-CPU time over all timed rollouts (on a machine shared with other jobs the CPU figure is the
-steadier one), with the collection's and the update's share of the wall time. Each timed rollout
-(its collection and the update after it) is also a trial of its own: ``trials`` holds the
-agent-steps per second of every one (wall and CPU), ``trial_median_agent_steps_per_s`` and
-``trial_range_agent_steps_per_s`` their median and spread; the docs quote the median with the
-range. One warm-up rollout (numba compilation, torch set-up) precedes the timed ones. Benchmarks
-print numbers; they never assert.
+Every entry records the load average when it ended; the machine's load is part of every figure.
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import math
 import os
 import sys
 import time
-from dataclasses import replace
+from dataclasses import asdict, replace
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -42,10 +59,11 @@ if str(ROOT) not in sys.path:
 
 import numpy as np  # noqa: E402
 
-from agents.train import TrainArgs, make_env, make_model  # noqa: E402
+from agents.train import TrainArgs  # noqa: E402
 
-#: the issue's target, agent-steps/s of PPO training with the shipped settings
-TARGET_AGENT_STEPS_PER_S = 20_000.0
+#: the issue's target: agent-steps/s of PPO training end to end on 2 cores
+TARGET_AGENT_STEPS_PER_S = 100_000.0
+HEADLINE = "g128_mb4096_e2"
 
 
 def log(msg: str) -> None:
@@ -56,97 +74,475 @@ def load() -> list[float]:
     return [round(x, 2) for x in os.getloadavg()]
 
 
-def bench_ppo(args: TrainArgs, rollouts: int) -> dict:
-    """Time ``rollouts`` PPO iterations (collection + update) after a warm-up iteration."""
-    from stable_baselines3.common.callbacks import BaseCallback
+def ci95(values) -> dict:
+    """Mean and the half-width of its 95 % confidence interval (Student's t)."""
+    from scipy import stats
 
+    v = np.asarray(values, dtype=float)
+    half = float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else float("nan")
+    return {"mean": float(v.mean()), "ci95": half, "n": int(len(v)), "values": [float(x) for x in v]}
+
+
+# ----------------------------------------------------------------------------- micro-benchmarks
+def _per_call(f, n: int) -> float:
+    """CPU seconds per call of ``f`` (process time: steadier than the wall clock under load)."""
+    f()
+    t0 = time.process_time()
+    for _ in range(n):
+        f()
+    return (time.process_time() - t0) / n
+
+
+def micro(quick: bool) -> dict:
+    import torch
+
+    from agents.fast_tanh import fast_tanh
+    from agents.lean_ppo import LeanPPO
+    from agents.shared_vec_env import SharedPolicyVecEnv
+    from agents.train import make_model
+
+    n = 20 if quick else 200
+    x = torch.randn(2048, 64) * 2
+    out = {"tanh_elements": x.numel(),
+           "torch_tanh_ns_per_element": 1e9 * _per_call(lambda: torch.tanh(x), n) / x.numel(),
+           "numba_tanh_ns_per_element": 1e9 * _per_call(lambda: fast_tanh(x), n) / x.numel(),
+           "mul_ns_per_element": 1e9 * _per_call(lambda: x * x, n) / x.numel(),
+           "numba_tanh_max_abs_error": float((fast_tanh(x).double() - torch.tanh(x.double())).abs().max())}
+    model = make_model(TrainArgs(n_grids=1, batch_size=64), SharedPolicyVecEnv(1, scenario="random"))
+    params = list(model.policy.parameters())
+    for p in params:
+        p.grad = torch.randn_like(p)
+    for kind, kw in (("for_loop", {"foreach": False}), ("foreach", {"foreach": True}), ("fused", {"fused": True})):
+        opt = torch.optim.Adam(params, lr=1e-4, eps=1e-5, **kw)
+        out[f"adam_{kind}_us_per_step"] = 1e6 * _per_call(opt.step, n)
+    out["clip_grad_norm_us"] = 1e6 * _per_call(lambda: torch.nn.utils.clip_grad_norm_(params, 0.5), n)
+    # one PPO gradient step (forward, backward, clipping, Adam) against the minibatch size
+    env = SharedPolicyVecEnv(64, scenario="random", reward_weights={"r": 0.2})
+    env.seed(0)
+    lean = LeanPPO(make_model(TrainArgs(), env), env, seed=0)
+    last_v, last_d = lean.collect()
+    adv, ret = lean.advantages(last_v, last_d)
+    steps = {}
+    for mb in (256, 512, 1024, 2048, 4096, 8192):
+        lean.batch_size, lean.n_epochs = mb, 1
+        total = lean.n_steps * env.num_envs
+        per_epoch = _per_call(lambda: lean.update(adv, ret), 1 if quick else 3)
+        steps[str(mb)] = {"us_per_gradient_step": 1e6 * per_epoch / math.ceil(total / mb),
+                          "us_per_sample": 1e6 * per_epoch / total}
+    out["ppo_gradient_step"] = steps
+    out["load_after"] = load()
+    return out
+
+
+# ----------------------------------------------------------------------------- timers
+class Timers:
+    """Accumulated wall time of wrapped methods (a key per method), removable."""
+
+    def __init__(self):
+        self.s: dict[str, float] = {}
+        self._undo = []
+
+    def wrap(self, owner, name: str, key: str) -> None:
+        original = getattr(owner, name)
+        acc = self.s
+        acc.setdefault(key, 0.0)
+
+        def timed(*a, **k):
+            t0 = time.perf_counter()
+            try:
+                return original(*a, **k)
+            finally:
+                acc[key] += time.perf_counter() - t0
+
+        had = name in vars(owner)
+        setattr(owner, name, timed)
+        self._undo.append((owner, name, original if had else None))
+
+    def reset(self) -> None:
+        for k in self.s:
+            self.s[k] = 0.0
+
+    def remove(self) -> None:
+        for owner, name, original in reversed(self._undo):
+            if original is None:
+                delattr(owner, name)
+            else:
+                setattr(owner, name, original)
+        self._undo.clear()
+
+
+def env_only(grids: int, steps: int) -> dict:
+    from agents.shared_vec_env import MicrogridCore, SharedPolicyVecEnv
+
+    env = SharedPolicyVecEnv(grids, scenario="random", reward_weights={"r": 0.2})
+    env.seed(0)
+    env.reset()
+    zero = np.zeros(env.num_envs, np.float32)
+    for _ in range(110):
+        env.step_arrays(zero)
+    timers = Timers()
+    timers.wrap(MicrogridCore, "step", "simulator_step")
+    timers.wrap(MicrogridCore, "reset_rows", "resets")
+    timers.wrap(SharedPolicyVecEnv, "_obs", "observation_assembly")
+    try:
+        wall0, cpu0 = time.perf_counter(), time.process_time()
+        for _ in range(steps):
+            env.step_arrays(zero)
+        wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
+    finally:
+        timers.remove()
+    n = steps * env.num_envs
+    parts = {k: 1e6 * v / n for k, v in timers.s.items()}
+    parts["other"] = 1e6 * wall / n - sum(parts.values())
+    return {"n_grids": grids, "n_envs": env.num_envs, "agent_steps": n, "agent_steps_per_s": n / wall,
+            "agent_steps_per_cpu_s": n / cpu, "us_per_agent_step": parts, "load_after": load()}
+
+
+def _trial_stats(rates: list[float]) -> dict:
+    return {"trial_median_agent_steps_per_s": float(np.median(rates)),
+            "trial_range_agent_steps_per_s": [float(min(rates)), float(max(rates))]}
+
+
+# ----------------------------------------------------------------------------- SB3's loop
+def bench_sb3(args: TrainArgs, trials: int, trial_steps: int) -> dict:
+    import torch
+    from stable_baselines3.common.buffers import RolloutBuffer
+    from stable_baselines3.common.vec_env import VecMonitor
+    from stable_baselines3.ppo import PPO
+
+    from agents.shared_vec_env import MicrogridCore, SharedPolicyVecEnv
+    from agents.train import make_env, make_model
+
+    torch.set_num_threads(args.torch_threads)
     env = make_env(args)
     model = make_model(args, env)
     per_rollout = args.n_steps * env.num_envs
-    marks: list[tuple[str, float, float]] = []
+    model.learn(per_rollout)  # warm-up: numba, torch
+    timers = Timers()
+    for owner, name, key in ((MicrogridCore, "step", "env.simulator_step"), (MicrogridCore, "reset_rows", "env.resets"),
+                             (SharedPolicyVecEnv, "_obs", "env.observation_assembly"),
+                             (SharedPolicyVecEnv, "step_wait", "vecenv_total"), (VecMonitor, "step_wait", "vecmonitor_total"),
+                             (RolloutBuffer, "add", "rollout.buffer_add"),
+                             (RolloutBuffer, "compute_returns_and_advantage", "rollout.gae"),
+                             (PPO, "train", "update"), (PPO, "collect_rollouts", "collect_total")):
+        timers.wrap(owner, name, key)
+    timers.wrap(model.policy, "forward", "inference.policy_forward")
+    timers.wrap(model.policy, "predict_values", "inference.truncation_values")
+    rates, cpu_rates = [], []
+    try:
+        for k in range(trials):
+            w0, c0 = time.perf_counter(), time.process_time()
+            model.learn(trial_steps, reset_num_timesteps=False)
+            rates.append(trial_steps / (time.perf_counter() - w0))
+            cpu_rates.append(trial_steps / (time.process_time() - c0))
+            log(f"  SB3 trial {k + 1}/{trials}: {rates[-1]:,.0f} agent-steps/s (load {load()[0]})")
+    finally:
+        timers.remove()
+    n = trials * trial_steps
+    t = {k: 1e6 * v / n for k, v in timers.s.items()}
+    # the parts, exclusive: what each wrapper holds minus what it wraps
+    parts = {
+        "env: simulator step": t["env.simulator_step"],
+        "env: resets (random scenario drawn and compiled)": t["env.resets"],
+        "env: observation assembly": t["env.observation_assembly"],
+        "VecEnv: per-env info dicts": t["vecenv_total"] - t["env.simulator_step"] - t["env.resets"]
+        - t["env.observation_assembly"],
+        "VecMonitor": t["vecmonitor_total"] - t["vecenv_total"],
+        "inference: policy forward": t["inference.policy_forward"],
+        "inference: values at truncations (one call per env)": t["inference.truncation_values"],
+        "rollout: buffer add": t["rollout.buffer_add"],
+        "rollout: SB3 collection loop (tensors, clipping, callbacks)": t["collect_total"] - t["vecmonitor_total"]
+        - t["inference.policy_forward"] - t["inference.truncation_values"] - t["rollout.buffer_add"]
+        - t["rollout.gae"],
+        "rollout: GAE": t["rollout.gae"],
+        "update": t["update"],
+    }
+    total = sum(parts.values())
+    return {"loop": "sb3", "settings": _settings(args), "n_envs": env.num_envs, "n_grids": args.n_grids,
+            "n_steps": args.n_steps, "batch_size": args.batch_size, "n_epochs": args.n_epochs,
+            "trial_agent_steps": trial_steps, "trials": [{"agent_steps_per_s": r, "agent_steps_per_cpu_s": c}
+                                                         for r, c in zip(rates, cpu_rates)],
+            **_trial_stats(rates), "us_per_agent_step": parts, "us_per_agent_step_total": total,
+            "update_us_per_sample_epoch": t["update"] / args.n_epochs, "load_after": load()}
 
-    class Marks(BaseCallback):
-        def _on_rollout_start(self) -> None:
-            marks.append(("start", time.perf_counter(), time.process_time()))
 
-        def _on_rollout_end(self) -> None:
-            marks.append(("end", time.perf_counter(), time.process_time()))
+def _settings(args: TrainArgs) -> dict:
+    keep = ("n_grids", "n_steps", "batch_size", "n_epochs", "net_arch", "critic", "torch_threads", "learning_rate")
+    return {k: v for k, v in asdict(args).items() if k in keep}
 
-        def _on_step(self) -> bool:
-            return True
 
-    model.learn(total_timesteps=per_rollout)  # warm-up
-    marks.clear()
-    wall0, cpu0 = time.perf_counter(), time.process_time()
-    model.learn(total_timesteps=rollouts * per_rollout, reset_num_timesteps=False, callback=Marks())
-    wall1, cpu1 = time.perf_counter(), time.process_time()
-    wall, cpu = wall1 - wall0, cpu1 - cpu0
-    steps = rollouts * per_rollout
-    starts = [m for m in marks if m[0] == "start"]
-    collect = sum(b[1] - a[1] for a, b in zip(marks[::2], marks[1::2]))
-    # trial k: rollout k's collection and the update after it, up to the next rollout (or the end)
-    bounds = [(a[1], a[2]) for a in starts] + [(wall1, cpu1)]
-    trials = [{"agent_steps_per_s": round(per_rollout / (b[0] - a[0]), 1),
-               "agent_steps_per_cpu_s": round(per_rollout / (b[1] - a[1]), 1)} for a, b in zip(bounds, bounds[1:])]
-    rates = [t["agent_steps_per_s"] for t in trials]
+# ----------------------------------------------------------------------------- the lean loop
+def lean_configs(base: TrainArgs) -> dict[str, tuple[TrainArgs, bool, str]]:
+    """name -> (args, numba tanh, what changed); the ladder first, then single changes of its last rung."""
+    e4 = replace(base, n_epochs=4)
+    e2 = replace(base, n_epochs=2)
+    mb = replace(e2, batch_size=4096)
+    g128 = replace(mb, n_grids=128, n_steps=32)
     return {
-        "n_envs": env.num_envs, "n_grids": args.n_grids, "n_steps": args.n_steps, "batch_size": args.batch_size,
-        "n_epochs": args.n_epochs, "critic": args.critic, "agent_steps": steps, "wall_s": round(wall, 3),
-        "agent_steps_per_s": round(steps / wall, 1), "agent_steps_per_cpu_s": round(steps / cpu, 1),
-        "collection_share": round(collect / wall, 3), "update_share": round(1 - collect / wall, 3),
-        "trials": trials, "trial_median_agent_steps_per_s": round(float(np.median(rates)), 1),
-        "trial_range_agent_steps_per_s": [min(rates), max(rates)],
-        "load_after": load(),
+        "torch_tanh": (base, False, "lean loop at the shipped settings, torch's tanh"),
+        "default": (base, True, "+ numba tanh (python -m agents.train's default)"),
+        "e4": (e4, True, "+ 4 epochs instead of 10"),
+        "e2": (e2, True, "+ 2 epochs"),
+        "mb4096_e2": (mb, True, "+ minibatches of 4096"),
+        HEADLINE: (g128, True, "+ 128 grids x 32 steps per rollout (the same 20,480 agent-steps)"),
+        "g256_mb4096_e2": (replace(g128, n_grids=256, n_steps=16), True, "256 grids x 16 steps instead"),
+        "net32_mb4096_e2": (replace(g128, net_arch="32,32"), True, "MLPs of 32-32 instead of 64-64"),
+        "threads2_mb4096_e2": (replace(g128, torch_threads=2), True, "torch on 2 threads instead of 1"),
+        "central_default": (replace(base, critic="central"), True, "the default with the centralised critic"),
     }
 
 
-def bench_env(args: TrainArgs, steps: int) -> dict:
-    env = make_env(args)
-    env.reset()
-    zero = np.zeros((env.num_envs, 1), np.float32)
-    for _ in range(10):
-        env.step(zero)
-    wall0, cpu0 = time.perf_counter(), time.process_time()
-    for _ in range(steps):
-        env.step(zero)
-    wall, cpu = time.perf_counter() - wall0, time.process_time() - cpu0
-    n = steps * env.num_envs
-    return {"n_envs": env.num_envs, "agent_steps": n, "agent_steps_per_s": round(n / wall, 1),
-            "agent_steps_per_cpu_s": round(n / cpu, 1), "load_after": load()}
+def bench_lean(args: TrainArgs, fast_tanh: bool, trials: int, trial_steps: int) -> dict:
+    import torch
+
+    from agents.lean_ppo import LeanPPO
+    from agents.shared_vec_env import SharedPolicyVecEnv
+    from agents.train import make_model
+
+    torch.set_num_threads(args.torch_threads)
+    env = SharedPolicyVecEnv(args.n_grids, global_state=args.critic == "central", scenario=args.scenario,
+                             preset=args.preset, reward_weights={"r": args.r_weight})
+    env.seed(args.seed)
+    model = make_model(args, env)
+    lean = LeanPPO(model, env, seed=args.seed, fast_tanh=fast_tanh)
+    per_rollout = args.n_steps * env.num_envs
+    lean.learn(per_rollout)  # warm-up
+    for k in lean.timing:
+        lean.timing[k] = 0.0
+    rates, cpu_rates = [], []
+    for _ in range(trials):
+        s0 = model.num_timesteps
+        w0, c0 = time.perf_counter(), time.process_time()
+        lean.learn(trial_steps)
+        steps = model.num_timesteps - s0
+        rates.append(steps / (time.perf_counter() - w0))
+        cpu_rates.append(steps / (time.process_time() - c0))
+    n = model.num_timesteps - per_rollout
+    parts = {k: 1e6 * v / n for k, v in lean.timing.items()}
+    torch.set_num_threads(1)
+    return {"loop": "lean", "settings": _settings(args), "numba_tanh": fast_tanh, "n_envs": env.num_envs,
+            "trial_agent_steps": trial_steps,
+            "trials": [{"agent_steps_per_s": r, "agent_steps_per_cpu_s": c} for r, c in zip(rates, cpu_rates)],
+            **_trial_stats(rates), "us_per_agent_step": parts, "us_per_agent_step_total": sum(parts.values()),
+            "update_us_per_sample_epoch": parts["update"] / args.n_epochs,
+            "gradient_steps_per_rollout": args.n_epochs * math.ceil(per_rollout / args.batch_size),
+            "load_after": load()}
+
+
+UPDATE_GROUPS = {
+    "matrix products": ("aten::mm", "aten::addmm", "aten::bmm", "aten::linear"),
+    "tanh and its backward": ("aten::tanh", "aten::tanh_backward", "_FastTanh"),
+    "optimizer and gradient clipping": ("Optimizer.step", "aten::_fused_adam", "aten::linalg_vector_norm",
+                                        "aten::_foreach", "aten::norm", "Optimizer.zero_grad"),
+    "copies and indexing": ("aten::copy_", "aten::index", "aten::_to_copy", "aten::stack", "aten::cat",
+                            "aten::clone", "aten::contiguous"),
+}
+
+
+def update_profile(args: TrainArgs) -> dict:
+    """One rollout's update under torch's profiler, self CPU time grouped (µs per sample and epoch)."""
+    import torch
+    from torch.profiler import ProfilerActivity, profile
+
+    from agents.lean_ppo import LeanPPO
+    from agents.shared_vec_env import SharedPolicyVecEnv
+    from agents.train import make_model
+
+    env = SharedPolicyVecEnv(args.n_grids, scenario=args.scenario, reward_weights={"r": args.r_weight})
+    env.seed(0)
+    lean = LeanPPO(make_model(args, env), env, seed=0)
+    last_v, last_d = lean.collect()
+    adv, ret = lean.advantages(last_v, last_d)
+    lean.update(adv, ret)
+    t0 = time.perf_counter()
+    with profile(activities=[ProfilerActivity.CPU]) as prof:
+        lean.update(adv, ret)
+    wall = time.perf_counter() - t0
+    samples = lean.n_steps * env.num_envs * lean.n_epochs
+    groups = dict.fromkeys([*UPDATE_GROUPS, "other torch ops"], 0.0)
+    for ev in prof.key_averages():
+        key = next((g for g, names in UPDATE_GROUPS.items() if any(ev.key.startswith(n) for n in names)),
+                   "other torch ops")
+        groups[key] += ev.self_cpu_time_total  # µs
+    profiled = sum(groups.values())
+    return {"settings": _settings(args), "samples_x_epochs": samples,
+            "us_per_sample_epoch": {k: v / samples for k, v in groups.items()},
+            "profiled_us_per_sample_epoch": profiled / samples,
+            "wall_us_per_sample_epoch_under_profiler": 1e6 * wall / samples, "load_after": load()}
+
+
+# ----------------------------------------------------------------------------- learning
+def learning(configs: dict[str, tuple[TrainArgs, str]], seeds: int, steps: int) -> dict:
+    import torch
+
+    from agents.evaluation import EvalSpec
+    from agents.lean_ppo import LeanPPO
+    from agents.shared_vec_env import SharedPolicyVecEnv
+    from agents.train import make_env, make_model
+
+    torch.set_num_threads(1)
+    out = {}
+    for name, (base, loop) in configs.items():
+        rows = []
+        for seed in range(seeds):
+            args = replace(base, seed=seed, timesteps=steps)
+            t0 = time.perf_counter()
+            if loop == "sb3":
+                env = make_env(args)
+                model = make_model(args, env)
+                model.learn(steps)
+            else:
+                env = SharedPolicyVecEnv(args.n_grids, scenario=args.scenario, preset=args.preset,
+                                         reward_weights={"r": args.r_weight})
+                env.seed(seed)
+                model = make_model(args, env)
+                LeanPPO(model, env, seed=seed).learn(steps)
+            wall = time.perf_counter() - t0
+            test = EvalSpec("random_test", 32, reward_weights={"r": args.r_weight})(model.policy)
+            step = EvalSpec("load_step", 1, reward_weights={"r": args.r_weight})(model.policy)
+            rows.append({"seed": seed, "agent_steps": int(model.num_timesteps), "wall_s": wall,
+                         "random_test_return": float(test["returns"].mean()), "random_test_failed": int(test["failed"].sum()),
+                         "load_step_return": float(step["returns"].mean())})
+            log(f"  learning {name} seed {seed}: random_test {rows[-1]['random_test_return']:.4g}, load_step "
+                f"{rows[-1]['load_step_return']:.4g} ({wall:.0f} s, load {load()[0]})")
+        out[name] = {"loop": loop, "settings": _settings(base), "agent_steps": steps, "runs": rows,
+                     "random_test_return": ci95([r["random_test_return"] for r in rows]),
+                     "load_step_return": ci95([r["load_step_return"] for r in rows]),
+                     "wall_s": ci95([r["wall_s"] for r in rows]), "load_after": load()}
+    return out
+
+
+# ----------------------------------------------------------------------------- docs
+def _k(x: float) -> str:
+    return f"{x:,.0f}"
+
+
+def markdown(r: dict) -> list[str]:
+    """The ``sb3-training`` block (docs/agents.md and docs/scale-out.md) from this script's JSON."""
+    s, lean = r["shipped_shared"], r["lean"]
+    head = lean[r["headline"]]
+    default = lean["default"]
+    lo, hi = s["trial_range_agent_steps_per_s"]
+    hlo, hhi = head["trial_range_agent_steps_per_s"]
+    la = r["load_average_1_5_15"][0], r["load_average_end"][0]
+    lines = [f"From `benchmarks/results_training.json` (`benchmarks/bench_training.py`, {r['generated']}; "
+             f"{r['nproc']} cores, torch {r['torch']}, load average {la[0]:g} at the start and {la[1]:g} at the end; "
+             "PPO on the randomized training split of the paper grid).", ""]
+    if r.get("quick"):
+        lines += ["> **Quick run**: short trials, a check that the benchmark runs, not a measurement.", ""]
+    lines += [f"SB3 PPO training with the shipped settings (SB3's own `learn`, `python -m agents.train --trainer sb3`: "
+              f"{s['n_grids']} grids, {s['n_envs']} SB3 envs, n_steps {s['n_steps']}, minibatch {s['batch_size']}, "
+              f"{s['n_epochs']} epochs): **{_k(s['trial_median_agent_steps_per_s'])} agent-steps/s**, the median of "
+              f"{len(s['trials'])} trials of {_k(s['trial_agent_steps'])} agent-steps (collection + update; range "
+              f"{_k(lo)}–{_k(hi)}). The lean loop (`agents.lean_ppo`, the default of `python -m agents.train`) at the "
+              f"same settings: {_k(default['trial_median_agent_steps_per_s'])} agent-steps/s; with 2 epochs, "
+              f"minibatches of 4096 and 128 grids × 32 steps: **{_k(head['trial_median_agent_steps_per_s'])} "
+              f"agent-steps/s** (median of {len(head['trials'])} trials of {_k(head['trial_agent_steps'])}, range "
+              f"{_k(hlo)}–{_k(hhi)}; target {_k(r['target_agent_steps_per_s'])}: "
+              f"{'met' if r['headline_met'] else 'not met'}).", ""]
+    lines += ["Where the time goes in SB3's loop, µs per agent-step (all trials):", "",
+              "| part | µs per agent-step |", "|---|---|"]
+    for part, us in s["us_per_agent_step"].items():
+        lines.append(f"| {part} | {us:.2f} |")
+    lines.append(f"| **total** | **{s['us_per_agent_step_total']:.2f}** |")
+    lines += ["", "The knobs, each row changing one thing of the row above it (the last four change one thing of "
+              f"`{r['headline']}`): agent-steps/s (median of the trials, range), µs per agent-step by part "
+              "(env: simulator and VecEnv arrays; inference: the policy's forward pass and the action noise; "
+              "rollout: buffer and GAE; update: every epoch), and the update's cost per sample and epoch.", "",
+              "| configuration | change | agent-steps/s | env | inference | rollout | update | update per sample-epoch "
+              "| gradient steps per rollout |", "|---|---|---|---|---|---|---|---|---|"]
+    for name, c in lean.items():
+        p = c["us_per_agent_step"]
+        lo_, hi_ = c["trial_range_agent_steps_per_s"]
+        lines.append(f"| `{name}` | {c['change']} | {_k(c['trial_median_agent_steps_per_s'])} ({_k(lo_)}–{_k(hi_)}) | "
+                     f"{p['env']:.2f} | {p['inference']:.2f} | {p['rollout']:.2f} | {p['update']:.2f} | "
+                     f"{c['update_us_per_sample_epoch']:.2f} | {c['gradient_steps_per_rollout']} |")
+    e = r["env_only"]
+    ep = e["us_per_agent_step"]
+    lines += ["", f"The VecEnv alone (zero actions, {e['n_envs']} agents per step, `step_arrays`): "
+              f"{_k(e['agent_steps_per_s'])} agent-steps/s; µs per agent-step: simulator step "
+              f"{ep['simulator_step']:.2f}, resets (a random scenario drawn and compiled per ended row) "
+              f"{ep['resets']:.2f}, observation assembly {ep['observation_assembly']:.2f}, other {ep['other']:.2f}."]
+    m = r["micro"]
+    gs = m["ppo_gradient_step"]
+    lines += ["", f"Operations alone (CPU time): tanh {m['torch_tanh_ns_per_element']:.2f} ns per element in torch, "
+              f"{m['numba_tanh_ns_per_element']:.2f} with `agents.fast_tanh` (a multiplication: "
+              f"{m['mul_ns_per_element']:.2f}; largest difference {m['numba_tanh_max_abs_error']:.1e}); Adam's step for "
+              f"the policy's parameters {m['adam_for_loop_us_per_step']:.0f} µs (for-loop), "
+              f"{m['adam_foreach_us_per_step']:.0f} (foreach), {m['adam_fused_us_per_step']:.0f} (fused); one PPO "
+              "gradient step: " + ", ".join(f"{v['us_per_gradient_step']:,.0f} µs at {k}"
+                                            for k, v in gs.items()) + " samples per minibatch."]
+    for prof in r["update_profile"]:
+        st = prof["settings"]
+        lines += ["", f"The update under torch's profiler (minibatch {st['batch_size']}, {st['n_epochs']} epochs, "
+                  f"MLPs {st['net_arch']}), µs per sample and epoch: " + ", ".join(
+                      f"{k} {v:.2f}" for k, v in prof["us_per_sample_epoch"].items()) + "."]
+    if r.get("learning"):
+        lines += ["", f"What the knobs cost in learning: the deterministic actor's mean return (training reward, per "
+                  "inverter; higher is better) on 32 fixed episodes of `random_test` and on `load_step`, after "
+                  f"{_k(next(iter(r['learning'].values()))['agent_steps'])} agent-steps, mean ± 95 % CI over "
+                  f"{next(iter(r['learning'].values()))['random_test_return']['n']} seeds:", "",
+                  "| run | random_test return | load_step return | training wall time (s) |", "|---|---|---|---|"]
+        for name, lr in r["learning"].items():
+            a, b, w = lr["random_test_return"], lr["load_step_return"], lr["wall_s"]
+            lines.append(f"| `{name}` ({lr['loop']} loop) | {a['mean']:.3g} ± {a['ci95']:.2g} | "
+                         f"{b['mean']:.3g} ± {b['ci95']:.2g} | {w['mean']:.0f} ± {w['ci95']:.2g} |")
+    return lines
 
 
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--quick", action="store_true", help="2 timed rollouts of 32 grids per configuration")
-    parser.add_argument("--rollouts", type=int, default=6, help="timed rollouts (trials) per configuration (default: 6)")
+    parser.add_argument("--quick", action="store_true", help="short trials and one learning seed: a smoke test")
+    parser.add_argument("--trials", type=int, default=5, help="trials of SB3's loop and of the headline (default 5)")
+    parser.add_argument("--trial-steps", type=int, default=1_003_520,
+                        help="agent-steps per trial (default 1,003,520: 49 rollouts of 20,480)")
+    parser.add_argument("--knob-trials", type=int, default=3, help="trials of every other configuration (default 3)")
+    parser.add_argument("--knob-steps", type=int, default=409_600, help="agent-steps per such trial (default 409,600)")
+    parser.add_argument("--learn-seeds", type=int, default=5, help="seeds of the learning comparison (0: none)")
+    parser.add_argument("--learn-steps", type=int, default=1_003_520, help="agent-steps of each learning run")
     parser.add_argument("--out", help="also write the JSON to this file")
+    parser.add_argument("--docs-from", help="run nothing: rewrite the docs blocks from this results file")
     ns = parser.parse_args(argv)
+    if ns.docs_from:
+        from benchmarks import update_docs
+
+        return update_docs.main(["--only", "sb3-training,rllib-throughput"])
+    for name in ("trials", "trial_steps", "knob_trials", "knob_steps", "learn_steps"):
+        if getattr(ns, name) < 1:
+            parser.error(f"--{name.replace('_', '-')} {getattr(ns, name)}: expected at least 1")
+    if ns.quick:
+        ns.trials, ns.trial_steps, ns.knob_trials, ns.knob_steps = 2, 40_960, 1, 20_480
+        ns.learn_seeds, ns.learn_steps = min(ns.learn_seeds, 2), 40_960
     import torch
 
     torch.set_num_threads(1)
-    shipped = TrainArgs(preset="paper")
-    if ns.quick:
-        shipped = replace(shipped, n_grids=32)
-    if ns.rollouts < 1:
-        parser.error(f"--rollouts {ns.rollouts}: expected at least 1")
-    rollouts = 2 if ns.quick else ns.rollouts
-    configs = {
-        "shipped_shared": shipped,
-        "shipped_central": replace(shipped, critic="central"),
-        "previous_shared": replace(shipped, n_grids=16, n_steps=128, batch_size=256, n_epochs=10),
-    }
-    result = {"quick": ns.quick, "rollouts": rollouts, "load_average_1_5_15": load(),
-              "torch_threads": torch.get_num_threads(), "nproc": os.cpu_count(),
-              "generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime())}
-    result["env_only"] = bench_env(shipped, 50 if ns.quick else 300)
-    log(f"env only: {result['env_only']['agent_steps_per_s']:.0f} agent-steps/s")
-    for key, args in configs.items():
-        result[key] = bench_ppo(args, rollouts)
-        log(f"{key}: {result[key]['agent_steps_per_s']:.0f} agent-steps/s (load {load()})")
+    result = {"quick": ns.quick, "load_average_1_5_15": load(), "torch": torch.__version__, "nproc": os.cpu_count(),
+              "generated": time.strftime("%Y-%m-%d %H:%M UTC", time.gmtime()),
+              "arguments": {k: v for k, v in vars(ns).items() if k not in ("out", "docs_from")}}
+    base = TrainArgs()
+    log(f"start (load {load()})")
+    result["micro"] = micro(ns.quick)
+    log(f"micro: tanh {result['micro']['torch_tanh_ns_per_element']:.2f} -> "
+        f"{result['micro']['numba_tanh_ns_per_element']:.2f} ns per element")
+    result["env_only"] = env_only(base.n_grids, 40 if ns.quick else 400)
+    log(f"env only: {result['env_only']['agent_steps_per_s']:,.0f} agent-steps/s")
+    result["shipped_shared"] = bench_sb3(replace(base, trainer="sb3"), ns.trials, ns.trial_steps)
+    log(f"SB3: {result['shipped_shared']['trial_median_agent_steps_per_s']:,.0f} agent-steps/s")
+    result["headline"] = HEADLINE
+    result["lean"] = {}
+    for name, (args, fast, change) in lean_configs(base).items():
+        full = name in (HEADLINE, "default")
+        row = bench_lean(args, fast, ns.trials if full else ns.knob_trials, ns.trial_steps if full else ns.knob_steps)
+        result["lean"][name] = {"change": change, **row}
+        log(f"lean {name}: {row['trial_median_agent_steps_per_s']:,.0f} agent-steps/s (load {load()[0]})")
+    head_args = lean_configs(base)[HEADLINE][0]
+    result["update_profile"] = [update_profile(base), update_profile(head_args)]
+    if ns.learn_seeds:
+        result["learning"] = learning({"sb3": (replace(base, trainer="sb3"), "sb3"), "default": (base, "lean"),
+                                       HEADLINE: (head_args, "lean")}, ns.learn_seeds, ns.learn_steps)
     result["load_average_end"] = load()
     result["target_agent_steps_per_s"] = TARGET_AGENT_STEPS_PER_S
-    result["met_wall"] = result["shipped_shared"]["agent_steps_per_s"] >= TARGET_AGENT_STEPS_PER_S
-    result["met_cpu"] = result["shipped_shared"]["agent_steps_per_cpu_s"] >= TARGET_AGENT_STEPS_PER_S
+    result["headline_met"] = result["lean"][HEADLINE]["trial_median_agent_steps_per_s"] >= TARGET_AGENT_STEPS_PER_S
     text = json.dumps(result, indent=1)
     print(text)
     if ns.out:
