@@ -30,8 +30,9 @@ faster than SB3's own ``learn`` (``--trainer sb3``; SAC and TD3 always use it).
 ``--pretrain dmpc`` first clones the batched Koopman-DMPC into the actor and refines it with
 DAgger (:mod:`agents.imitation`; the ``--bc-*``, ``--dagger-*``, ``--critic-epochs`` and
 ``--pretrain-log-std`` options), then PPO fine-tunes it; the pretraining's env steps count in
-``--timesteps``. ``--eval-every N`` evaluates the deterministic actor every N agent-steps on
-fixed episodes of ``--eval-scenario`` (the test split) and writes the curve into the summary.
+``--timesteps``. ``--eval-every N`` evaluates the deterministic actor at every multiple of N
+agent-steps on fixed episodes of ``--eval-scenario`` (the test split) and writes the curve into
+the summary.
 """
 
 from __future__ import annotations
@@ -80,7 +81,7 @@ class TrainArgs:
     bc_lr: float = field(default=1e-3, metadata={"help": "--pretrain dmpc: Adam learning rate of the actor's and the critic's fits"})
     critic_epochs: int = field(default=10, metadata={"help": "--pretrain dmpc: passes over each pretraining rollout fitting the critic to its returns (0: no warm-up)"})
     pretrain_log_std: float = field(default=-3.0, metadata={"help": "--pretrain dmpc: log standard deviation of the actions from the pretraining on (replaces --log-std-init; exp(-3) = 0.05, about 0.8 V: the cloned actor needs far less exploration than a random one)"})
-    eval_every: int = field(default=0, metadata={"help": "evaluate the deterministic actor every this many agent-steps (and at the start and the end) on --eval-episodes fixed episodes of --eval-scenario; 0: no evaluation"})
+    eval_every: int = field(default=0, metadata={"help": "evaluate the deterministic actor whenever the agent-steps reach a multiple of this (rounded up to whole rollouts; also at the start, after each pretraining phase and at the end) on --eval-episodes fixed episodes of --eval-scenario; 0: no evaluation"})
     eval_episodes: int = field(default=32, metadata={"help": "episodes of each evaluation (seeds 0, 1, ...)"})
     eval_scenario: str = field(default="random_test", metadata={"help": "scenario of the evaluations (the test split by default)"})
     out: str = field(default="", metadata={"help": "checkpoint path (empty: checkpoints/<algo>_<critic>[_<scenario>]_<preset>.zip in the current directory); the policy is named by the file"})
@@ -281,6 +282,15 @@ class Evaluator:
         self.seconds += time.perf_counter() - t0
 
 
+def _chunk(args: TrainArgs, done: int) -> int:
+    """Agent-steps to train before the next evaluation: up to the next multiple of ``eval_every``
+    (so that runs with and without pretraining are evaluated at the same budgets), or to the end."""
+    left = args.timesteps - done
+    if not args.eval_every:
+        return left
+    return min(left, args.eval_every - done % args.eval_every)
+
+
 def _train_lean(args: TrainArgs, model, env, progress: Progress, evaluate: Evaluator | None) -> dict:
     """PPO with :class:`agents.lean_ppo.LeanPPO` (after the DMPC pretraining when asked); the summary's extras."""
     from agents.lean_ppo import LeanPPO
@@ -299,9 +309,7 @@ def _train_lean(args: TrainArgs, model, env, progress: Progress, evaluate: Evalu
         extra["pretrain"] = pretrain(lean, args, on_step=progress.steps, on_phase=progress.phase, log=after_phase)
         progress.phase(None)
     while model.num_timesteps < args.timesteps:
-        chunk = args.timesteps - model.num_timesteps
-        if evaluate is not None and args.eval_every:
-            chunk = min(chunk, args.eval_every)
+        chunk = _chunk(args, model.num_timesteps)
         lean.learn(chunk, on_step=progress.steps, on_rollout_end=progress.rollout_end)
         if evaluate is not None:
             evaluate(model, "ppo")
@@ -327,9 +335,7 @@ def _train_sb3(args: TrainArgs, model, env, progress: Progress, evaluate: Evalua
         progress.phase(None)
     callback = _sb3_callback(progress)
     while model.num_timesteps < args.timesteps:
-        chunk = args.timesteps - model.num_timesteps
-        if evaluate is not None and args.eval_every:
-            chunk = min(chunk, args.eval_every)
+        chunk = _chunk(args, model.num_timesteps)
         model.learn(total_timesteps=chunk, progress_bar=False, callback=callback, reset_num_timesteps=False)
         if evaluate is not None:
             evaluate(model, args.algo)

@@ -16,7 +16,8 @@ shipped checkpoints of each preset are evaluated: ``ppo_shared_<preset>.zip`` (s
 horizon and weights, the checkpoints their training reward) and, unless ``--no-docs``, the
 blocks of docs/agents.md through ``benchmarks/update_docs.py``: ``rl-results`` (this file) and
 ``sb3-training`` (the training throughput of ``benchmarks/results_training.json``, written by
-``bench_training.py --out``; docs/scale-out.md shows the same block).
+``bench_training.py --out``, whose :func:`~benchmarks.bench_training.markdown` renders it;
+docs/scale-out.md shows the same block).
 """
 
 from __future__ import annotations
@@ -126,32 +127,6 @@ def markdown(result: dict) -> list[str]:
             cells = [f"{row[key]['mean']:.3g} ± {row[key]['ci95']:.2g}" for key, _, _ in METRICS]
             lines.append(f"| {preset} | {name} | {held_to_text(row['held_to'])} | " + " | ".join(cells)
                          + f" | {row['failed']}/{n} |")
-    return lines
-
-
-def training_lines(r: dict) -> list[str]:
-    """The ``sb3-training`` block (docs/agents.md and docs/scale-out.md) from ``bench_training.py``'s JSON."""
-    s = r["shipped_shared"]
-    lo, hi = s["trial_range_agent_steps_per_s"]
-    lines = [f"SB3 PPO training with the shipped settings (`python -m agents.train`: {s['n_grids']} grids, "
-             f"{s['n_envs']} SB3 envs, n_steps {s['n_steps']}, minibatch {s['batch_size']}, {s['n_epochs']} epochs): "
-             f"**{s['trial_median_agent_steps_per_s']:,.0f} agent-steps/s**, the median of {len(s['trials'])} timed "
-             f"rollouts (collection + update each; range {lo:,.0f}–{hi:,.0f}), from `benchmarks/results_training.json` "
-             f"(`benchmarks/bench_training.py`, {r['generated']}; {r['nproc']} cores, torch on {r['torch_threads']} "
-             f"thread, load average {r['load_average_1_5_15'][0]:g} at the start, {r['load_average_end'][0]:g} at the "
-             "end).", ""]
-    if r.get("quick"):
-        lines += ["> **Quick run**: fewer grids and rollouts, a check that the benchmark runs, not a measurement.", ""]
-    lines += ["| configuration | envs | n_steps | minibatch | epochs | median of the rollouts (range), wall | "
-              "all rollouts: wall / CPU | update share |", "|---|---|---|---|---|---|---|---|"]
-    for key in ("shipped_shared", "shipped_central", "previous_shared"):
-        c = r[key]
-        lo, hi = c["trial_range_agent_steps_per_s"]
-        lines.append(f"| {key.replace('_', ' ')} | {c['n_envs']} | {c['n_steps']} | {c['batch_size']} | {c['n_epochs']} | "
-                     f"{c['trial_median_agent_steps_per_s']:,.0f} ({lo:,.0f}–{hi:,.0f}) | "
-                     f"{c['agent_steps_per_s']:,.0f} / {c['agent_steps_per_cpu_s']:,.0f} | {c['update_share']:.0%} |")
-    e = r["env_only"]
-    lines += ["", f"The VecEnv alone (zero actions, {e['n_envs']} envs) steps {e['agent_steps_per_s']:,.0f} agent-steps/s."]
     return lines
 
 

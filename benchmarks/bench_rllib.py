@@ -118,9 +118,15 @@ def table(result: dict, training: dict | None = None) -> str:
     if training is not None:
         sb3 = training["shipped_shared"]
         lo, hi = sb3["trial_range_agent_steps_per_s"]
-        lines.append(f"| SB3 PPO (`python -m agents.train`, from `benchmarks/results_training.json`) | - | "
+        lines.append(f"| SB3 PPO (`python -m agents.train --trainer sb3`, from `benchmarks/results_training.json`) | - | "
                      f"{sb3['n_grids']} grids | {sb3['trial_median_agent_steps_per_s']:,.0f} (median of "
-                     f"{len(sb3['trials'])} rollouts, {lo:,.0f}–{hi:,.0f}) | - |")
+                     f"{len(sb3['trials'])} trials, {lo:,.0f}–{hi:,.0f}) | - |")
+        lean = training.get("lean", {}).get("default")
+        if lean:
+            lo, hi = lean["trial_range_agent_steps_per_s"]
+            lines.append(f"| lean PPO loop (`python -m agents.train`, the same settings and file) | - | "
+                         f"{lean['settings']['n_grids']} grids | {lean['trial_median_agent_steps_per_s']:,.0f} (median "
+                         f"of {len(lean['trials'])} trials, {lo:,.0f}–{hi:,.0f}) | - |")
     learn = result.get("learning")
     if learn:
         lines += ["", f"Learning check: the shared policy after {learn['agent_steps']:,} agent-steps "

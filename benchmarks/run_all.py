@@ -84,6 +84,8 @@ STEPS = (
          (f"{B}/bench_scale_controllers.py", "--quick", "--out", "{tmp}/results_scale_controllers.json")),
     Step("training", (f"{B}/bench_training.py", "--out", _r("training")),
          (f"{B}/bench_training.py", "--quick", "--out", "{tmp}/results_training.json")),
+    Step("imitation", (f"{B}/bench_imitation.py", "--no-docs", "--out", _r("imitation")),
+         (f"{B}/bench_imitation.py", "--quick", "--figure", "", "--out", "{tmp}/results_imitation.json")),
     Step("rllib", (f"{B}/bench_rllib.py", "--out", _r("rllib")),
          (f"{B}/bench_rllib.py", "--quick", "--out", "{tmp}/results_rllib.json"), python=RLLIB_PYTHON),
     Step("soak", (f"{B}/bench_soak.py", "--out", _r("soak")),

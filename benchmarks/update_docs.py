@@ -16,7 +16,7 @@ whole by ``mg-eval reproduce``; the controller-timing block is appended to it wh
 ``reproduce`` has removed it. The blocks' writers live beside their benchmarks
 (``envs_docs.py``, ``baselines_docs.py``, ``bench_dmpc.py``, ``bench_policies.py``,
 ``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``agents_results.py``,
-``bench_scale.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
+``bench_scale.py``, ``bench_training.py``, ``bench_imitation.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
 and the registry. Figures (PNG) are drawn by the benchmark scripts, not here.
 """
 
@@ -51,7 +51,7 @@ SOURCES = {
     "scale_controllers": "benchmarks/results_scale_controllers.json", "soak": "benchmarks/results_soak.json",
     "rllib": "benchmarks/results_rllib.json", "training": "benchmarks/results_training.json",
     "agents": "benchmarks/results_agents.json", "baselines": "benchmarks/results_baselines.json",
-    "ci": "benchmarks/results_ci.json",
+    "ci": "benchmarks/results_ci.json", "imitation": "benchmarks/results_imitation.json",
 }
 
 
@@ -280,9 +280,15 @@ def _rl_results(res: dict) -> list[str]:
 
 
 def _sb3_training(res: dict) -> list[str]:
-    from benchmarks import agents_results
+    from benchmarks import bench_training
 
-    return agents_results.training_lines(res)
+    return bench_training.markdown(res)
+
+
+def _imitation(res: dict) -> list[str]:
+    from benchmarks import bench_imitation
+
+    return bench_imitation.markdown(res)
 
 
 ENVS_KEYS, BASELINES_KEYS = envs_docs.BLOCKS, baselines_docs.BLOCKS
@@ -304,6 +310,7 @@ BLOCKS: tuple[Block, ...] = (
     Block("docs/agents.md", "sb3-inference", ("policies",), _policies),
     Block("docs/agents.md", "rl-results", ("agents",), _rl_results),
     Block("docs/agents.md", "sb3-training", ("training",), _sb3_training),
+    Block("docs/agents.md", "imitation", ("imitation",), _imitation),
     Block("docs/scale-out.md", "rllib-throughput", ("rllib", "training"), _rllib),
     Block("docs/scale-out.md", "sb3-training", ("training",), _sb3_training),
     *(Block("docs/model.md", k, ("scale",), _model(k)) for k in MODEL_KEYS),
