@@ -63,7 +63,7 @@ from agents.train import TrainArgs  # noqa: E402
 
 #: the issue's target: agent-steps/s of PPO training end to end on 2 cores
 TARGET_AGENT_STEPS_PER_S = 100_000.0
-HEADLINE = "g128_mb4096_e2"
+HEADLINE = "net32_e2_mb4096_g128"
 
 
 def log(msg: str) -> None:
@@ -274,20 +274,22 @@ def _settings(args: TrainArgs) -> dict:
 # ----------------------------------------------------------------------------- the lean loop
 def lean_configs(base: TrainArgs) -> dict[str, tuple[TrainArgs, bool, str]]:
     """name -> (args, numba tanh, what changed); the ladder first, then single changes of its last rung."""
-    e4 = replace(base, n_epochs=4)
-    e2 = replace(base, n_epochs=2)
+    net32 = replace(base, net_arch="32,32")
+    e4 = replace(net32, n_epochs=4)
+    e2 = replace(net32, n_epochs=2)
     mb = replace(e2, batch_size=4096)
-    g128 = replace(mb, n_grids=128, n_steps=32)
+    head = replace(mb, n_grids=128, n_steps=32)
     return {
         "torch_tanh": (base, False, "lean loop at the shipped settings, torch's tanh"),
         "default": (base, True, "+ numba tanh (python -m agents.train's default)"),
-        "e4": (e4, True, "+ 4 epochs instead of 10"),
-        "e2": (e2, True, "+ 2 epochs"),
-        "mb4096_e2": (mb, True, "+ minibatches of 4096"),
-        HEADLINE: (g128, True, "+ 128 grids x 32 steps per rollout (the same 20,480 agent-steps)"),
-        "g256_mb4096_e2": (replace(g128, n_grids=256, n_steps=16), True, "256 grids x 16 steps instead"),
-        "net32_mb4096_e2": (replace(g128, net_arch="32,32"), True, "MLPs of 32-32 instead of 64-64"),
-        "threads2_mb4096_e2": (replace(g128, torch_threads=2), True, "torch on 2 threads instead of 1"),
+        "net32": (net32, True, "+ MLPs of 32-32 instead of 64-64"),
+        "net32_e4": (e4, True, "+ 4 epochs instead of 10"),
+        "net32_e2": (e2, True, "+ 2 epochs"),
+        "net32_e2_mb4096": (mb, True, "+ minibatches of 4096"),
+        HEADLINE: (head, True, "+ 128 grids x 32 steps per rollout (the same 20,480 agent-steps)"),
+        "net32_e2_mb4096_g256": (replace(head, n_grids=256, n_steps=16), True, "256 grids x 16 steps instead"),
+        "net64_e2_mb4096_g128": (replace(head, net_arch="64,64"), True, "MLPs of 64-64 instead"),
+        "threads2_" + HEADLINE: (replace(head, torch_threads=2), True, "torch on 2 threads instead of 1"),
         "central_default": (replace(base, critic="central"), True, "the default with the centralised critic"),
     }
 
@@ -421,6 +423,7 @@ def markdown(r: dict) -> list[str]:
     """The ``sb3-training`` block (docs/agents.md and docs/scale-out.md) from this script's JSON."""
     s, lean = r["shipped_shared"], r["lean"]
     head = lean[r["headline"]]
+    hs = head["settings"]
     default = lean["default"]
     lo, hi = s["trial_range_agent_steps_per_s"]
     hlo, hhi = head["trial_range_agent_steps_per_s"]
@@ -435,9 +438,11 @@ def markdown(r: dict) -> list[str]:
               f"{s['n_epochs']} epochs): **{_k(s['trial_median_agent_steps_per_s'])} agent-steps/s**, the median of "
               f"{len(s['trials'])} trials of {_k(s['trial_agent_steps'])} agent-steps (collection + update; range "
               f"{_k(lo)}–{_k(hi)}). The lean loop (`agents.lean_ppo`, the default of `python -m agents.train`) at the "
-              f"same settings: {_k(default['trial_median_agent_steps_per_s'])} agent-steps/s; with 2 epochs, "
-              f"minibatches of 4096 and 128 grids × 32 steps: **{_k(head['trial_median_agent_steps_per_s'])} "
-              f"agent-steps/s** (median of {len(head['trials'])} trials of {_k(head['trial_agent_steps'])}, range "
+              f"same settings: {_k(default['trial_median_agent_steps_per_s'])} agent-steps/s; with MLPs of "
+              f"{hs['net_arch'].replace(',', '-')}, {hs['n_epochs']} epochs, minibatches of {hs['batch_size']} and "
+              f"{hs['n_grids']} grids × {hs['n_steps']} steps (`{r['headline']}`): "
+              f"**{_k(head['trial_median_agent_steps_per_s'])} agent-steps/s** (median of {len(head['trials'])} "
+              f"trials of {_k(head['trial_agent_steps'])}, range "
               f"{_k(hlo)}–{_k(hhi)}; target {_k(r['target_agent_steps_per_s'])}: "
               f"{'met' if r['headline_met'] else 'not met'}).", ""]
     lines += ["Where the time goes in SB3's loop, µs per agent-step (all trials):", "",
@@ -445,8 +450,8 @@ def markdown(r: dict) -> list[str]:
     for part, us in s["us_per_agent_step"].items():
         lines.append(f"| {part} | {us:.2f} |")
     lines.append(f"| **total** | **{s['us_per_agent_step_total']:.2f}** |")
-    lines += ["", "The knobs, each row changing one thing of the row above it (the last four change one thing of "
-              f"`{r['headline']}`): agent-steps/s (median of the trials, range), µs per agent-step by part "
+    lines += ["", f"The knobs: up to `{r['headline']}` each row changes one thing of the row above it, after it one "
+              f"thing of `{r['headline']}` (`central_default`: of `default`). Agent-steps/s (median of the trials, range), µs per agent-step by part "
               "(env: simulator and VecEnv arrays; inference: the policy's forward pass and the action noise; "
               "rollout: buffer and GAE; update: every epoch), and the update's cost per sample and epoch.", "",
               "| configuration | change | agent-steps/s | env | inference | rollout | update | update per sample-epoch "
@@ -475,8 +480,10 @@ def markdown(r: dict) -> list[str]:
     for prof in r["update_profile"]:
         st = prof["settings"]
         lines += ["", f"The update under torch's profiler (minibatch {st['batch_size']}, {st['n_epochs']} epochs, "
-                  f"MLPs {st['net_arch']}), µs per sample and epoch: " + ", ".join(
-                      f"{k} {v:.2f}" for k, v in prof["us_per_sample_epoch"].items()) + "."]
+                  f"MLPs {st['net_arch'].replace(',', '-')}), µs per sample and epoch: " + ", ".join(
+                      f"{k} {v:.2f}" for k, v in prof["us_per_sample_epoch"].items())
+                  + f"; the wall clock under the profiler {prof['wall_us_per_sample_epoch_under_profiler']:.2f} (the rest: "
+                  "Python, the numba tanh's kernel, the profiler)."]
     if r.get("learning"):
         lines += ["", f"What the knobs cost in learning: the deterministic actor's mean return (training reward, per "
                   "inverter; higher is better) on 32 fixed episodes of `random_test` and on `load_step`, after "
@@ -537,9 +544,14 @@ def main(argv=None) -> int:
         log(f"lean {name}: {row['trial_median_agent_steps_per_s']:,.0f} agent-steps/s (load {load()[0]})")
     head_args = lean_configs(base)[HEADLINE][0]
     result["update_profile"] = [update_profile(base), update_profile(head_args)]
+    for prof in result["update_profile"]:
+        log(f"update profile {prof['settings']}: {prof['profiled_us_per_sample_epoch']:.2f} µs per sample-epoch in "
+            f"torch ops, {prof['wall_us_per_sample_epoch_under_profiler']:.2f} on the wall clock")
     if ns.learn_seeds:
+        configs = lean_configs(base)
         result["learning"] = learning({"sb3": (replace(base, trainer="sb3"), "sb3"), "default": (base, "lean"),
-                                       HEADLINE: (head_args, "lean")}, ns.learn_seeds, ns.learn_steps)
+                                       "net32": (configs["net32"][0], "lean"), HEADLINE: (head_args, "lean")},
+                                      ns.learn_seeds, ns.learn_steps)
     result["load_average_end"] = load()
     result["target_agent_steps_per_s"] = TARGET_AGENT_STEPS_PER_S
     result["headline_met"] = result["lean"][HEADLINE]["trial_median_agent_steps_per_s"] >= TARGET_AGENT_STEPS_PER_S
