@@ -166,7 +166,8 @@ def actor_mse(policy, obs: torch.Tensor, labels: torch.Tensor) -> float:
 
 # ----------------------------------------------------------------------------- the procedure
 def pretrain(lean, args, on_step: Callable[[int], None] | None = None,
-             on_phase: Callable[[str], None] | None = None, log: Callable[[dict], None] | None = None) -> dict:
+             on_phase: Callable[[str], None] | None = None, log: Callable[[dict], None] | None = None,
+             on_rollout_end: Callable[[int, float | None], None] | None = None) -> dict:
     """Behaviour cloning then DAgger of the DMPC into ``lean.policy`` (a :class:`~agents.lean_ppo.LeanPPO`
     on the training env), with the critic's warm-up; returns a summary (dataset sizes, losses,
     agent-steps and seconds per phase).
@@ -180,7 +181,8 @@ def pretrain(lean, args, on_step: Callable[[int], None] | None = None,
     The rollouts are ``lean.collect`` rollouts (``lean.n_steps`` steps of every agent), so the
     phases' agent-steps are whole rollouts: ``bc_steps`` and ``dagger_steps`` are rounded up to
     them. ``on_step`` is passed to ``collect`` (the progress bar), ``on_phase(name)`` is called
-    as each phase starts, ``log(record)`` after each fit.
+    as each phase starts, ``log(record)`` after each fit, ``on_rollout_end(agent_steps, mean
+    return of the last 100 episodes)`` after each rollout (as :meth:`LeanPPO.learn`'s).
     """
     policy, env = lean.policy, lean.env
     per_rollout = lean.n_steps * env.num_envs
@@ -202,6 +204,8 @@ def pretrain(lean, args, on_step: Callable[[int], None] | None = None,
         critic_loss = float("nan")
         for _ in range(n_roll):
             last_v, last_d = lean.collect(on_step, expert=expert, expert_acts=expert_acts)
+            if on_rollout_end is not None and lean.episode_returns:
+                on_rollout_end(int(lean.model.num_timesteps), float(np.mean(lean.episode_returns)))
             data_obs.append(lean.buf_obs.reshape(per_rollout, -1).clone())
             data_lab.append(lean.buf_label.reshape(-1).clone())
             if args.critic_epochs:

@@ -306,7 +306,8 @@ def _train_lean(args: TrainArgs, model, env, progress: Progress, evaluate: Evalu
             if evaluate is not None:
                 evaluate(model, record["phase"])
 
-        extra["pretrain"] = pretrain(lean, args, on_step=progress.steps, on_phase=progress.phase, log=after_phase)
+        extra["pretrain"] = pretrain(lean, args, on_step=progress.steps, on_phase=progress.phase, log=after_phase,
+                                     on_rollout_end=progress.rollout_end)
         progress.phase(None)
     while model.num_timesteps < args.timesteps:
         chunk = _chunk(args, model.num_timesteps)
@@ -331,7 +332,7 @@ def _train_sb3(args: TrainArgs, model, env, progress: Progress, evaluate: Evalua
                 evaluate(model, record["phase"])
 
         extra["pretrain"] = pretrain(LeanPPO(model, env.venv, seed=args.seed), args, on_step=progress.steps,
-                                     on_phase=progress.phase, log=after_phase)
+                                     on_phase=progress.phase, log=after_phase, on_rollout_end=progress.rollout_end)
         progress.phase(None)
     callback = _sb3_callback(progress)
     while model.num_timesteps < args.timesteps:

@@ -147,3 +147,20 @@ def test_train_with_pretraining_counts_every_env_step_and_records_the_curve(tmp_
 
     policy = load_policy(out)
     assert policy.name == "bc" and out.with_suffix(".npz").is_file()
+
+
+@pytest.mark.parametrize("trainer", ["lean", "sb3"])
+def test_the_bar_names_the_pretraining_phases_with_either_loop(tmp_path, capsys, trainer):
+    from agents.train import main as train_main
+
+    # SB3's learn restarts the episodes after the pretraining: 4 rollouts of 32 steps end one (100 steps)
+    assert train_main(["--timesteps", "4480", "--n-grids", "4", "--n-steps", "32", "--batch-size", "640",
+                       "--n-epochs", "1", "--pretrain", "dmpc", "--bc-steps", "1280", "--dagger-rounds", "1",
+                       "--dagger-steps", "640", "--bc-epochs", "2", "--critic-epochs", "1", "--trainer", trainer,
+                       "--out", str(tmp_path / "p.zip")]) == 0
+    bar = capsys.readouterr().err.replace("\r", "\n")
+    assert "training p [bc]" in bar and "training p [dagger1]" in bar
+    assert "training p: 100%" in bar and "agent-steps/s" in bar and "mean episode return -" in bar
+    summary = json.loads((tmp_path / "p.train.json").read_text())
+    assert summary["loop"] == trainer and summary["agent_steps"] == 4480
+    assert summary["pretrain"]["agent_steps"] == 1920
