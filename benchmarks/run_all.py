@@ -89,6 +89,8 @@ STEPS = (
     # the MARL paths in one run (its BenchMARL part in .venv-benchmarl when that venv exists)
     Step("marl", (f"{B}/bench_marl.py", "--out", _r("marl")),
          (f"{B}/bench_marl.py", "--quick", "--out", "{tmp}/results_marl.json")),
+    Step("imitation", (f"{B}/bench_imitation.py", "--no-docs", "--out", _r("imitation")),
+         (f"{B}/bench_imitation.py", "--quick", "--figure", "", "--out", "{tmp}/results_imitation.json")),
     Step("rllib", (f"{B}/bench_rllib.py", "--out", _r("rllib")),
          (f"{B}/bench_rllib.py", "--quick", "--out", "{tmp}/results_rllib.json"), python=RLLIB_PYTHON),
     Step("soak", (f"{B}/bench_soak.py", "--out", _r("soak")),

@@ -16,7 +16,7 @@ whole by ``mg-eval reproduce``; the controller-timing block is appended to it wh
 ``reproduce`` has removed it. The blocks' writers live beside their benchmarks
 (``envs_docs.py``, ``baselines_docs.py``, ``bench_dmpc.py``, ``bench_policies.py``,
 ``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``bench_marl.py``, ``agents_results.py``,
-``bench_scale.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
+``bench_scale.py``, ``bench_training.py``, ``bench_imitation.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
 and the registry. Figures (PNG) are drawn by the benchmark scripts, not here.
 """
 
@@ -53,6 +53,7 @@ SOURCES = {
     "agents": "benchmarks/results_agents.json", "baselines": "benchmarks/results_baselines.json",
     "ci": "benchmarks/results_ci.json", "first_call": "benchmarks/results_first_call.json",
     "marl": "benchmarks/results_marl.json",
+    "imitation": "benchmarks/results_imitation.json",
 }
 
 
@@ -293,9 +294,15 @@ def _rl_results(res: dict) -> list[str]:
 
 
 def _sb3_training(res: dict) -> list[str]:
-    from benchmarks import agents_results
+    from benchmarks import bench_training
 
-    return agents_results.training_lines(res)
+    return bench_training.markdown(res)
+
+
+def _imitation(res: dict) -> list[str]:
+    from benchmarks import bench_imitation
+
+    return bench_imitation.markdown(res)
 
 
 ENVS_KEYS, BASELINES_KEYS = envs_docs.BLOCKS, baselines_docs.BLOCKS
@@ -318,6 +325,7 @@ BLOCKS: tuple[Block, ...] = (
     Block("docs/agents.md", "sb3-inference", ("policies",), _policies),
     Block("docs/agents.md", "rl-results", ("agents",), _rl_results),
     Block("docs/agents.md", "sb3-training", ("training",), _sb3_training),
+    Block("docs/agents.md", "imitation", ("imitation",), _imitation),
     Block("docs/scale-out.md", "rllib-throughput", ("rllib", "training"), _rllib),
     Block("docs/scale-out.md", "sb3-training", ("training",), _sb3_training),
     Block("docs/marl.md", "marl-throughput", ("marl", "training"), _marl),
