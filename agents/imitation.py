@@ -190,7 +190,7 @@ def pretrain(lean, args, on_step: Callable[[int], None] | None = None,
     with torch.no_grad():
         policy.log_std.fill_(float(args.pretrain_log_std))
     lean.reset()
-    expert = DmpcExpert(env, preset=args.preset)
+    expert = DmpcExpert(env, preset=args.preset_name)
     expert.start()
     data_obs: list[torch.Tensor] = []
     data_lab: list[torch.Tensor] = []

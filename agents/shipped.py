@@ -24,6 +24,15 @@ SHIPPED = {
     "ppo-shared-faults-paper": ("ppo_shared_faults_paper.zip", "paper"),
     "ppo-shared-faults-stressed": ("ppo_shared_faults_stressed.zip", "stressed"),
 }
+#: The checkpoints trained on other grids (``benchmarks/grid_agents.py --train``): registered name ->
+#: (file, preset, grid). Each grid's randomized training split on its default preset.
+GRID_SHIPPED = {
+    f"ppo-{critic}-{grid.replace('_', '-')}": (f"ppo_{critic}_{grid}.zip", preset, grid)
+    for grid, preset in (("ieee33", "nominal"), ("cigre_lv", "nominal"), ("cigre_mv", "nominal"),
+                         ("synthetic_feeder_100", "paper"))
+    for critic in ("shared", "central")
+}
+SHIPPED.update({name: entry[:2] for name, entry in GRID_SHIPPED.items()})
 
 
 def checkpoint_path(name: str) -> Path:
@@ -36,9 +45,22 @@ def checkpoint_path(name: str) -> Path:
     return Path(str(ref))
 
 
+def _check_grid(name: str, grid) -> None:
+    """EvaluationError unless ``grid`` is the grid the checkpoint ``name`` was trained on."""
+    from mg_envs.grid import load_grid
+
+    trained_on = GRID_SHIPPED[name][2]
+    if grid is None or load_grid(grid).name != load_grid(trained_on).name:
+        raise EvaluationError(f"policy {name} acts on grid {trained_on} only (its actor tells the "
+                              f"{load_grid(trained_on).n_inverters} inverters apart by their ids); got grid "
+                              f"{grid or 'ieee14_paper (the default)'}: pass --grid {trained_on}")
+
+
 def _shipped(name: str, description: str):
     @policy_factory(description)
     def make(request: PolicyRequest):
+        if name in GRID_SHIPPED:
+            _check_grid(name, request.grid)
         cache = request.shared.setdefault("agents.shipped", {})
         if name not in cache:
             from agents import load_policy
@@ -65,3 +87,13 @@ ppo_shared_faults_paper = _shipped("ppo-shared-faults-paper", "shipped PPO check
                                                               "on the random fault split, paper preset")
 ppo_shared_faults_stressed = _shipped("ppo-shared-faults-stressed", "shipped PPO checkpoint, shared actor-critic, "
                                                                     "trained on the random fault split, stressed preset")
+
+
+def _grid_factory(name: str):
+    critic, grid = name.split("-")[1], GRID_SHIPPED[name][2]
+    what = "shared actor-critic" if critic == "shared" else "shared actor with a centralised critic"
+    return _shipped(name, f"shipped PPO checkpoint, {what}, trained on grid {grid}'s randomized training split")
+
+
+for _name in GRID_SHIPPED:
+    globals()[_name.replace("-", "_")] = _grid_factory(_name)

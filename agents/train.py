@@ -44,6 +44,8 @@ import zipfile
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
+from mg_envs.sim.reward import RewardWeights
+
 ALGOS = ("ppo", "sac", "td3")
 CRITICS = ("shared", "central")
 TRAINERS = ("auto", "lean", "sb3")
@@ -57,7 +59,8 @@ class TrainArgs:
     algo: str = field(default="ppo", metadata={"help": "stable-baselines3 algorithm: ppo, sac or td3"})
     critic: str = field(default="shared", metadata={"help": "PPO's critic: shared (sees the inverter's own observation, like the actor) or central (sees the global state)"})
     scenario: str = field(default="random", metadata={"help": "training scenario (the randomized training split by default)"})
-    preset: str = field(default="paper", metadata={"help": "parameter preset"})
+    preset: str = field(default="default", metadata={"help": "parameter preset; default: the grid's own default preset (paper on the paper grid)"})
+    grid: str = field(default="", metadata={"help": "the grid trained on: a shipped grid's name (ieee33, cigre_mv, ...), a synthetic name (synthetic:ring:100) or a grid file; empty: the paper's IEEE 14-bus grid. On another grid the training reward's cost scale follows its V_ref (a 1 %% voltage error costs about 1 on every grid)"})
     timesteps: int = field(default=1_000_000, metadata={"help": "total agent-steps (every inverter step counts)"})
     n_grids: int = field(default=64, metadata={"help": "microgrids simulated in parallel (n_grids x inverters SB3 envs)"})
     n_steps: int = field(default=64, metadata={"help": "PPO rollout length per env (a rollout is n_steps x n_grids x inverters agent-steps)"})
@@ -93,7 +96,18 @@ class TrainArgs:
         ``--scenario faults/random_train``). The shipped checkpoints are registered under these
         tags; a trained checkpoint's policy name is its file's stem, never this tag."""
         tag = "" if self.scenario in ("random", "random_train") else self.scenario.split("/")[0].replace("_", "-")
-        return "-".join(part for part in (self.algo, self.critic, tag, self.preset) if part)
+        return "-".join(part for part in (self.algo, self.critic, tag, grid_tag(self.grid), self.preset_name) if part)
+
+    @property
+    def preset_name(self) -> str:
+        """The preset that runs: ``preset``, or for ``"default"`` the grid's default preset."""
+        if self.preset not in ("", "default"):
+            return self.preset
+        if self.grid in ("", PAPER_GRID):
+            return "paper"
+        from mg_envs.grid import load_grid
+
+        return load_grid(self.grid).default_preset or "paper"
 
     def checkpoint_path(self) -> Path:
         if self.out:
@@ -124,6 +138,42 @@ class TrainArgs:
         return sizes
 
 
+#: The paper's grid (the default) and the env's cost scale there, V^2.
+PAPER_GRID = "ieee14_paper"
+PAPER_COST_SCALE_V2 = RewardWeights().cost_scale_v2
+
+
+def grid_tag(grid: str) -> str:
+    """The grid's part of a settings tag: '' for the paper grid, else its name with '-' for '_'
+    and ':' (``cigre-mv``, ``synthetic-ring-100``; a file's stem)."""
+    if grid in ("", PAPER_GRID):
+        return ""
+    name = Path(grid).stem if grid.endswith(".json") else grid
+    return name.replace("_", "-").replace(":", "-")
+
+
+def env_keywords(args: TrainArgs) -> dict:
+    """The env keywords of a training run: scenario, preset, grid and the training reward's weights.
+
+    On the paper grid the reward is the env's with R = ``r_weight``. On another grid its cost
+    scale is the paper's (2.88 V^2, a 1 % error at 170 V) times (V_ref / 170 V)^2, so that the
+    same voltage error in per unit costs the same on every grid (a 20 kV grid's raw V^2 cost is
+    ten thousand times larger): PPO's value targets and advantages then have the scale its
+    defaults are tuned for."""
+    keywords: dict = {"scenario": args.scenario, "preset": args.preset_name, "reward_weights": {"r": args.r_weight}}
+    if args.grid not in ("", PAPER_GRID):
+        import numpy as np
+
+        from mg_envs.grid import load_grid
+        from mg_envs.grids.presets import V_REF_PAPER_V, get_preset
+
+        grid = load_grid(args.grid)
+        v_ref = float(np.mean(get_preset(args.preset_name, grid).v_ref_v))
+        keywords["grid"] = args.grid
+        keywords["reward_weights"]["cost_scale_v2"] = PAPER_COST_SCALE_V2 * (v_ref / V_REF_PAPER_V) ** 2
+    return keywords
+
+
 def check_args(args: TrainArgs) -> None:
     """Raise ValueError naming the field for an argument out of range."""
     if args.algo not in ALGOS:
@@ -138,6 +188,9 @@ def check_args(args: TrainArgs) -> None:
         raise ValueError(f"trainer='lean' trains PPO only (got algo={args.algo!r}); use trainer='sb3' or 'auto'")
     if args.pretrain not in PRETRAIN:
         raise ValueError(f"pretrain={args.pretrain!r}: expected one of {PRETRAIN}")
+    if args.pretrain != "none" and args.grid not in ("", PAPER_GRID):
+        raise ValueError(f"pretrain={args.pretrain!r} with grid={args.grid!r}: the DMPC pretraining uses the "
+                         "shipped Koopman models, which exist for the paper grid only; train without --pretrain")
     if args.pretrain != "none" and args.algo != "ppo":
         raise ValueError(f"pretrain={args.pretrain!r} needs algo='ppo' (got algo={args.algo!r})")
     for name in ("timesteps", "n_grids", "n_steps", "batch_size", "n_epochs", "torch_threads", "bc_steps",
@@ -189,8 +242,7 @@ def make_env(args: TrainArgs):
 
     from agents.shared_vec_env import SharedPolicyVecEnv
 
-    env = VecMonitor(SharedPolicyVecEnv(args.n_grids, global_state=args.critic == "central", scenario=args.scenario,
-                                        preset=args.preset, reward_weights={"r": args.r_weight}))
+    env = VecMonitor(SharedPolicyVecEnv(args.n_grids, global_state=args.critic == "central", **env_keywords(args)))
     env.seed(args.seed)
     return env
 
@@ -270,8 +322,9 @@ class Evaluator:
     def __init__(self, args: TrainArgs):
         from agents.evaluation import EvalSpec
 
-        self.spec = EvalSpec(args.eval_scenario, args.eval_episodes, global_state=args.critic == "central",
-                             preset=args.preset, reward_weights={"r": args.r_weight})
+        keywords = env_keywords(args)
+        del keywords["scenario"]
+        self.spec = EvalSpec(args.eval_scenario, args.eval_episodes, global_state=args.critic == "central", **keywords)
         self.curve: list[list] = []
         self.seconds = 0.0
 
@@ -359,8 +412,7 @@ def train(args: TrainArgs, progress: bool = True) -> Path:
     if args.loop == "lean":
         from agents.shared_vec_env import SharedPolicyVecEnv
 
-        env = SharedPolicyVecEnv(args.n_grids, global_state=args.critic == "central", scenario=args.scenario,
-                                 preset=args.preset, reward_weights={"r": args.r_weight})
+        env = SharedPolicyVecEnv(args.n_grids, global_state=args.critic == "central", **env_keywords(args))
         env.seed(args.seed)
     else:
         env = make_env(args)

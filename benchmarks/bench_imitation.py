@@ -68,10 +68,10 @@ def reference_returns(args: TrainArgs) -> dict:
     from agents.evaluation import EvalSpec
     from agents.imitation import DmpcExpert
 
-    spec = EvalSpec("random_test", args.eval_episodes, preset=args.preset, reward_weights={"r": args.r_weight})
+    spec = EvalSpec("random_test", args.eval_episodes, preset=args.preset_name, reward_weights={"r": args.r_weight})
     env = spec.env
     env.reset_seeded(spec.seeds)
-    expert = DmpcExpert(env, preset=args.preset)
+    expert = DmpcExpert(env, preset=args.preset_name)
     expert.start()
     dmpc = spec(expert.label)  # one episode per grid, every grid from its start: no row resets needed
     zero = spec(lambda obs: np.zeros(len(obs), np.float32))

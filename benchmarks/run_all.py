@@ -100,6 +100,10 @@ STEPS = (
          (f"{B}/make_baseline_figures.py", "--quick", "--no-figures", "--out", "{tmp}/results_baselines.json")),
     Step("agents", (f"{B}/agents_results.py", "--no-docs", "--out", _r("agents")),
          (f"{B}/agents_results.py", "--seeds", "1", "--no-docs", "--out", "{tmp}/results_agents.json")),
+    # evaluates the shipped per-grid checkpoints (retraining them is grid_agents.py --train)
+    Step("grid-agents", (f"{B}/grid_agents.py", "--no-docs", "--out", _r("grid_agents")),
+         (f"{B}/grid_agents.py", "--seeds", "2", "--grids", "ieee33", "--no-docs", "--out",
+          "{tmp}/results_grid_agents.json")),
     # figure steps: draw the figures that are drawn from results files (and their page's block)
     Step("figures-scale", (f"{B}/make_scale_figures.py",), None, doc=True),
     Step("figures-soak", (f"{B}/bench_soak.py", "--docs-from", _r("soak")), None, doc=True,

@@ -53,7 +53,7 @@ SOURCES = {
     "agents": "benchmarks/results_agents.json", "baselines": "benchmarks/results_baselines.json",
     "ci": "benchmarks/results_ci.json", "first_call": "benchmarks/results_first_call.json",
     "marl": "benchmarks/results_marl.json",
-    "imitation": "benchmarks/results_imitation.json",
+    "imitation": "benchmarks/results_imitation.json", "grid_agents": "benchmarks/results_grid_agents.json",
 }
 
 
@@ -293,6 +293,12 @@ def _rl_results(res: dict) -> list[str]:
     return agents_results.markdown(res)
 
 
+def _grid_agents(res: dict) -> list[str]:
+    from benchmarks import grid_agents
+
+    return grid_agents.markdown(res)
+
+
 def _sb3_training(res: dict) -> list[str]:
     from benchmarks import bench_training
 
@@ -326,6 +332,7 @@ BLOCKS: tuple[Block, ...] = (
     Block("docs/agents.md", "rl-results", ("agents",), _rl_results),
     Block("docs/agents.md", "sb3-training", ("training",), _sb3_training),
     Block("docs/agents.md", "imitation", ("imitation",), _imitation),
+    Block("docs/agents.md", "grid-agents", ("grid_agents",), _grid_agents),
     Block("docs/scale-out.md", "rllib-throughput", ("rllib", "training"), _rllib),
     Block("docs/scale-out.md", "sb3-training", ("training",), _sb3_training),
     Block("docs/marl.md", "marl-throughput", ("marl", "training"), _marl),
