@@ -108,7 +108,7 @@ STEPS = (
     Step("reproduce", ("-m", "mg_envs.evaluation.cli", "reproduce", "--out", "docs/results", "--report",
                        "docs/results.md", "--quiet"), None, doc=True),
     # the quick-mode results the test suite compares a quick reproduction with
-    Step("reproduce-quick", ("-m", "baselines.reproduce_check", "--write-quick"), None, doc=True),
+    Step("reproduce-quick", ("-m", "baselines.reports.check", "--write-quick"), None, doc=True),
     # both CI jobs in a fresh clone of HEAD, timed part by part (the README's CI table)
     Step("ci", (f"{B}/ci_times.py", "--run", "--out", _r("ci")), None, doc=True),
     Step("update-docs", (f"{B}/update_docs.py",), None, doc=True),

@@ -208,7 +208,7 @@ class Block:
 
 
 def _reproduce_summary(results: dict) -> list[str]:
-    from baselines.reproduce import summary_table
+    from baselines.reports.paper_text import summary_table
 
     return summary_table(results)
 

@@ -184,7 +184,7 @@ def test_mg_envs_imports_no_policy_package():
 def test_reproduce_does_not_import_the_cli():
     done = _python("""
         import sys
-        import baselines.reproduce
+        import baselines.reports.paper
         print(sorted(m for m in sys.modules if m.startswith('mg_envs.evaluation.cli')))
     """)
     assert done.returncode == 0, done.stderr
@@ -305,7 +305,7 @@ def test_unknown_policy_suggests_installed_names(capsys):
 
 def test_unknown_report_is_a_usage_error(tmp_path, capsys):
     assert main(["reproduce", "papr", "--out", str(tmp_path / "r"), "--quiet"]) == 2
-    assert "unknown report 'papr' (did you mean 'paper'?); installed: paper" in capsys.readouterr().err
+    assert "unknown report 'papr' (did you mean 'paper'?); installed: faults, grids, paper" in capsys.readouterr().err
     assert not (tmp_path / "r").exists()
 
 

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import pytest
 
-import baselines.fault_results as fr
+import baselines.reports.faults as fr
+import mg_envs.evaluation
 from mg_envs.evaluation import EvaluationError
 from mg_envs.evaluation import policies as evaluation_policies
 
@@ -24,7 +25,7 @@ class _Source:
 
 
 def _resolving_to(monkeypatch, fail):
-    monkeypatch.setattr(evaluation_policies, "resolve_policy", lambda spec, *a, **k: _Source(fail))
+    monkeypatch.setattr(mg_envs.evaluation, "resolve_policy", lambda spec, *a, **k: _Source(fail))
 
 
 def _missing(module: str, wrap: bool = False) -> BaseException:
@@ -44,7 +45,7 @@ def _missing(module: str, wrap: bool = False) -> BaseException:
                                                        ("casadi", False, "nmpc"), ("ray.rllib", False, "rllib")])
 def test_a_missing_optional_extra_skips_the_policy_and_says_which(monkeypatch, module, wrap, extra):
     _resolving_to(monkeypatch, _missing(module, wrap))
-    src, why = fr._source("ppo-shared", "paper")
+    src, why = fr.policy_source("ppo-shared", "paper")
     assert src is None
     assert why == f"the {extra} extra is not installed ({module.split('.')[0]} cannot be imported)"
 
@@ -56,7 +57,7 @@ def test_a_missing_optional_extra_skips_the_policy_and_says_which(monkeypatch, m
 def test_any_other_failure_propagates_with_its_message(monkeypatch, fail):
     _resolving_to(monkeypatch, fail)
     with pytest.raises(type(fail), match=str(fail).replace("(", r"\(").replace(")", r"\)")):
-        fr._source("ppo-shared", "paper")
+        fr.policy_source("ppo-shared", "paper")
 
 
 def test_a_registered_policy_whose_module_needs_a_missing_extra_is_skipped(monkeypatch):
@@ -71,12 +72,12 @@ def test_a_registered_policy_whose_module_needs_a_missing_extra_is_skipped(monke
     monkeypatch.setattr(evaluation_policies, "installed_policies", lambda: {"needs-casadi": EntryPoint()})
     with pytest.raises(EvaluationError, match=r"policy needs-casadi: somewhere:make cannot be imported"):
         evaluation_policies.resolve_policy("needs-casadi")
-    assert fr._source("needs-casadi", "paper") == (
+    assert fr.policy_source("needs-casadi", "paper") == (
         None, "the nmpc extra is not installed (casadi cannot be imported)")
 
 
 def test_a_real_policy_resolves_and_is_not_skipped():
-    src, why = fr._source("koopman-dmpc-exchange", "paper")
+    src, why = fr.policy_source("koopman-dmpc-exchange", "paper")
     assert why is None and src.make is not None
 
 

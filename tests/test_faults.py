@@ -307,16 +307,21 @@ def test_bad_fault_specs_are_refused_naming_the_field(extra, match):
 
 
 def test_the_fault_report_section_replaces_its_own_block_only(tmp_path):
-    from baselines.fault_results import END, MARK, write_section
+    from baselines.reports.faults import MARKER
+    from baselines.reports.markdown import Section, markers, write_section
 
+    mark, end = markers(MARKER)
     report = tmp_path / "r.md"
     report.write_text("# head\n\nkept\n")
-    section = {"title": "T", "paper": "P", "body": ["one"]}
+    section = Section("k", "T", "P", ["one"], marker=MARKER)
     write_section(report, section)
-    write_section(report, {**section, "body": ["two"]})
+    report.write_text(report.read_text() + "\ntail\n")
+    write_section(report, Section("k", "T", "P", ["two"], marker=MARKER))
     text = report.read_text()
-    assert text.startswith("# head\n\nkept\n") and text.count(MARK) == 1 and text.count(END) == 1
-    assert "two" in text and "one" not in text
+    assert text.startswith("# head\n\nkept\n") and text.count(mark) == 1 and text.count(end) == 1
+    assert "two" in text and "one" not in text and text.endswith(f"{end}\n\ntail\n")
+    with pytest.raises(ValueError, match=r"section 'a' has no marker name"):
+        write_section(report, Section("a", "T", "P", ["x"]))
 
 
 def test_a_channel_too_large_for_memory_is_refused_naming_the_settings():

@@ -193,7 +193,8 @@ def test_the_shipped_bundles_are_what_the_documented_command_fits(fresh, preset,
 
 
 def test_eigenvalue_classes_report_modes_outside_the_unit_circle():
-    from baselines.reproduce import EIG_UNIT_TOL, classify_eigenvalues
+    from baselines.reports.paper_models import classify_eigenvalues
+    from baselines.reports.settings import EIG_UNIT_TOL
 
     ours_1_ms = classify_eigenvalues(np.array([1.000025, 0.9895, 0.9791, 0.0]))  # the paper basis at 1 ms
     assert (ours_1_ms["n_outside"], ours_1_ms["n_at_one"], ours_1_ms["n_near_one"], ours_1_ms["n_zero"]) == (1, 0, 2, 1)

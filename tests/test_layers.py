@@ -16,6 +16,15 @@ arrow to the module ``P.name`` when there is one, else to ``P``; the package a m
 which Python imports first, is not an arrow. The thin public faces (``mg_envs.grid``,
 ``mg_envs.grid_convert``, ``mg_envs.microgrid_v0``) hand names on to users: no module of mg_envs
 imports them. Run ``python tests/test_layers.py`` to print every module with its layer and arrows.
+
+``baselines`` has two layers of its own: the controllers and identification (every module of
+``baselines`` outside ``baselines.reports``) below the reports (``baselines.reports``). A
+controller never imports a report; no module of baselines imports ``agents`` or torch; and the
+reports reach mg_envs through public names only. *Public* means: no part of the dotted path
+begins with an underscore (``mg_envs.evaluation.policies._label`` and ``mg_envs._x.y`` are
+private, dunders such as ``mg_envs.__version__`` are not), whether the name is imported
+(``from mg_envs.a import _b``, ``import mg_envs._a``) or reached as an attribute of an imported
+mg_envs module (``import mg_envs.evaluation as ev; ev._thing``).
 """
 
 from __future__ import annotations
@@ -191,6 +200,77 @@ def test_mg_envs_imports_no_policy_package_and_no_torch_and_baselines_no_torch()
             if set(names) & {"torch", "stable_baselines3", "agents"}} == {}
 
 
+# ------------------------------------------------------------------ baselines: controllers below reports
+BASELINE_LAYERS = ("controllers", "reports")
+BASELINE_PLACES = {"baselines": "controllers", "baselines.reports": "reports"}
+BASELINES = arrows(REPO, "baselines")
+
+
+def _private(dotted: str) -> bool:
+    return any(part.startswith("_") and not (part.startswith("__") and part.endswith("__"))
+               for part in dotted.split("."))
+
+
+def private_uses(name: str, path: Path, package: str = "mg_envs") -> list[str]:
+    """``module:line -> dotted`` for every private name of ``package`` the file imports or reaches
+    as an attribute of a module it imported from ``package``."""
+    tree = ast.parse(path.read_text(), filename=str(path))
+    bad = [f"{name}:{line} -> {dotted}" for dotted, line in imports_of(name, path)
+           if dotted.split(".")[0] == package and _private(dotted)]
+    bound = {}  # local name -> the dotted name of package it stands for
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Import):
+            for alias in node.names:
+                if alias.name.split(".")[0] == package:
+                    bound[alias.asname or package] = alias.name if alias.asname else package
+        elif isinstance(node, ast.ImportFrom) and not node.level and (node.module or "").split(".")[0] == package:
+            for alias in node.names:
+                bound[alias.asname or alias.name] = f"{node.module}.{alias.name}"
+    for node in ast.walk(tree):
+        if isinstance(node, ast.Attribute):
+            chain, value = [node.attr], node.value
+            while isinstance(value, ast.Attribute):
+                chain.insert(0, value.attr)
+                value = value.value
+            if isinstance(value, ast.Name) and value.id in bound and _private(".".join(chain)):
+                bad.append(f"{name}:{node.lineno} -> {bound[value.id]}.{'.'.join(chain)}")
+    return sorted(set(bad))
+
+
+def test_every_module_of_baselines_is_a_controller_or_a_report():
+    assert {layer_of(m, BASELINE_PLACES) for m in BASELINES} == set(BASELINE_LAYERS)
+    assert "baselines.reports.paper" in BASELINES and "baselines.koopman_dmpc" in BASELINES
+
+
+def test_no_controller_or_identification_module_imports_a_report():
+    assert upward_arrows(BASELINES, BASELINE_PLACES, BASELINE_LAYERS) == []
+
+
+def test_no_modules_of_baselines_import_each_other_in_a_circle():
+    assert circles(BASELINES) == []
+
+
+def test_the_reports_reach_mg_envs_through_public_names_only():
+    reports = {m: p for m, p in modules_of(REPO, "baselines").items() if layer_of(m, BASELINE_PLACES) == "reports"}
+    assert len(reports) >= 5
+    assert [bad for m, p in reports.items() for bad in private_uses(m, p)] == []
+
+
+def test_the_reports_are_the_entry_points_of_mg_envs_reports():
+    text = (REPO / "pyproject.toml").read_text()
+    block = text.split('[project.entry-points."mg_envs.reports"]', 1)[1].split("\n[", 1)[0]
+    targets = dict(line.replace('"', "").split(" = ") for line in block.strip().splitlines())
+    assert sorted(targets) == ["faults", "grids", "paper"]
+    assert all(t.startswith("baselines.reports.") for t in targets.values()), targets
+
+
+def test_baselines_says_its_one_job_and_what_it_may_import():
+    for package in ("baselines", "baselines/reports"):
+        doc = ast.get_docstring(ast.parse((REPO / package / "__init__.py").read_text())) or ""
+        assert doc.startswith(package.replace("/", ".") + ": "), package
+        assert "One job:" in doc and "May import" in doc and "tests/test_layers.py" in doc, package
+
+
 # ------------------------------------------------------------------ the checker catches what it should
 def _fake_package(root: Path, files: dict[str, str]) -> None:
     for rel, text in files.items():
@@ -239,6 +319,32 @@ def test_the_checker_passes_a_clean_fake_package_and_ignores_the_parent_package(
     graph = arrows(tmp_path, "fake")
     assert sorted(graph["fake.high.b"]) == [("fake.low", 2), ("fake.low.a", 1)]
     assert upward_arrows(graph, FAKE_PLACES, FAKE_LAYERS) == [] and circles(graph) == []
+
+
+def test_the_checker_finds_a_controller_importing_a_report_and_private_names_in_a_report(tmp_path):
+    _fake_package(tmp_path, {
+        "__init__.py": "", "reports/__init__.py": "",
+        "ctrl.py": "import numpy\n\n\ndef f():\n    from fake.reports import paper\n    return paper\n",
+        "reports/paper.py": ("from fake import ctrl\n"
+                             "from mg_envs.evaluation.policies import _label, resolve_policy\n"
+                             "import mg_envs.evaluation as ev\n"
+                             "import mg_envs._hidden.x\n"
+                             "from mg_envs import __version__, policy\n"
+                             "\n\ndef g():\n"
+                             "    return ev.policies._checkpoint_source, ev.resolve_policy, policy._y, policy.rollout\n"),
+        "reports/clean.py": "from mg_envs.evaluation import RunSpec\nimport mg_envs.policy\nx = mg_envs.policy.rollout\n",
+    })
+    places = {"fake": "controllers", "fake.reports": "reports"}
+    graph = arrows(tmp_path, "fake")
+    assert upward_arrows(graph, places, BASELINE_LAYERS) == [
+        "fake.ctrl:5 -> fake.reports.paper (layer controllers imports layer reports)"]
+    assert private_uses("fake.reports.paper", tmp_path / "fake" / "reports" / "paper.py") == [
+        "fake.reports.paper:2 -> mg_envs.evaluation.policies._label",
+        "fake.reports.paper:4 -> mg_envs._hidden.x",
+        "fake.reports.paper:9 -> mg_envs.evaluation.policies._checkpoint_source",
+        "fake.reports.paper:9 -> mg_envs.policy._y",
+    ]
+    assert private_uses("fake.reports.clean", tmp_path / "fake" / "reports" / "clean.py") == []
 
 
 if __name__ == "__main__":  # the layer of every module and what it imports

@@ -74,8 +74,8 @@ def test_a_settling_time_that_never_comes_is_null_and_flagged(tmp_path):
 def test_reproduce_no_plots_without_matplotlib_or_torch_gives_the_committed_quick_numbers(tmp_path):
     """The quick reproduction with neither matplotlib nor torch (nor stable-baselines3) installed:
     the PPO columns run from the shipped actor files, and every number equals the committed
-    tests/data/reproduce_quick_results.json (``python -m baselines.reproduce_check --write-quick``
-    writes it) within baselines.reproduce_check's tolerances: timings aside, floats to a relative
+    tests/data/reproduce_quick_results.json (``python -m baselines.reports.check --write-quick``
+    writes it) within baselines.reports.check's tolerances: timings aside, floats to a relative
     1e-5, everything else exactly. The full main job takes minutes; it checks itself against
     docs/results/results.json with the same comparison (bash .ci/reproduce)."""
     out = tmp_path / "rep"
@@ -86,7 +86,7 @@ def test_reproduce_no_plots_without_matplotlib_or_torch_gives_the_committed_quic
     done = run_python(code, timeout=1800)
     assert done.returncode == 0, done.stderr
     assert not (out / "figures").exists() and any((out / "runs").glob("*.csv"))
-    from baselines.reproduce_check import QUICK_FILE, compare_results
+    from baselines.reports.check import QUICK_FILE, compare_results
 
     fresh = strict_json(out / "results.json")
     assert fresh["k_faults"]["numbers"]["skipped"] == {}  # every PPO column ran without torch
@@ -95,7 +95,7 @@ def test_reproduce_no_plots_without_matplotlib_or_torch_gives_the_committed_quic
     report = (out / "report.md").read_text()
     assert "![" not in report and "## (e) Load step" in report
     results = strict_json(out / "results.json")
-    from baselines.reproduce import summary_table
+    from baselines.reports.paper_text import summary_table
 
     for key in ("e_load_step", "f_line_switch", "g_comm_change"):
         droop = results[key]["extra"]["droop"]
@@ -116,7 +116,7 @@ def test_reproduce_without_matplotlib_names_no_plots(tmp_path):
 
 # ------------------------------------------------------------------ what the reproduction check compares
 def test_the_results_comparison_skips_timings_and_holds_numbers_to_1e_5():
-    from baselines.reproduce_check import compare_results
+    from baselines.reports.check import compare_results
 
     committed = {"h": {"stats": {"nmpc": {"solver": "CasADi sqpmethod", "cycle_median_s": 1.4e-4,
                                           "episode_cost": 353.0, "metrics": {"cycle_time_per_inverter_us_p99": 3.0,

@@ -192,7 +192,7 @@ def test_the_central_mpc_rejects_bad_settings():
 # --- the report section on every grid -------------------------------------------------------------
 
 def test_each_grid_runs_its_own_scenarios_or_a_generated_load_step():
-    from baselines.grid_results import grid_scenarios
+    from baselines.reports.grids import grid_scenarios
 
     from dataclasses import replace
 
@@ -205,7 +205,7 @@ def test_each_grid_runs_its_own_scenarios_or_a_generated_load_step():
     assert step["events"][0]["buses"] == [1, 4]  # the first of every three load buses (1, ..., 6)
     assert step["events"][0]["t_s"] == 5.0 and step["duration_s"] == 10.0
     # small6 ships exactly the load step it used to be generated
-    from baselines.grid_results import generated_load_step
+    from baselines.reports.grids import generated_load_step
 
     shipped = load_scenario("load_step", "small6")
     assert replace(shipped, description="", grid=None) == replace(

@@ -97,7 +97,7 @@ def test_a_generated_fault_scenario_picks_its_links_on_the_grids_graph():
 def test_small6_load_step_is_the_one_generated_for_a_grid_without_scenarios():
     from dataclasses import replace
 
-    from baselines.grid_results import generated_load_step
+    from baselines.reports.grids import generated_load_step
 
     g = load_grid("small6")
     shipped = load_scenario("load_step", g)

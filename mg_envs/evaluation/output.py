@@ -1,6 +1,6 @@
 """Files that ``mg-eval`` and the reports write: strict JSON, per-step signals, run records.
 
-Shared by :mod:`mg_envs.evaluation.cli` and the report plugins (``baselines.reproduce``), so
+Shared by :mod:`mg_envs.evaluation.cli` and the report plugins (``baselines.reports``), so
 neither imports the other. Errors meant for the command line are :class:`EvaluationError`
 (one line, exit status 1).
 """

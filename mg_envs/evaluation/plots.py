@@ -2,7 +2,7 @@
 
 The figure helpers (:func:`subplots`, :func:`save_figure`, :func:`mark_events`, :func:`u_line`)
 are public so that report modules above mg_envs (the paper's Koopman figures live in
-:mod:`baselines.report_plots`) draw in the same style.
+:mod:`baselines.reports.plots`) draw in the same style.
 
 matplotlib is imported inside the functions only (``import mg_envs`` stays light) and drawn with
 the Agg canvas on a bare :class:`matplotlib.figure.Figure`: no pyplot, no global backend switch,

@@ -1,4 +1,5 @@
-"""Closed-loop results on every shipped grid: Koopman-DMPC, the centralised MPC, consensus and droop.
+"""Report (j): closed-loop results on every shipped grid: Koopman-DMPC, the centralised MPC,
+consensus and droop.
 
 For each shipped grid, the paper's included (its scenarios also have their own sections of the
 reproduction, with the paper's figures): the per-inverter Koopman models are fitted afresh from
@@ -8,9 +9,10 @@ then every controller runs each of the grid's shipped scenarios among ``load_ste
 ``line_switch`` and ``comm_change`` on the grid's default preset. A grid that ships no
 scenarios gets a generated load step (:func:`generated_load_step`; every shipped grid has its own).
 
-:func:`grid_results_section` returns the report section as plain data (title, Markdown lines,
-figure links, numbers), so :mod:`baselines.reproduce` adds it with one call; the figures and
-per-step signals go where the caller says.
+:func:`grid_results_section` returns the report section and its numbers, so the paper report
+(:mod:`baselines.reports.paper`) adds it as item (j) with one call; the figures and per-step
+signals go where the caller says. ``mg-eval reproduce grids`` (:func:`grids_report`, an
+``mg_envs.reports`` plugin) writes it on its own between ``<!-- grid-results -->`` markers.
 """
 
 from __future__ import annotations
@@ -23,11 +25,12 @@ from pathlib import Path
 import numpy as np
 
 from baselines.central_mpc import central_mpc_policy
-from mg_envs.evaluation.output import write_signals
 from baselines.consensus import consensus_policy
 from baselines.droop import droop_policy
 from baselines.koopman import PAPER_GRID, grid_identification_options, identify
 from baselines.koopman_dmpc import EXCHANGE_ROUNDS, koopman_dmpc_policy
+from baselines.reports.markdown import Section, section_report
+from mg_envs.evaluation.output import write_signals
 from mg_envs.grids.grid_io import load_grid, shipped_grids
 from mg_envs.grids.presets import get_preset
 from mg_envs.scenarios import shipped_scenarios
@@ -36,6 +39,8 @@ SCENARIOS = ("load_step", "line_switch", "comm_change")
 CONTROLLERS = ("koopman-dmpc", "koopman-dmpc-exchange", "central-mpc", "consensus", "droop")
 #: Steps of a quick run: the shipped events sit at t = 0 and 5 s.
 QUICK_CYCLES = 60
+#: The section's block in a report: ``<!-- grid-results -->`` ... ``<!-- /grid-results -->``.
+MARKER = "grid-results"
 
 
 def generated_load_step(grid) -> dict:
@@ -122,12 +127,12 @@ def _cell(x) -> str:
 
 def grid_results_section(figures_dir: Path, signals_dir: Path, report_dir: Path, *, seed: int = 0,
                          quick: bool = False, grids: list[str] | None = None,
-                         log: Callable[[str], None] = lambda msg: None, plots: bool = True) -> dict:
-    """The report section "results on every shipped grid" as data.
+                         log: Callable[[str], None] = lambda msg: None, plots: bool = True) -> tuple[Section, dict]:
+    """The report section "results on every shipped grid" and its numbers (for the results file).
 
-    Returns a dict with ``key``, ``title``, ``paper``, ``body`` (Markdown lines), ``figures``
-    (links relative to ``report_dir``) and ``results`` (the numbers, for results.json).
-    ``grids`` defaults to every shipped grid, the paper's first; ``plots=False`` draws no figures.
+    Figures go to ``figures_dir``, per-step signals to ``signals_dir``; the section's links are
+    relative to ``report_dir``. ``grids`` defaults to every shipped grid, the paper's first;
+    ``plots=False`` draws no figures.
     """
     grids = sorted(shipped_grids(), key=lambda g: g != PAPER_GRID) if grids is None else list(grids)
     figures_dir, signals_dir = Path(figures_dir), Path(signals_dir)
@@ -179,6 +184,20 @@ def grid_results_section(figures_dir: Path, signals_dir: Path, report_dir: Path,
                             f"[csv]({row.get('signals', '')}) |")
         if plots:
             body += ["", f"![{name} load step]({r['figure']})"]
-    return {"key": "j", "title": "(j) Results on every shipped grid (not in the paper)",
-            "paper": "The paper has one grid (IEEE 14-bus, five inverters); these grids are ours.",
-            "body": body, "figures": figures, "results": results}
+    section = Section("j", "(j) Results on every shipped grid (not in the paper)",
+                      "The paper has one grid (IEEE 14-bus, five inverters); these grids are ours.",
+                      body, figures, marker=MARKER)
+    return section, results
+
+
+def grids_report(request) -> Path:
+    """Koopman-DMPC, central MPC, consensus and droop on every shipped grid (item (j) of ``paper``).
+
+    The ``mg_envs.reports`` entry point ``grids`` (``mg-eval reproduce grids``): fits every grid's
+    models afresh and writes the section between ``<!-- grid-results -->`` markers of the report
+    (default ``OUT/grids.md``; with ``--report docs/results.md`` it replaces that block of the paper
+    report), its figures, per-step signals and ``OUT/grids.json``. ``--quick`` runs fewer
+    identification windows and shorter episodes.
+    """
+    return section_report(request, "grids", grid_results_section,
+                          what="every shipped grid on its own default preset with the phasor physics")

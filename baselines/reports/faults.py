@@ -1,4 +1,5 @@
-"""Every controller on the fault scenarios: link loss, packet drop, delays, noise, a trip, a split graph.
+"""Report (k): every controller on the fault scenarios: link loss, packet drop, delays, noise, a trip,
+a split graph.
 
 On the paper grid and both presets, droop, consensus, Koopman-DMPC (without and with plan
 exchange: ``koopman-dmpc-exchange`` sends its plans through the same faulty channel as the
@@ -7,24 +8,27 @@ critic, and the shared actor trained on the random training split of faults; loa
 the installed checkpoint loader, so this module never imports torch) run each scenario of
 :data:`SCENARIOS` (the fault-free ``load_step`` first, as the reference: every fault scenario
 is that load step plus its fault) for :data:`SEEDS` seeds, and the random test split of faults
-(``faults/random_test``) for :data:`RANDOM_SEEDS` seeds.
+(``faults/random_test``) for :data:`RANDOM_SEEDS` seeds. Every policy is found by name through
+the evaluation's public :func:`mg_envs.evaluation.resolve_policy`, as ``mg-eval run`` finds it.
 
-:func:`fault_results_section` returns the report section as data (as
-:func:`baselines.grid_results.grid_results_section` does); ``python -m baselines.fault_results``
-writes it into a Markdown report between ``<!-- fault-results -->`` markers, with its figures
-and numbers (``faults.json``) next to it.
+:func:`fault_results_section` returns the report section and its numbers (as
+:func:`baselines.reports.grids.grid_results_section` does): the paper report adds it as item (k);
+``mg-eval reproduce faults`` (:func:`faults_report`, an ``mg_envs.reports`` plugin) writes it on its
+own into a Markdown report between ``<!-- fault-results -->`` markers, with its figures and numbers
+(``faults.json``) next to it.
 """
 
 from __future__ import annotations
 
-import argparse
-import json
 import math
 import os
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import numpy as np
+
+from baselines.koopman_dmpc import EXCHANGE_ROUNDS
+from baselines.reports.markdown import Section, section_report
 
 SCENARIOS = ("load_step", "faults/link_loss", "faults/packet_drop", "faults/comm_delay", "faults/noise",
              "faults/measurement_delay", "faults/trip", "faults/no_spanning_tree")
@@ -40,7 +44,8 @@ CHANNEL_FAULTS = ("load_step", "faults/packet_drop", "faults/comm_delay", "fault
 OPTIONAL_EXTRAS = {"torch": "rl", "stable_baselines3": "rl", "casadi": "nmpc", "ray": "rllib"}
 SEEDS = 3
 RANDOM_SEEDS = 10
-MARK, END = "<!-- fault-results -->", "<!-- /fault-results -->"
+#: The section's block in a report: ``<!-- fault-results -->`` ... ``<!-- /fault-results -->``.
+MARKER = "fault-results"
 
 
 def missing_extra(exc: BaseException) -> str | None:
@@ -58,17 +63,17 @@ def missing_extra(exc: BaseException) -> str | None:
     return None
 
 
-def _source(policy: str, preset: str):
+def policy_source(policy: str, preset: str):
     """``(PolicySource, None)`` for ``policy`` on ``preset``, or ``(None, reason)`` when an optional
     extra it needs is missing. Any other failure propagates with its message."""
-    from mg_envs.evaluation.policies import RunSpec, resolve_policy
+    import mg_envs.evaluation as evaluation
     from mg_envs.scenarios import load_scenario
 
     # the shipped checkpoints are installed policies named with their training preset
     spec = f"{policy}-{preset}" if policy.startswith("ppo-") else policy
     try:
-        src = resolve_policy(spec)
-        src.make(RunSpec(scenario=load_scenario(SCENARIOS[0]), preset=preset, seed=0))  # loads what it needs
+        src = evaluation.resolve_policy(spec)
+        src.make(evaluation.RunSpec(scenario=load_scenario(SCENARIOS[0]), preset=preset, seed=0))  # loads it
     except Exception as exc:
         module = missing_extra(exc)
         if module is None:
@@ -102,7 +107,7 @@ def run_faults(*, quick: bool = False, seed: int = 0, log: Callable[[str], None]
     ``consensus_err_rms_v``, ``n_failed``, ``n_episodes``); trajectories[(preset, scenario)]
     [policy] the first seed's :class:`mg_envs.policy.Trajectory` for the scenarios in ``keep``.
     """
-    from mg_envs.evaluation.policies import RunSpec
+    from mg_envs.evaluation import RunSpec
     from mg_envs.policy import rollout
     from mg_envs.scenarios import load_scenario
 
@@ -112,7 +117,7 @@ def run_faults(*, quick: bool = False, seed: int = 0, log: Callable[[str], None]
     for preset in PRESETS:
         numbers[preset] = {}
         for policy in POLICIES:
-            src, why = _source(policy, preset)  # a policy of a missing optional extra is skipped
+            src, why = policy_source(policy, preset)  # a policy of a missing optional extra is skipped
             if src is None:
                 numbers["skipped"][f"{policy}/{preset}"] = why
                 log(f"fault results: {policy} on {preset} skipped ({why})")
@@ -184,11 +189,13 @@ def plot_costs(numbers: dict, preset: str, path: Path) -> None:
 
 def fault_results_section(figures_dir: Path, signals_dir: Path, report_dir: Path, *, seed: int = 0,
                           quick: bool = False, log: Callable[[str], None] = lambda msg: None,
-                          plots: bool = True) -> dict:
-    """The report section "controllers under faults" as data: ``key``, ``title``, ``paper``,
-    ``body`` (Markdown lines), ``figures`` (links relative to ``report_dir``), ``results``."""
-    from baselines.koopman_dmpc import EXCHANGE_ROUNDS
+                          plots: bool = True) -> tuple[Section, dict]:
+    """The report section "controllers under faults" and its numbers (for the results file).
 
+    Figures go to ``figures_dir``, their links in the section are relative to ``report_dir``;
+    ``plots=False`` draws none. ``signals_dir`` is accepted for the same call as
+    :func:`baselines.reports.grids.grid_results_section` (the fault runs write no signals).
+    """
     figures_dir, signals_dir = Path(figures_dir), Path(signals_dir)
     numbers, trajs = run_faults(quick=quick, seed=seed, log=log)
 
@@ -209,7 +216,7 @@ def fault_results_section(figures_dir: Path, signals_dir: Path, report_dir: Path
         "that of its bus, which no controller regulates then, and it stays in the deviations. "
         "`ppo-shared-faults` is the shared-actor PPO trained with the shipped `ppo-shared` checkpoint's "
         "settings on the random training split of faults, `faults/random_train`; the other PPO "
-        "checkpoints were trained without faults. Regenerate with `python -m baselines.fault_results`.", "",
+        "checkpoints were trained without faults. Regenerate with `mg-eval reproduce faults --out docs/results --report docs/results.md`.", "",
     ]
     figures, results = [], {"numbers": numbers}
     for preset in PRESETS:
@@ -248,39 +255,19 @@ def fault_results_section(figures_dir: Path, signals_dir: Path, report_dir: Path
             body += [f"![{scenario}]({rel(fig)})", ""]
     for key, why in numbers["skipped"].items():
         body.append(f"- {key} not run: {why}")
-    return {"key": "k", "title": "(k) Controllers under communication faults, noise and trips (not in the paper)",
-            "paper": "The paper assumes perfect communication and measurements; these fault scenarios are ours.",
-            "body": body, "figures": figures, "results": results}
+    section = Section("k", "(k) Controllers under communication faults, noise and trips (not in the paper)",
+                      "The paper assumes perfect communication and measurements; these fault scenarios are ours.",
+                      body, figures, marker=MARKER)
+    return section, results
 
 
-def write_section(report: Path, section: dict) -> None:
-    """Put ``section`` into ``report`` between the fault-results markers (appended if absent)."""
-    block = [MARK, f"## {section['title']}", "", f"*{section['paper']}*", "", *section["body"], END]
-    text = report.read_text() if report.exists() else ""
-    if MARK in text and END in text:
-        head, rest = text.split(MARK, 1)
-        text = head + "\n".join(block) + rest.split(END, 1)[1]
-    else:
-        text = text.rstrip("\n") + "\n\n" + "\n".join(block) + "\n"
-    report.write_text(text)
+def faults_report(request) -> Path:
+    """Every controller under communication faults, noise and trips (both presets; item (k) of ``paper``).
 
-
-def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m baselines.fault_results", description=__doc__.splitlines()[0])
-    parser.add_argument("--out", type=Path, default=Path("docs/results"), help="folder of figures and faults.json")
-    parser.add_argument("--report", type=Path, default=Path("docs/results.md"), help="Markdown report to update")
-    parser.add_argument("--quick", action="store_true", help="one seed per scenario (two for the random split)")
-    parser.add_argument("--seed", type=int, default=0)
-    args = parser.parse_args(argv)
-    figures = args.out / "figures"
-    figures.mkdir(parents=True, exist_ok=True)
-    section = fault_results_section(figures, args.out / "runs", args.report.parent, seed=args.seed,
-                                    quick=args.quick, log=print)
-    (args.out / "faults.json").write_text(json.dumps(section.pop("results"), indent=1) + "\n")
-    write_section(args.report, section)
-    print(f"fault results: {args.report}, {args.out / 'faults.json'}")
-    return 0
-
-
-if __name__ == "__main__":
-    raise SystemExit(main())
+    The ``mg_envs.reports`` entry point ``faults`` (``mg-eval reproduce faults``): writes the section
+    between ``<!-- fault-results -->`` markers of the report (default ``OUT/faults.md``; with
+    ``--report docs/results.md`` it replaces that block of the paper report), its figures and
+    ``OUT/faults.json``. ``--quick`` runs one seed per scenario (two for the random split).
+    """
+    return section_report(request, "faults", fault_results_section,
+                          what="the paper grid on both presets (paper and stressed) with the phasor physics")

@@ -1,4 +1,4 @@
-"""The paper's Koopman and MPC figures for :mod:`baselines.reproduce`: one PNG per function.
+"""The paper report's Koopman and MPC figures (:mod:`baselines.reports.paper`): one PNG per function.
 
 Drawn with the helpers of :mod:`mg_envs.evaluation.plots` (the Agg canvas, no pyplot; a missing
 matplotlib raises an ImportError naming the ``plot`` extra) and in the same conventions: time in

@@ -1,7 +1,7 @@
 """Does a reproduction give the committed numbers? Compare two ``results.json`` of ``mg-eval reproduce``.
 
-    python -m baselines.reproduce_check results/results.json docs/results/results.json
-    python -m baselines.reproduce_check --write-quick      # rewrite tests/data/reproduce_quick_results.json
+    python -m baselines.reports.check results/results.json docs/results/results.json
+    python -m baselines.reports.check --write-quick      # rewrite tests/data/reproduce_quick_results.json
 
 The main job (``bash .ci/reproduce``) ends with the first command: it exits 1 and lists every
 number that differs when the fresh run does not reproduce the committed report. The test suite
@@ -48,7 +48,7 @@ TIMING_SUBTREES = ("timings_s", "ratios")
 TIMING_KEY = re.compile(r"(_us_|^cycle_|^solver_(median|p99)|^fleet_act)")
 #: Leaf keys that are links to files written by the run.
 FILE_KEYS = ("signals", "figure")
-QUICK_FILE = Path(__file__).resolve().parents[1] / "tests" / "data" / "reproduce_quick_results.json"
+QUICK_FILE = Path(__file__).resolve().parents[2] / "tests" / "data" / "reproduce_quick_results.json"
 
 
 def _is_number(x) -> bool:
@@ -105,12 +105,13 @@ def _load(path: Path) -> dict:
     try:
         return json.loads(Path(path).read_text())
     except (OSError, ValueError) as exc:
-        raise SystemExit(f"reproduce_check: cannot read {path}: {exc}") from None
+        raise SystemExit(f"baselines.reports.check: cannot read {path}: {exc}") from None
 
 
 def write_quick(path: Path = QUICK_FILE) -> Path:
     """Run the quick reproduction (no figures) and write its results.json to ``path``."""
-    from baselines.reproduce import ReproduceSettings, reproduce
+    from baselines.reports.paper import reproduce
+    from baselines.reports.settings import ReproduceSettings
 
     with tempfile.TemporaryDirectory() as tmp:
         reproduce(Path(tmp) / "quick", ReproduceSettings.make(quick=True), progress=True, plots=False,
@@ -120,7 +121,7 @@ def write_quick(path: Path = QUICK_FILE) -> Path:
 
 
 def main(argv=None) -> int:
-    parser = argparse.ArgumentParser(prog="python -m baselines.reproduce_check", description=__doc__.splitlines()[0])
+    parser = argparse.ArgumentParser(prog="python -m baselines.reports.check", description=__doc__.splitlines()[0])
     parser.add_argument("new", nargs="?", type=Path, help="results.json of the run to check")
     parser.add_argument("committed", nargs="?", type=Path, help="results.json it must reproduce")
     parser.add_argument("--write-quick", action="store_true",
