@@ -21,10 +21,11 @@ from baselines.batched_dmpc import (
     OFF,
     BatchedKoopmanDmpc,
     batched_koopman_dmpc_policy,
-    condensed_qp_terms,
     koopman_dmpc_batched,
 )
-from baselines.batched_qp import BatchedDenseQp, compile_notice
+from baselines.batched_dmpc_kernel import condensed_qp_terms
+from baselines.batched_qp import BatchedDenseQp
+from baselines.numba_runtime import compile_notice
 from baselines.droop import droop_policy
 from baselines.koopman import load_bundle
 from baselines.koopman_dmpc import koopman_dmpc_policy

@@ -85,7 +85,7 @@ def test_following_the_dmpcs_own_inputs_changes_nothing():
 
 
 def test_follow_applied_inputs_shifts_the_predictions_by_the_input_gain():
-    from baselines.batched_dmpc import _S_PRED_N, _S_PRED_V
+    from baselines.batched_dmpc_kernel import _S_PRED_N, _S_PRED_V
 
     env = SharedPolicyVecEnv(1, scenario="load_step")
     env.seed(0)
