@@ -16,7 +16,7 @@ shipped checkpoints of each preset are evaluated: ``ppo_shared_<preset>.zip`` (s
 horizon and weights, the checkpoints their training reward) and, unless ``--no-docs``, the
 blocks of docs/agents.md through ``benchmarks/update_docs.py``: ``rl-results`` (this file) and
 ``sb3-training`` (the training throughput of ``benchmarks/results_training.json``, written by
-``bench_training.py --out``, whose :func:`~benchmarks.bench_training.markdown` renders it;
+``bench_training.py --out``, whose :func:`~benchmarks.training_docs.markdown` renders it;
 docs/scale-out.md shows the same block).
 """
 

@@ -61,7 +61,8 @@ if str(ROOT) not in sys.path:
 from baselines.consensus import consensus_policy  # noqa: E402
 from baselines.droop import droop_policy  # noqa: E402
 from baselines.koopman import identify, load_bundle  # noqa: E402
-from baselines.koopman_dmpc import BOX_FRAC_OF_V_REF, KoopmanMpcController, koopman_dmpc_policy  # noqa: E402
+from baselines.koopman_dmpc import KoopmanMpcController, koopman_dmpc_policy  # noqa: E402
+from baselines.mpc_settings import BOX_FRAC_OF_V_REF  # noqa: E402
 from baselines.nmpc import nmpc_policy  # noqa: E402
 from mg_envs.evaluation.metrics import BOX_TOL_V, episode_cost, time_outside_box_s  # noqa: E402
 from mg_envs.policy import rollout  # noqa: E402

@@ -15,8 +15,8 @@ benchmarks and then this script regenerates every figure::
 whole by ``mg-eval reproduce``; the controller-timing block is appended to it when
 ``reproduce`` has removed it. The blocks' writers live beside their benchmarks
 (``envs_docs.py``, ``baselines_docs.py``, ``bench_dmpc.py``, ``bench_policies.py``,
-``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``bench_marl.py``, ``agents_results.py``,
-``bench_scale.py``, ``bench_training.py``, ``bench_imitation.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
+``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``marl_docs.py``, ``agents_results.py``,
+``bench_scale.py``, ``training_docs.py``, ``bench_imitation.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
 and the registry. Figures (PNG) are drawn by the benchmark scripts, not here.
 """
 
@@ -177,23 +177,6 @@ def with_timing_section(text: str, lines: list[str]) -> str:
                                                     *lines, END]) + "\n"
 
 
-def replace_block(text: str, key: str, lines: list[str], source: str) -> str:
-    """``text`` with the block of ``key`` replaced by ``lines``; ValueError naming the file if absent."""
-    start = f"<!-- generated:{key} -->"
-    pattern = re.compile(re.escape(start) + r".*?" + re.escape(END), re.S)
-    if len(pattern.findall(text)) != 1:
-        raise ValueError(f"{source}: expected exactly one {start} ... {END} block")
-    return pattern.sub(lambda _: "\n".join([start, *lines, END]), text)
-
-
-def with_timing_section(text: str, lines: list[str]) -> str:
-    """docs/results.md with the timing block replaced, or appended as a section of its own."""
-    if f"<!-- generated:{TIMING} -->" in text:
-        return replace_block(text, TIMING, lines, "docs/results.md")
-    return text.rstrip("\n") + "\n\n" + "\n".join([RESULTS_SECTION, "", f"<!-- generated:{TIMING} -->",
-                                                    *lines, END]) + "\n"
-
-
 # --- the registry -------------------------------------------------------------------------------
 
 @dataclass(frozen=True)
@@ -276,9 +259,9 @@ def _first_call(res: dict) -> list[str]:
 
 
 def _marl(res: dict, training: dict) -> list[str]:
-    from benchmarks import bench_marl
+    from benchmarks import marl_docs
 
-    return bench_marl.table(res, training).splitlines()
+    return marl_docs.table(res, training).splitlines()
 
 
 def _ci_times(res: dict) -> list[str]:
@@ -294,9 +277,9 @@ def _rl_results(res: dict) -> list[str]:
 
 
 def _sb3_training(res: dict) -> list[str]:
-    from benchmarks import bench_training
+    from benchmarks import training_docs
 
-    return bench_training.markdown(res)
+    return training_docs.markdown(res)
 
 
 def _imitation(res: dict) -> list[str]:
