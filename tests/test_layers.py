@@ -183,21 +183,20 @@ def test_every_subpackage_says_its_one_job_and_what_it_may_import():
         assert "One job:" in doc and "May import" in doc and "tests/test_layers.py" in doc, sub
 
 
-def _top_level_imports(package: str) -> dict[str, list[str]]:
-    """module -> the top-level names it imports (at any depth)."""
+def forbidden_imports(root: Path, package: str, forbidden: set[str]) -> dict[str, list[str]]:
+    """module -> the top-level packages of ``forbidden`` it imports (at any depth), for the
+    modules of ``package`` under ``root`` that import any."""
     out = {}
-    for name, path in modules_of(REPO, package).items():
-        out[name] = sorted({imported.split(".")[0] for imported, _ in imports_of(name, path)})
+    for name, path in modules_of(root, package).items():
+        bad = sorted({imported.split(".")[0] for imported, _ in imports_of(name, path)} & forbidden)
+        if bad:
+            out[name] = bad
     return out
 
 
 def test_mg_envs_imports_no_policy_package_and_no_torch_and_baselines_no_torch():
-    policy_side = {"baselines", "agents", "torch", "stable_baselines3"}
-    assert {m: sorted(set(names) & policy_side) for m, names in _top_level_imports("mg_envs").items()
-            if set(names) & policy_side} == {}
-    assert {m: sorted(set(names) & {"torch", "stable_baselines3", "agents"})
-            for m, names in _top_level_imports("baselines").items()
-            if set(names) & {"torch", "stable_baselines3", "agents"}} == {}
+    assert forbidden_imports(REPO, "mg_envs", {"baselines", "agents", "torch", "stable_baselines3"}) == {}
+    assert forbidden_imports(REPO, "baselines", {"torch", "stable_baselines3", "agents"}) == {}
 
 
 # ------------------------------------------------------------------ baselines: controllers below reports
@@ -345,6 +344,17 @@ def test_the_checker_finds_a_controller_importing_a_report_and_private_names_in_
         "fake.reports.paper:9 -> mg_envs.policy._y",
     ]
     assert private_uses("fake.reports.clean", tmp_path / "fake" / "reports" / "clean.py") == []
+
+
+def test_the_checker_finds_a_planted_import_of_agents_or_torch_at_any_depth(tmp_path):
+    _fake_package(tmp_path, {
+        "__init__.py": "", "reports/__init__.py": "",
+        "ctrl.py": "import numpy\n\n\nclass A:\n    def f(self):\n        import torch.nn\n        return torch\n",
+        "reports/r.py": "if True:\n    from agents.train import TrainArgs\n",
+        "clean.py": "import numpy as np\nfrom fake import ctrl\n",
+    })
+    assert forbidden_imports(tmp_path, "fake", {"torch", "agents"}) == {"fake.ctrl": ["torch"],
+                                                                       "fake.reports.r": ["agents"]}
 
 
 if __name__ == "__main__":  # the layer of every module and what it imports
