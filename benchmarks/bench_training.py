@@ -40,6 +40,8 @@ rollouts of 64 steps, minibatches of 2048, 10 epochs, MLPs of 64-64). What it me
   for SB3's loop, the lean loop at the same settings and the headline configuration.
 
 Every entry records the load average when it ended; the machine's load is part of every figure.
+The ``micro`` and ``update_profile`` sections live in ``training_profile.py``, the docs block's
+writer in ``training_docs.py``.
 """
 
 from __future__ import annotations
@@ -60,6 +62,7 @@ if str(ROOT) not in sys.path:
 import numpy as np  # noqa: E402
 
 from agents.train import TrainArgs  # noqa: E402
+from benchmarks.training_profile import micro, update_profile  # noqa: E402
 
 #: the issue's target: agent-steps/s of PPO training end to end on 2 cores
 TARGET_AGENT_STEPS_PER_S = 100_000.0
@@ -81,57 +84,6 @@ def ci95(values) -> dict:
     v = np.asarray(values, dtype=float)
     half = float(stats.t.ppf(0.975, len(v) - 1) * v.std(ddof=1) / math.sqrt(len(v))) if len(v) > 1 else float("nan")
     return {"mean": float(v.mean()), "ci95": half, "n": int(len(v)), "values": [float(x) for x in v]}
-
-
-# ----------------------------------------------------------------------------- micro-benchmarks
-def _per_call(f, n: int) -> float:
-    """CPU seconds per call of ``f`` (process time: steadier than the wall clock under load)."""
-    f()
-    t0 = time.process_time()
-    for _ in range(n):
-        f()
-    return (time.process_time() - t0) / n
-
-
-def micro(quick: bool) -> dict:
-    import torch
-
-    from agents.fast_tanh import fast_tanh
-    from agents.lean_ppo import LeanPPO
-    from agents.shared_vec_env import SharedPolicyVecEnv
-    from agents.train import make_model
-
-    n = 20 if quick else 200
-    x = torch.randn(2048, 64) * 2
-    out = {"tanh_elements": x.numel(),
-           "torch_tanh_ns_per_element": 1e9 * _per_call(lambda: torch.tanh(x), n) / x.numel(),
-           "numba_tanh_ns_per_element": 1e9 * _per_call(lambda: fast_tanh(x), n) / x.numel(),
-           "mul_ns_per_element": 1e9 * _per_call(lambda: x * x, n) / x.numel(),
-           "numba_tanh_max_abs_error": float((fast_tanh(x).double() - torch.tanh(x.double())).abs().max())}
-    model = make_model(TrainArgs(n_grids=1, batch_size=64), SharedPolicyVecEnv(1, scenario="random"))
-    params = list(model.policy.parameters())
-    for p in params:
-        p.grad = torch.randn_like(p)
-    for kind, kw in (("for_loop", {"foreach": False}), ("foreach", {"foreach": True}), ("fused", {"fused": True})):
-        opt = torch.optim.Adam(params, lr=1e-4, eps=1e-5, **kw)
-        out[f"adam_{kind}_us_per_step"] = 1e6 * _per_call(opt.step, n)
-    out["clip_grad_norm_us"] = 1e6 * _per_call(lambda: torch.nn.utils.clip_grad_norm_(params, 0.5), n)
-    # one PPO gradient step (forward, backward, clipping, Adam) against the minibatch size
-    env = SharedPolicyVecEnv(64, scenario="random", reward_weights={"r": 0.2})
-    env.seed(0)
-    lean = LeanPPO(make_model(TrainArgs(), env), env, seed=0)
-    last_v, last_d = lean.collect()
-    adv, ret = lean.advantages(last_v, last_d)
-    steps = {}
-    for mb in (256, 512, 1024, 2048, 4096, 8192):
-        lean.batch_size, lean.n_epochs = mb, 1
-        total = lean.n_steps * env.num_envs
-        per_epoch = _per_call(lambda: lean.update(adv, ret), 1 if quick else 3)
-        steps[str(mb)] = {"us_per_gradient_step": 1e6 * per_epoch / math.ceil(total / mb),
-                          "us_per_sample": 1e6 * per_epoch / total}
-    out["ppo_gradient_step"] = steps
-    out["load_after"] = load()
-    return out
 
 
 # ----------------------------------------------------------------------------- timers
@@ -331,48 +283,6 @@ def bench_lean(args: TrainArgs, fast_tanh: bool, trials: int, trial_steps: int) 
             "load_after": load()}
 
 
-UPDATE_GROUPS = {
-    "matrix products": ("aten::mm", "aten::addmm", "aten::bmm", "aten::linear"),
-    "tanh and its backward": ("aten::tanh", "aten::tanh_backward", "_FastTanh"),
-    "optimizer and gradient clipping": ("Optimizer.step", "aten::_fused_adam", "aten::linalg_vector_norm",
-                                        "aten::_foreach", "aten::norm", "Optimizer.zero_grad"),
-    "copies and indexing": ("aten::copy_", "aten::index", "aten::_to_copy", "aten::stack", "aten::cat",
-                            "aten::clone", "aten::contiguous"),
-}
-
-
-def update_profile(args: TrainArgs) -> dict:
-    """One rollout's update under torch's profiler, self CPU time grouped (µs per sample and epoch)."""
-    import torch
-    from torch.profiler import ProfilerActivity, profile
-
-    from agents.lean_ppo import LeanPPO
-    from agents.shared_vec_env import SharedPolicyVecEnv
-    from agents.train import make_model
-
-    env = SharedPolicyVecEnv(args.n_grids, scenario=args.scenario, reward_weights={"r": args.r_weight})
-    env.seed(0)
-    lean = LeanPPO(make_model(args, env), env, seed=0)
-    last_v, last_d = lean.collect()
-    adv, ret = lean.advantages(last_v, last_d)
-    lean.update(adv, ret)
-    t0 = time.perf_counter()
-    with profile(activities=[ProfilerActivity.CPU]) as prof:
-        lean.update(adv, ret)
-    wall = time.perf_counter() - t0
-    samples = lean.n_steps * env.num_envs * lean.n_epochs
-    groups = dict.fromkeys([*UPDATE_GROUPS, "other torch ops"], 0.0)
-    for ev in prof.key_averages():
-        key = next((g for g, names in UPDATE_GROUPS.items() if any(ev.key.startswith(n) for n in names)),
-                   "other torch ops")
-        groups[key] += ev.self_cpu_time_total  # µs
-    profiled = sum(groups.values())
-    return {"settings": _settings(args), "samples_x_epochs": samples,
-            "us_per_sample_epoch": {k: v / samples for k, v in groups.items()},
-            "profiled_us_per_sample_epoch": profiled / samples,
-            "wall_us_per_sample_epoch_under_profiler": 1e6 * wall / samples, "load_after": load()}
-
-
 # ----------------------------------------------------------------------------- learning
 def learning(configs: dict[str, tuple[TrainArgs, str]], seeds: int, steps: int) -> dict:
     import torch
@@ -414,89 +324,6 @@ def learning(configs: dict[str, tuple[TrainArgs, str]], seeds: int, steps: int) 
     return out
 
 
-# ----------------------------------------------------------------------------- docs
-def _k(x: float) -> str:
-    return f"{x:,.0f}"
-
-
-def markdown(r: dict) -> list[str]:
-    """The ``sb3-training`` block (docs/agents.md and docs/scale-out.md) from this script's JSON."""
-    s, lean = r["shipped_shared"], r["lean"]
-    head = lean[r["headline"]]
-    hs = head["settings"]
-    default = lean["default"]
-    lo, hi = s["trial_range_agent_steps_per_s"]
-    hlo, hhi = head["trial_range_agent_steps_per_s"]
-    la = r["load_average_1_5_15"][0], r["load_average_end"][0]
-    lines = [f"From `benchmarks/results_training.json` (`benchmarks/bench_training.py`, {r['generated']}; "
-             f"{r['nproc']} cores, torch {r['torch']}, load average {la[0]:g} at the start and {la[1]:g} at the end; "
-             "PPO on the randomized training split of the paper grid).", ""]
-    if r.get("quick"):
-        lines += ["> **Quick run**: short trials, a check that the benchmark runs, not a measurement.", ""]
-    lines += [f"SB3 PPO training with the shipped settings (SB3's own `learn`, `python -m agents.train --trainer sb3`: "
-              f"{s['n_grids']} grids, {s['n_envs']} SB3 envs, n_steps {s['n_steps']}, minibatch {s['batch_size']}, "
-              f"{s['n_epochs']} epochs): **{_k(s['trial_median_agent_steps_per_s'])} agent-steps/s**, the median of "
-              f"{len(s['trials'])} trials of {_k(s['trial_agent_steps'])} agent-steps (collection + update; range "
-              f"{_k(lo)}–{_k(hi)}). The lean loop (`agents.lean_ppo`, the default of `python -m agents.train`) at the "
-              f"same settings: {_k(default['trial_median_agent_steps_per_s'])} agent-steps/s; with MLPs of "
-              f"{hs['net_arch'].replace(',', '-')}, {hs['n_epochs']} epochs, minibatches of {hs['batch_size']} and "
-              f"{hs['n_grids']} grids × {hs['n_steps']} steps (`{r['headline']}`): "
-              f"**{_k(head['trial_median_agent_steps_per_s'])} agent-steps/s** (median of {len(head['trials'])} "
-              f"trials of {_k(head['trial_agent_steps'])}, range "
-              f"{_k(hlo)}–{_k(hhi)}; target {_k(r['target_agent_steps_per_s'])}: "
-              f"{'met' if r['headline_met'] else 'not met'}).", ""]
-    lines += ["Where the time goes in SB3's loop, µs per agent-step (all trials):", "",
-              "| part | µs per agent-step |", "|---|---|"]
-    for part, us in s["us_per_agent_step"].items():
-        lines.append(f"| {part} | {us:.2f} |")
-    lines.append(f"| **total** | **{s['us_per_agent_step_total']:.2f}** |")
-    lines += ["", f"The knobs: up to `{r['headline']}` each row changes one thing of the row above it, after it one "
-              f"thing of `{r['headline']}` (`central_default`: of `default`). Agent-steps/s (median of the trials, range), µs per agent-step by part "
-              "(env: simulator and VecEnv arrays; inference: the policy's forward pass and the action noise; "
-              "rollout: buffer and GAE; update: every epoch), and the update's cost per sample and epoch.", "",
-              "| configuration | change | agent-steps/s | env | inference | rollout | update | update per sample-epoch "
-              "| gradient steps per rollout |", "|---|---|---|---|---|---|---|---|---|"]
-    for name, c in lean.items():
-        p = c["us_per_agent_step"]
-        lo_, hi_ = c["trial_range_agent_steps_per_s"]
-        lines.append(f"| `{name}` | {c['change']} | {_k(c['trial_median_agent_steps_per_s'])} ({_k(lo_)}–{_k(hi_)}) | "
-                     f"{p['env']:.2f} | {p['inference']:.2f} | {p['rollout']:.2f} | {p['update']:.2f} | "
-                     f"{c['update_us_per_sample_epoch']:.2f} | {c['gradient_steps_per_rollout']} |")
-    e = r["env_only"]
-    ep = e["us_per_agent_step"]
-    lines += ["", f"The VecEnv alone (zero actions, {e['n_envs']} agents per step, `step_arrays`): "
-              f"{_k(e['agent_steps_per_s'])} agent-steps/s; µs per agent-step: simulator step "
-              f"{ep['simulator_step']:.2f}, resets (a random scenario drawn and compiled per ended row) "
-              f"{ep['resets']:.2f}, observation assembly {ep['observation_assembly']:.2f}, other {ep['other']:.2f}."]
-    m = r["micro"]
-    gs = m["ppo_gradient_step"]
-    lines += ["", f"Operations alone (CPU time): tanh {m['torch_tanh_ns_per_element']:.2f} ns per element in torch, "
-              f"{m['numba_tanh_ns_per_element']:.2f} with `agents.fast_tanh` (a multiplication: "
-              f"{m['mul_ns_per_element']:.2f}; largest difference {m['numba_tanh_max_abs_error']:.1e}); Adam's step for "
-              f"the policy's parameters {m['adam_for_loop_us_per_step']:.0f} µs (for-loop), "
-              f"{m['adam_foreach_us_per_step']:.0f} (foreach), {m['adam_fused_us_per_step']:.0f} (fused); one PPO "
-              "gradient step: " + ", ".join(f"{v['us_per_gradient_step']:,.0f} µs at {k}"
-                                            for k, v in gs.items()) + " samples per minibatch."]
-    for prof in r["update_profile"]:
-        st = prof["settings"]
-        lines += ["", f"The update under torch's profiler (minibatch {st['batch_size']}, {st['n_epochs']} epochs, "
-                  f"MLPs {st['net_arch'].replace(',', '-')}), µs per sample and epoch: " + ", ".join(
-                      f"{k} {v:.2f}" for k, v in prof["us_per_sample_epoch"].items())
-                  + f"; the wall clock under the profiler {prof['wall_us_per_sample_epoch_under_profiler']:.2f} (the rest: "
-                  "Python, the numba tanh's kernel, the profiler)."]
-    if r.get("learning"):
-        lines += ["", f"What the knobs cost in learning: the deterministic actor's mean return (training reward, per "
-                  "inverter; higher is better) on 32 fixed episodes of `random_test` and on `load_step`, after "
-                  f"{_k(next(iter(r['learning'].values()))['agent_steps'])} agent-steps, mean ± 95 % CI over "
-                  f"{next(iter(r['learning'].values()))['random_test_return']['n']} seeds:", "",
-                  "| run | random_test return | load_step return | training wall time (s) |", "|---|---|---|---|"]
-        for name, lr in r["learning"].items():
-            a, b, w = lr["random_test_return"], lr["load_step_return"], lr["wall_s"]
-            lines.append(f"| `{name}` ({lr['loop']} loop) | {a['mean']:.3g} ± {a['ci95']:.2g} | "
-                         f"{b['mean']:.3g} ± {b['ci95']:.2g} | {w['mean']:.0f} ± {w['ci95']:.2g} |")
-    return lines
-
-
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--quick", action="store_true", help="short trials and one learning seed: a smoke test")
@@ -528,7 +355,7 @@ def main(argv=None) -> int:
               "arguments": {k: v for k, v in vars(ns).items() if k not in ("out", "docs_from")}}
     base = TrainArgs()
     log(f"start (load {load()})")
-    result["micro"] = micro(ns.quick)
+    result["micro"] = micro(ns.quick) | {"load_after": load()}
     log(f"micro: tanh {result['micro']['torch_tanh_ns_per_element']:.2f} -> "
         f"{result['micro']['numba_tanh_ns_per_element']:.2f} ns per element")
     result["env_only"] = env_only(base.n_grids, 40 if ns.quick else 400)
@@ -543,7 +370,8 @@ def main(argv=None) -> int:
         result["lean"][name] = {"change": change, **row}
         log(f"lean {name}: {row['trial_median_agent_steps_per_s']:,.0f} agent-steps/s (load {load()[0]})")
     head_args = lean_configs(base)[HEADLINE][0]
-    result["update_profile"] = [update_profile(base), update_profile(head_args)]
+    result["update_profile"] = [{"settings": _settings(a), **update_profile(a), "load_after": load()}
+                                for a in (base, head_args)]
     for prof in result["update_profile"]:
         log(f"update profile {prof['settings']}: {prof['profiled_us_per_sample_epoch']:.2f} µs per sample-epoch in "
             f"torch ops, {prof['wall_us_per_sample_epoch_under_profiler']:.2f} on the wall clock")
