@@ -6,6 +6,12 @@ the ids are folded into per-inverter first-layer biases at ``reset`` and one bat
 pass serves the fleet. :class:`agents.sb3_policy.SB3Policy` is the same policy over a
 stable-baselines3 model; :func:`load_actor_policy` builds one from a saved actor file (``.npz``,
 :meth:`NumpyActor.save`), which needs neither torch nor stable-baselines3.
+
+Observation fields: a checkpoint records the observation fields it was trained on
+(``obs_fields`` in its metadata); the policy feeds its actor exactly those columns, selected by
+name, so the env may append fields (``alive``, ...) without changing what an older actor sees. A
+checkpoint without the record was trained on the nine base fields
+(:data:`mg_envs.sim.observation.BASE_OBS_FIELDS`).
 """
 
 from __future__ import annotations
@@ -16,8 +22,24 @@ from pathlib import Path
 import numpy as np
 
 from agents.numpy_actor import NumpyActor
-from mg_envs.sim.observation import OBS_DIM
 from mg_envs.policy import PolicyContext
+from mg_envs.sim.observation import BASE_OBS_FIELDS, field_indices
+
+
+def checkpoint_fields(meta: dict, where: str) -> tuple[str, ...]:
+    """The observation fields a checkpoint was trained on: its metadata's ``obs_fields`` (names of
+    :data:`mg_envs.sim.observation.OBS_FIELDS`), or the nine base fields when it has none.
+    ``where`` names the checkpoint in errors."""
+    fields = meta.get("obs_fields")
+    if fields is None:
+        return BASE_OBS_FIELDS
+    if not (isinstance(fields, list) and fields and all(isinstance(f, str) for f in fields)):
+        raise ValueError(f"{where}: obs_fields={fields!r}; expected a list of observation field names")
+    try:
+        field_indices(fields)
+    except ValueError as exc:
+        raise ValueError(f"{where}: {exc}") from None
+    return tuple(fields)
 
 
 class ActorPolicy:
@@ -27,6 +49,8 @@ class ActorPolicy:
         actor: the actor (None only for a subclass that predicts otherwise).
         name: the policy's name in tables.
         agent_id: the actor was trained with a one-hot inverter id after each observation.
+        obs_fields: the observation fields the actor was trained on, by name (default: the nine
+            base fields); ``act`` selects them from each observation.
 
     Attributes:
         inference: ``"numpy"``.
@@ -37,10 +61,14 @@ class ActorPolicy:
     inference = "numpy"
     unsupported_reason: str | None = None
 
-    def __init__(self, actor: NumpyActor | None, name: str, agent_id: bool):
+    def __init__(self, actor: NumpyActor | None, name: str, agent_id: bool, obs_fields=BASE_OBS_FIELDS):
         self.actor = actor
         self.name = name
         self.agent_id = agent_id
+        self.obs_fields = tuple(obs_fields)
+        idx = field_indices(self.obs_fields)
+        # the leading columns in order (every checkpoint so far): a slice, no gather per step
+        self._cols = slice(0, idx.size) if np.array_equal(idx, np.arange(idx.size)) else idx
         self.last_act_time_s = np.nan
 
     def _input_size(self) -> int:
@@ -52,23 +80,25 @@ class ActorPolicy:
     def reset(self, context: PolicyContext) -> None:
         self.agents = context.agents
         n = len(self.agents)
-        expected = OBS_DIM + (n if self.agent_id else 0)
+        k = len(self.obs_fields)
+        expected = k + (n if self.agent_id else 0)
         got = self._input_size()
         if got != expected:
             raise ValueError(f"{self.name}: the checkpoint expects observations of size {got} but this env "
-                             f"gives {expected} ({n} inverters{', with agent ids' if self.agent_id else ''})")
+                             f"gives {expected} ({k} observation fields, {n} inverters"
+                             f"{', with agent ids' if self.agent_id else ''})")
         self._eye = np.eye(n, dtype=np.float32)
-        self._obs = np.empty((n, OBS_DIM), dtype=np.float32)
+        self._obs = np.empty((n, k), dtype=np.float32)
         self._forward = None
         if self.actor is not None:
-            self._forward = self.actor.fixing_inputs(OBS_DIM, self._eye) if self.agent_id else self.actor
+            self._forward = self.actor.fixing_inputs(k, self._eye) if self.agent_id else self.actor
         self.last_act_time_s = np.nan
 
     def act(self, observations):
         t0 = time.perf_counter()
-        obs = self._obs
+        obs, cols = self._obs, self._cols
         for i, agent in enumerate(self.agents):
-            obs[i] = observations[agent]
+            obs[i] = observations[agent][cols]
         if self._forward is not None:
             actions = self._forward(obs)
         else:
@@ -83,7 +113,8 @@ def load_actor_policy(path: "str | Path", name: str | None = None) -> ActorPolic
     """An :class:`ActorPolicy` from an actor file written by :meth:`NumpyActor.save` (numpy only).
 
     ``name`` defaults to the file's stem. The file's metadata says whether the actor takes the
-    one-hot ids (``agent_id``, written by ``python -m agents.export_actors``; true when absent).
+    one-hot ids (``agent_id``, written by ``python -m agents.export_actors``; true when absent)
+    and the observation fields it was trained on (``obs_fields``; the nine base fields when absent).
     """
     from agents.numpy_actor import ActorFileError
 
@@ -95,4 +126,5 @@ def load_actor_policy(path: "str | Path", name: str | None = None) -> ActorPolic
     if actor.act_dim != 1:
         raise ActorFileError(f"actor file {path}: the actor has {actor.act_dim} outputs; expected 1 (one voltage "
                              "correction per inverter)")
-    return ActorPolicy(actor, name or path.stem, agent_id)
+    fields = checkpoint_fields(meta, f"actor file {path}")
+    return ActorPolicy(actor, name or path.stem, agent_id, fields)

@@ -28,9 +28,11 @@ def export_actor(checkpoint: "str | Path") -> Path:
     checkpoint = Path(checkpoint)
     meta = read_metadata(checkpoint)
     policy = load_checked(checkpoint, "numpy", sb3_load)  # UnsupportedActor when there is no numpy actor
-    return policy.actor.save(actor_file(checkpoint), {
-        "name": checkpoint.stem, "algo": meta["algo"], "agent_id": bool(meta.get("agent_id", True)),
-        "source": checkpoint.name, "source_sha256": file_sha256(checkpoint)})
+    info = {"name": checkpoint.stem, "algo": meta["algo"], "agent_id": bool(meta.get("agent_id", True)),
+            "source": checkpoint.name, "source_sha256": file_sha256(checkpoint)}
+    if "obs_fields" in meta:  # absent in the checkpoints trained on the nine base fields (and so in their files)
+        info["obs_fields"] = list(policy.obs_fields)
+    return policy.actor.save(actor_file(checkpoint), info)
 
 
 def shipped_checkpoints() -> list[Path]:

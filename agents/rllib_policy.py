@@ -2,7 +2,9 @@
 
 Only the trained RLModules are restored (``RLModule.from_checkpoint`` on the learner's module
 folders), so inference needs torch and ray installed but no Ray cluster or ``ray.init``. Actions
-are the deterministic forward pass (the mean of the Gaussian, clipped to [-1, 1]).
+are the deterministic forward pass (the mean of the Gaussian, clipped to [-1, 1]). The modules
+see the observation fields recorded in the checkpoint's ``mg_envs.json`` (``obs_fields``; the nine
+base fields when absent), selected by name.
 """
 
 from __future__ import annotations
@@ -15,8 +17,9 @@ from pathlib import Path
 
 import numpy as np
 
-from mg_envs.sim.observation import OBS_DIM
+from agents.actor_policy import checkpoint_fields
 from mg_envs.policy import PolicyContext
+from mg_envs.sim.observation import BASE_OBS_FIELDS, field_indices
 
 #: the folders inside an RLlib algorithm checkpoint that hold the trained RLModules
 MODULE_DIR = ("learner_group", "learner", "rl_module")
@@ -29,13 +32,16 @@ class RLlibPolicy:
     """A policy backed by RLlib PPO modules: one shared by every inverter, or one per inverter.
 
     Args:
-        modules: RLModule id -> torch RLModule (``forward_inference`` on {"obs": (B, 9)}).
+        modules: RLModule id -> torch RLModule (``forward_inference`` on {"obs": (B, len(obs_fields))}).
         agent_modules: agent name -> RLModule id, for the agents the checkpoint was trained on.
         name: the label in results tables.
+        obs_fields: the observation fields the modules were trained on (default: the nine base fields).
     """
 
-    def __init__(self, modules: dict, agent_modules: dict[str, str], name: str):
+    def __init__(self, modules: dict, agent_modules: dict[str, str], name: str, obs_fields=BASE_OBS_FIELDS):
         self.modules = modules
+        self.obs_fields = tuple(obs_fields)
+        self._cols = field_indices(self.obs_fields)
         self.agent_modules = dict(agent_modules)
         self.name = name
         self.shared = len(set(self.agent_modules.values())) == 1
@@ -48,8 +54,9 @@ class RLlibPolicy:
                              f"{sorted(self.agent_modules)} but this env's agents are {list(self.agents)}")
         for m, mod in self.modules.items():
             got = int(np.prod(mod.observation_space.shape))
-            if got != OBS_DIM:
-                raise ValueError(f"{self.name}: module {m!r} expects observations of size {got}, this env gives {OBS_DIM}")
+            if got != len(self.obs_fields):
+                raise ValueError(f"{self.name}: module {m!r} expects observations of size {got}, the checkpoint "
+                                 f"records {len(self.obs_fields)} fields {list(self.obs_fields)}")
         only = next(iter(self.modules))
         self._groups = ({only: list(range(len(self.agents)))} if self.shared else
                         {self.agent_modules[a]: [i] for i, a in enumerate(self.agents)})
@@ -63,9 +70,9 @@ class RLlibPolicy:
             return dist.sample().numpy()
 
     def act(self, observations):
-        """observations: agent -> (9,) float32; returns agent -> (1,) float32 in [-1, 1]."""
+        """observations: agent -> (OBS_DIM,) float32; returns agent -> (1,) float32 in [-1, 1]."""
         t0 = time.perf_counter()
-        obs = np.stack([observations[a] for a in self.agents]).astype(np.float32)
+        obs = np.stack([observations[a] for a in self.agents]).astype(np.float32)[:, self._cols]
         actions = np.empty((len(self.agents), 1), dtype=np.float32)
         for module_id, rows in self._groups.items():
             actions[rows] = self._forward(module_id, obs[rows]).reshape(len(rows), 1)
@@ -124,7 +131,8 @@ def load_policy(path) -> RLlibPolicy:
             module = RLModule.from_checkpoint(str(folder.resolve()))
         module.eval()
         modules[module_id] = module
-    return RLlibPolicy(modules, meta["modules"], str(meta.get("name", "rllib-ppo")))
+    return RLlibPolicy(modules, meta["modules"], str(meta.get("name", "rllib-ppo")),
+                       checkpoint_fields(meta, f"checkpoint folder {path}"))
 
 
 #: tells mg-eval that this loader takes checkpoint folders (RLlib checkpoints are folders)

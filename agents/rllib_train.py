@@ -23,6 +23,8 @@ from pathlib import Path
 
 import numpy as np
 
+from mg_envs.sim.observation import OBS_FIELDS
+
 ENV_NAME = "mg_envs_microgrid_v0"
 POLICY_MODES = ("shared", "per-inverter")
 SHARED_MODULE = "shared"
@@ -237,6 +239,7 @@ def train(args: RLlibTrainArgs, log=print) -> Path:
     name = f"rllib-ppo-{args.policies}-{args.preset}" + (f"-{Path(args.grid).stem}" if args.grid else "")
     meta = {"format": CHECKPOINT_FORMAT, "algo": "ppo", "name": name, "policies": args.policies,
             "modules": module_ids(agents, args.policies), "agents": agents, "ray": ray.__version__,
+            "obs_fields": list(OBS_FIELDS),
             "train": asdict(args), "history": history}
     (out / META_FILE).write_text(json.dumps(meta, indent=1))
     return out

@@ -20,9 +20,10 @@ from pathlib import Path
 
 import numpy as np
 
-from agents.actor_policy import ActorPolicy
+from agents.actor_policy import ActorPolicy, checkpoint_fields
 from agents.numpy_actor import NumpyActor, UnsupportedActor
 from mg_envs.errors import did_you_mean
+from mg_envs.sim.observation import BASE_OBS_FIELDS
 
 ALGOS = ("ppo", "sac", "td3")
 INFERENCE = ("auto", "numpy", "sb3")
@@ -37,6 +38,7 @@ class SB3Policy(ActorPolicy):
         agent_id: the model was trained with a one-hot inverter id after each observation.
         inference: ``"auto"`` (numpy when the actor is supported, else SB3's ``predict``),
             ``"numpy"`` (numpy, an error if the actor is not supported) or ``"sb3"``.
+        obs_fields: the observation fields the model was trained on (default: the nine base fields).
 
     Attributes:
         inference: the path in use, ``"numpy"`` or ``"sb3"`` (``unsupported_reason`` says why
@@ -45,7 +47,7 @@ class SB3Policy(ActorPolicy):
             forward pass serves every inverter, so there is no per-inverter time.
     """
 
-    def __init__(self, model, name: str, agent_id: bool, inference: str = "auto"):
+    def __init__(self, model, name: str, agent_id: bool, inference: str = "auto", obs_fields=BASE_OBS_FIELDS):
         if inference not in INFERENCE:
             raise ValueError(f"inference={inference!r}{did_you_mean(str(inference), INFERENCE)}; "
                              f"expected one of {INFERENCE}")
@@ -59,7 +61,7 @@ class SB3Policy(ActorPolicy):
                     raise UnsupportedActor(f"{name}: no numpy inference for this model: {exc}; "
                                            "use inference='sb3'") from None
                 reason = str(exc)
-        super().__init__(actor, name, agent_id)
+        super().__init__(actor, name, agent_id, obs_fields)
         self.model = model
         self.unsupported_reason = reason
         self.inference = "sb3" if self.actor is None else "numpy"
@@ -101,4 +103,5 @@ def load_policy(path, inference: str = "auto") -> SB3Policy:
     model = cls.load(str(path), device="cpu")
     # named by its file, never by the name it was trained under (a copy of a shipped checkpoint
     # must not take the shipped name)
-    return SB3Policy(model, path.stem, bool(meta.get("agent_id", True)), inference)
+    return SB3Policy(model, path.stem, bool(meta.get("agent_id", True)), inference,
+                     checkpoint_fields(meta, f"checkpoint {path}"))

@@ -44,6 +44,8 @@ import zipfile
 from dataclasses import asdict, dataclass, field, fields, replace
 from pathlib import Path
 
+from mg_envs.sim.observation import OBS_FIELDS
+
 ALGOS = ("ppo", "sac", "td3")
 CRITICS = ("shared", "central")
 TRAINERS = ("auto", "lean", "sb3")
@@ -377,7 +379,7 @@ def train(args: TrainArgs, progress: bool = True) -> Path:
     out.parent.mkdir(parents=True, exist_ok=True)
     (deployable_actor(model, args) if args.critic == "central" else model).save(str(out))
     meta = {"algo": args.algo, "name": out.stem, "settings": args.settings_tag, "agent_id": True,
-            "critic": args.critic, "global_state": args.critic == "central",
+            "critic": args.critic, "global_state": args.critic == "central", "obs_fields": list(OBS_FIELDS),
             "train": asdict(replace(args, out=str(out.name)))}
     with zipfile.ZipFile(out, "a") as zf:
         zf.writestr("mg_envs.json", json.dumps(meta))

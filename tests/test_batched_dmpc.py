@@ -35,6 +35,7 @@ from mg_envs.microgrid_v0 import parallel_env
 from mg_envs.policy import make_context, rollout
 from mg_envs.scenarios import load_scenario
 from mg_envs.envs.vector_env import MicrogridVectorEnv
+from mg_envs.sim.observation import OBS_DIM, OBS_FIELDS
 
 ACTION_ATOL = 1e-5
 
@@ -379,7 +380,7 @@ def test_a_non_finite_observation_is_counted_for_its_row_and_inverter_and_holds_
     for _ in range(20):
         last = policy.act_batch(obs)
         obs, *_ = env.step(last)
-    bad = obs.reshape(3, 5, 9).copy()
+    bad = obs.reshape(3, 5, OBS_DIM).copy()
     bad[1, 2, 0] = np.nan
     held = policy.act_batch(bad)
     assert held[1, 2] == last[1, 2] and abs(last[1, 2]) > 0.01
@@ -450,9 +451,9 @@ def test_tripped_inverters_are_not_computed_and_act_zero():
     obs, _ = env.reset(seed=0)
     policy = batched_koopman_dmpc_policy()
     policy.reset(make_context(env))
-    o = obs.reshape(1, 5, 9).copy()
+    o = obs.reshape(1, 5, OBS_DIM).copy()
     o[0, 3] = 0.0
-    o[0, 3, 8] = -1.0
+    o[0, 3, OBS_FIELDS.index("degree")] = -1.0
     act = policy.act_batch(o)
     assert act[0, 3] == 0.0 and policy.last_status[0, 3] == OFF and policy.n_failures.sum() == 0
     assert policy.status_names()[0, 3] == "off"
@@ -463,12 +464,12 @@ def test_bad_arguments_name_what_is_wrong():
     env.reset(seed=0)
     policy = batched_koopman_dmpc_policy()
     with pytest.raises(RuntimeError, match=r"call reset\(context, n_envs\) before act_batch"):
-        policy.act_batch(np.zeros((1, 45), np.float32))
+        policy.act_batch(np.zeros((1, 5 * OBS_DIM), np.float32))
     with pytest.raises(ValueError, match=r"expected n_envs as an integer >= 1 but found 0"):
         policy.reset(make_context(env), n_envs=0)
     policy.reset(make_context(env), n_envs=2)
-    with pytest.raises(ValueError, match=r"expected observations of shape \(2, 5, 9\) or \(2, 45\) but found \(3, 45\)"):
-        policy.act_batch(np.zeros((3, 45), np.float32))
+    with pytest.raises(ValueError, match=rf"expected observations of shape \(2, 5, {OBS_DIM}\) or \(2, {5 * OBS_DIM}\) but found \(3, {5 * OBS_DIM}\)"):
+        policy.act_batch(np.zeros((3, 5 * OBS_DIM), np.float32))
     with pytest.raises(ValueError, match=r"act\(\) on an observation dict needs reset\(context, n_envs=1\)"):
         policy.act({})
     with pytest.raises(ValueError, match=r"formulation='ofset_free'.*did you mean 'offset_free'"):

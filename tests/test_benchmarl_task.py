@@ -21,6 +21,7 @@ from benchmarl.models.mlp import MlpConfig  # noqa: E402
 
 from agents.benchmarl_task import MicrogridTask, MicrogridTaskClass  # noqa: E402
 from agents.torchrl_env import MicrogridTorchRLEnv  # noqa: E402
+from mg_envs.sim.observation import OBS_DIM  # noqa: E402
 
 ROWS, FRAMES = 4, 200  # rows of the batched env, frames (row-steps) per iteration
 
@@ -61,7 +62,7 @@ def test_an_algorithm_trains_and_evaluates_on_the_batched_env(tmp_path, algorith
     n = base.n_agents
     assert exp.group_map == {"agents": [f"inverter_{i}" for i in range(1, n + 1)]}
     assert list(exp.observation_spec["agents"].keys()) == ["observation"]  # the trip mask is no policy input
-    assert exp.state_spec["state"].shape == (n * 9,)
+    assert exp.state_spec["state"].shape == (n * OBS_DIM,)
     before = [p.detach().clone() for p in exp.policy.parameters()]
     exp.run()
     assert exp.n_iters_performed == 2 and exp.total_frames == 2 * FRAMES

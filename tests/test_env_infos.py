@@ -17,6 +17,7 @@ import mg_envs  # noqa: F401 - registers the envs
 from mg_envs import microgrid_v0
 from mg_envs.envs.gym_env import MicrogridEnv
 from mg_envs.envs.vector_env import MicrogridVectorEnv
+from mg_envs.sim.observation import OBS_DIM
 
 ENV_ID = "mg_envs/Microgrid-v0"
 REPO = Path(__file__).resolve().parents[1]
@@ -133,7 +134,7 @@ def test_sync_vector_env_reaches_the_text_through_call():
 def test_state_is_in_state_space_on_every_step(kwargs):
     env = microgrid_v0.parallel_env(**kwargs)
     n = len(env.possible_agents)
-    assert env.state_space.shape == (9 * n,) and env.state_space.dtype == np.float32
+    assert env.state_space.shape == (OBS_DIM * n,) and env.state_space.dtype == np.float32
     rng = np.random.default_rng(0)
     env.reset(seed=0)
     states = [env.state()]

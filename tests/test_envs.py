@@ -24,6 +24,7 @@ from mg_envs.sim.core import MicrogridCore
 from mg_envs.envs.gym_env import MicrogridEnv
 from mg_envs.grids.network import laplacian
 from mg_envs.envs.vector_env import MicrogridVectorEnv
+from mg_envs.sim.observation import OBS_DIM
 
 ENV_ID = "mg_envs/Microgrid-v0"
 REPO = Path(__file__).resolve().parents[1]
@@ -91,12 +92,12 @@ def test_gym_make_and_make_vec():
     env = gym.make(ENV_ID, preset="stressed")
     assert isinstance(env.unwrapped, MicrogridEnv)
     assert env.unwrapped.core.preset.name == "stressed"
-    assert env.action_space.shape == (5,) and env.observation_space.shape == (45,)
+    assert env.action_space.shape == (5,) and env.observation_space.shape == (5 * OBS_DIM,)
     vec = gym.make_vec(ENV_ID, num_envs=3, preset="stressed")
     assert type(vec) is MicrogridVectorEnv
     assert vec.num_envs == 3 and vec.core.preset.name == "stressed"
     obs, _ = vec.reset(seed=0)
-    assert obs.shape == (3, 45)
+    assert obs.shape == (3, 5 * OBS_DIM)
 
 
 def test_pettingzoo_make():
@@ -119,7 +120,7 @@ def test_module_colon_id_imports_the_package_in_a_fresh_interpreter():
     )
     out = run_python(code)
     assert out.returncode == 0, out.stderr
-    assert out.stdout.split() == ["MicrogridEnv", "(45,)"]
+    assert out.stdout.split() == ["MicrogridEnv", f"({5 * OBS_DIM},)"]
 
 
 def test_import_and_stepping_stays_light():

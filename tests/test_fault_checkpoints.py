@@ -18,6 +18,7 @@ pytest.importorskip("stable_baselines3")
 from mg_envs.evaluation.policies import RunSpec, resolve_policy  # noqa: E402
 from mg_envs.policy import rollout  # noqa: E402
 from mg_envs.scenarios import load_scenario  # noqa: E402
+from mg_envs.sim.observation import BASE_OBS_FIELDS, OBS_DIM, select_fields  # noqa: E402
 
 CASES = [("ppo-shared-faults-paper", "paper", "faults/packet_drop"),
          ("ppo-shared-faults-stressed", "stressed", "faults/trip")]
@@ -49,14 +50,15 @@ def test_a_fault_trained_checkpoint_acts_as_its_network_says_on_a_fault_episode(
     rec = Recorder(policy)
     traj = rollout(rec, scenario=scenario, preset=preset, seed=0)
     assert traj.failure is None and np.isfinite(traj.v).all() and np.isfinite(traj.rewards).all()
-    obs, actions = np.array(rec.observations), np.array(rec.actions)[..., 0]  # (T, 5, 9), (T, 5)
-    assert obs.shape == (traj.actions.shape[0], 5, 9)
+    obs, actions = np.array(rec.observations), np.array(rec.actions)[..., 0]  # (T, 5, OBS_DIM), (T, 5)
+    assert obs.shape == (traj.actions.shape[0], 5, OBS_DIM)
+    obs = select_fields(obs, BASE_OBS_FIELDS)  # the fields the checkpoint was trained on
     np.testing.assert_array_equal(actions, traj.actions.astype(np.float32))  # what reached the env's log
     ids = np.eye(5, dtype=np.float32)
     torch_actions = np.stack([policy.model.predict(np.concatenate([o, ids], axis=1), deterministic=True)[0][:, 0]
                               for o in obs])
     np.testing.assert_allclose(actions, torch_actions, rtol=0, atol=1e-6)
-    live = obs[..., 8] >= 0  # a tripped inverter's action is the network's too, but the env ignores it
+    live = obs[..., BASE_OBS_FIELDS.index("degree")] >= 0  # a tripped inverter's action is the network's too, but the env ignores it
     assert np.count_nonzero(actions[live]) == actions[live].size and np.abs(actions[live]).max() > 0.01  # it acts
     assert len({tuple(np.round(a, 6)) for a in actions}) > 10  # and its actions move with what it observes
 
@@ -72,7 +74,7 @@ def test_a_fault_trained_checkpoint_asks_for_more_input_when_every_voltage_is_lo
     every inverter's action is at least 0.02 (0.34 V) higher."""
     policy = resolve_policy(name).make(RunSpec(load_scenario("load_step"), preset, 0))
     ids = np.eye(5, dtype=np.float32)
-    probe = np.zeros((2, 5, 9), dtype=np.float32)
+    probe = np.zeros((2, 5, len(BASE_OBS_FIELDS)), dtype=np.float32)
     probe[:, :, 8] = np.array([2, 2, 3, 2, 1]) / 4  # the normalised degrees on L1
     probe[1, :, 0] = probe[1, :, 5] = -1.0
     at_ref, low = (policy.model.predict(np.concatenate([o, ids], axis=1), deterministic=True)[0][:, 0] for o in probe)

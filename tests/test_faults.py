@@ -16,6 +16,10 @@ from mg_envs.grids.network import admittance_matrix, load_admittances
 from mg_envs.policy import DistributedPolicy, rollout
 from mg_envs.scenarios import scenario_path
 from mg_envs.envs.vector_env import MicrogridVectorEnv
+from mg_envs.sim.observation import ALIVE, OBS_DIM, OBS_FIELDS
+from mg_envs.errors import ActionError
+
+DEGREE = OBS_FIELDS.index("degree")
 
 FAULTS = ["faults/link_loss", "faults/packet_drop", "faults/comm_delay", "faults/noise",
           "faults/measurement_delay", "faults/trip", "faults/no_spanning_tree", "faults/random_train",
@@ -153,7 +157,7 @@ def test_a_trip_removes_the_source_and_a_reconnection_restores_it():
         # power balance: what the four sources inject is what the lines and loads take
         assert core.p[0, others].sum() == pytest.approx(np.vdot(i_bus, v).real, rel=1e-9)
     obs = core.observations()[0]
-    assert obs[1, 8] != -1.0
+    assert obs[1, DEGREE] != -1.0 and obs[1, ALIVE] == 1.0
 
 
 def test_a_tripped_inverters_action_is_ignored_and_its_observation_flagged():
@@ -162,13 +166,15 @@ def test_a_tripped_inverters_action_is_ignored_and_its_observation_flagged():
     for _ in range(35):
         obs, *_, info = env.step(np.ones(5) * 0.5)
     assert info["u"][1] == 0.0 and info["u"][0] == pytest.approx(0.5 * env.core.u_max[0])
-    row = obs.reshape(5, 9)[1]
-    assert row[8] == -1.0 and not row[:8].any()
+    row = obs.reshape(5, OBS_DIM)[1]
+    assert row[DEGREE] == -1.0 and row[ALIVE] == 0.0 and not row[:DEGREE].any()
+    assert not info["alive"][1] and info["alive"][[0, 2, 3, 4]].all()
     assert env.fault_status()["tripped"] == ["inverter_2"]
 
 
-def test_the_pettingzoo_life_cycle_of_a_trip_and_a_reconnection():
-    env = microgrid_v0.parallel_env(scenario="faults/trip")
+def test_the_renamed_pettingzoo_life_cycle_of_a_trip_and_a_reconnection():
+    """agent_names="renamed": the tripped agent is terminated and leaves; it comes back as a new agent."""
+    env = microgrid_v0.parallel_env(scenario="faults/trip", agent_names="renamed")
     assert env.possible_agents[-1] == "inverter_2.r1" and len(env.possible_agents) == 6
     obs, _ = env.reset(seed=0)
     for k in range(100):
@@ -181,8 +187,95 @@ def test_the_pettingzoo_life_cycle_of_a_trip_and_a_reconnection():
         if k == 70:
             assert "inverter_2.r1" in env.agents and "inverter_2.r1" in obs and not term["inverter_2.r1"]
     assert env.agents == [] and all(trunc[a] for a in obs)
+    parallel_api_test(microgrid_v0.parallel_env(scenario="faults/trip", agent_names="renamed"), num_cycles=120)
+    api_test(microgrid_v0.env(scenario="faults/trip", agent_names="renamed"), num_cycles=120)
+
+
+def _trip_window(name: str) -> tuple[float, float]:
+    """(trip time, reconnection time) of inverter_2 in the shipped scenario file ``name``."""
+    events = json.loads(scenario_path(name).read_text())["events"]
+    (t_trip,) = [e["t_s"] for e in events if e["kind"] == "trip" and e["inverters"] == [2]]
+    (t_back,) = [e["t_s"] for e in events if e["kind"] == "reconnect" and e["inverters"] == [2]]
+    return t_trip, t_back
+
+
+def test_fixed_names_keep_every_agent_through_a_trip():
+    """The default: the same five agents at every step, inverter_2 flagged (obs, infos, state)
+    while out, reward 0, never terminated, and back under its own name."""
+    t_trip, t_back = _trip_window("faults/trip")
+    env = microgrid_v0.parallel_env(scenario="faults/trip")
+    names = [f"inverter_{i}" for i in range(1, 6)]
+    assert env.possible_agents == names and env.agent_names == "fixed"
+    assert env.observation_fields == OBS_FIELDS and env.observation_fields[ALIVE] == "alive"
+    obs, infos = env.reset(seed=0)
+    assert obs["inverter_2"][ALIVE] == 1.0 and infos["inverter_2"]["alive"] is True
+    out_steps = []
+    for k in range(100):
+        assert env.agents == names
+        seen_alive = bool(obs["inverter_2"][ALIVE])  # what the agent acts on
+        obs, rew, term, trunc, infos = env.step({a: np.full(1, 0.2, np.float32) for a in env.agents})
+        out = t_trip <= k * env.core.dt < t_back  # the configuration in force during step k
+        out_steps += [k] if out else []
+        assert list(obs) == list(rew) == list(term) == list(infos) == names
+        assert obs["inverter_2"][ALIVE] == (0.0 if out else 1.0)
+        assert infos["inverter_2"]["alive"] is (not out)
+        assert all(obs[a][ALIVE] == 1.0 and infos[a]["alive"] for a in names if a != "inverter_2")
+        np.testing.assert_array_equal(env.state()[ALIVE::OBS_DIM], [1.0, 0.0 if out else 1.0, 1.0, 1.0, 1.0])
+        assert (rew["inverter_2"] == 0.0) is out and rew["inverter_1"] < 0.0
+        if out:
+            assert obs["inverter_2"][DEGREE] == -1.0
+        # an action given on an observation with alive = 0 is ignored (u = 0 V)
+        assert (infos["inverter_2"]["u"] == 0.0) is (not seen_alive)
+        assert not any(term.values())
+        assert all(trunc.values()) is (k == 99)
+    assert out_steps == list(range(30, 70))  # t = 3 s to 7 s at T_s = 0.1 s
+    assert env.agents == []
     parallel_api_test(microgrid_v0.parallel_env(scenario="faults/trip"), num_cycles=120)
     api_test(microgrid_v0.env(scenario="faults/trip"), num_cycles=120)
+
+
+def test_an_action_while_tripped_changes_nothing():
+    """Two runs whose actions differ only in inverter_2's while it is out (its observation has
+    alive = 0; values in and outside [-1, 1]) give bit-identical observations, rewards and infos;
+    the same difference while it is connected changes the run (the comparison can fail)."""
+    def run_with(other, while_out=True):
+        env = microgrid_v0.parallel_env(scenario="faults/trip")
+        obs, _ = env.reset(seed=0)
+        rows = []
+        for k in range(100):
+            acts = {a: np.full(1, 0.1 * i, np.float32) for i, a in enumerate(env.agents)}
+            if bool(obs["inverter_2"][ALIVE] == 0.0) == while_out:
+                acts["inverter_2"] = np.full(1, other, np.float32)
+            obs, rew, _, _, infos = env.step(acts)
+            rows.append((np.stack(list(obs.values())), list(rew.values()),
+                         [(i["clip_count"], i["clipped"], i["u"], i["v"]) for i in infos.values()]))
+        return rows
+
+    def same(a, b):
+        return all(np.array_equal(x[0], y[0]) and x[1] == y[1] and x[2] == y[2] for x, y in zip(a, b))
+
+    base = run_with(0.1)
+    assert same(base, run_with(-0.9)) and same(base, run_with(7.5))
+    assert not same(base, run_with(-0.9, while_out=False))
+
+
+def test_a_tripped_agents_action_is_still_checked():
+    env = microgrid_v0.parallel_env(scenario="faults/trip")
+    env.reset(seed=0)
+    acts = {a: np.zeros(1, np.float32) for a in env.agents}
+    for _ in range(35):
+        env.step(acts)
+    assert env.fault_status()["tripped"] == ["inverter_2"]
+    with pytest.raises(ActionError, match="inverter_2"):
+        env.step({**acts, "inverter_2": np.full(1, np.nan, np.float32)})
+    with pytest.raises(ActionError, match="missing action for agent 'inverter_2'"):
+        env.step({a: v for a, v in acts.items() if a != "inverter_2"})
+
+
+def test_agent_names_is_checked():
+    with pytest.raises(ValueError, match=r"agent_names='renamd'.*did you mean 'renamed'.*expected one of \('fixed', 'renamed'\)"):
+        microgrid_v0.parallel_env(scenario="faults/trip", agent_names="renamd")
+    assert microgrid_v0.env(agent_names="renamed").unwrapped.agent_names == "renamed"
 
 
 def test_a_trip_on_the_sparse_network_is_refused():
@@ -220,7 +313,7 @@ def test_a_graph_without_spanning_tree_runs_and_is_reported():
     assert env.fault_status()["spanning_tree"] is False
     o, *_ = env.step(np.zeros(5))
     assert np.isfinite(o).all()
-    assert o.reshape(5, 9)[4, 8] == 0.0  # inverter 5 has no neighbours
+    assert o.reshape(5, OBS_DIM)[4, DEGREE] == 0.0  # inverter 5 has no neighbours
     ok = MicrogridEnv(scenario="load_step")
     ok.reset(seed=0)
     assert ok.fault_status()["spanning_tree"] is True

@@ -23,6 +23,7 @@ from baselines.observables import get_observables
 from baselines.qp import CondensedMpcQp, QpResult
 from mg_envs.microgrid_v0 import parallel_env
 from mg_envs.policy import DistributedPolicy, make_context, rollout
+from mg_envs.sim.observation import OBS_DIM
 
 SCENARIOS = ("load_step", "line_switch", "comm_change")
 #: Worst |V - V_ref| / V_ref allowed 5 s after the event (t = 10 s).
@@ -150,7 +151,7 @@ def test_each_local_controller_receives_only_its_own_observation():
         assert len(received[i]) == 10
         for step, o in enumerate(received[i]):
             assert np.array_equal(o, sent[step][agent])
-            assert o.shape == (9,)
+            assert o.shape == (OBS_DIM,)
 
 
 # --- the lean cycle against a plain reference -----------------------------------------------------

@@ -1,7 +1,9 @@
 """Trajectories stay bit-identical: a hash of every shipped grid and scenario, recorded once.
 
 Each case runs a fixed action sequence (drawn from its own seeded generator) through the env
-and hashes the exact float64 bytes of the state, observation and reward at every step. A change
+and hashes the exact float64 bytes of the state, observation and reward at every step. The
+observation enters by its base fields, selected by name (``BASE_OBS_FIELDS``): fields appended
+later (``alive``, ...) do not move the hash; their values are pinned by their own tests. A change
 of layout, of a kernel's code or of the order of a floating-point sum shows up here; a change of
 the physics that is meant (a new model switched on for a grid) is recorded again with
 
@@ -52,6 +54,7 @@ def _case_id(case) -> str:
 def trajectory_hash(grid: str, scenario: str, preset: str, physics: str, n_envs: int) -> str:
     """sha256 of the exact bytes of (state, observation, reward) over STEPS steps of the core."""
     from mg_envs.sim.core import MicrogridCore
+    from mg_envs.sim.observation import BASE_OBS_FIELDS, select_fields
 
     kw = {} if preset == "default" else {"preset": preset}
     core = MicrogridCore(n_envs, scenario=scenario, grid=grid, physics=physics, **kw)
@@ -62,7 +65,7 @@ def trajectory_hash(grid: str, scenario: str, preset: str, physics: str, n_envs:
         a = 0.4 * rng.uniform(-1.0, 1.0, size=(n_envs, core.n_inv))
         rew, term, trunc, _, _ = core.step(a)
         for arr in (core.v, core.omega, core.p, core.q, core.zr, core.zi, np.asarray(rew, dtype=np.float64),
-                    np.asarray(core.observations(), dtype=np.float64)):
+                    np.asarray(select_fields(core.observations(), BASE_OBS_FIELDS), dtype=np.float64)):
             h.update(np.ascontiguousarray(arr, dtype=np.float64).tobytes())
         done = np.flatnonzero(np.asarray(term) | np.asarray(trunc))
         if done.size:
@@ -80,6 +83,33 @@ def test_the_trajectory_is_bit_identical_to_the_recorded_one(case, recorded):
     key = _case_id(case)
     assert key in recorded, f"{key} has no recorded hash: run python tests/test_trajectory_hashes.py --write"
     assert trajectory_hash(*case) == recorded[key]
+
+
+def test_the_alive_field_follows_the_trip_and_reconnection_times_of_the_scenario_file():
+    """``alive`` (appended after the base fields, so outside the hash) is 1 before the trip, 0
+    while the inverter is out and 1 after its reconnection, at the times faults/trip gives; the
+    other inverters stay 1. The observation after step k shows the configuration of step k."""
+    from mg_envs.scenarios import scenario_path
+    from mg_envs.sim.core import MicrogridCore
+    from mg_envs.sim.observation import ALIVE
+
+    events = json.loads(scenario_path("faults/trip").read_text())["events"]
+    (t_trip,) = [e["t_s"] for e in events if e["kind"] == "trip"]
+    (t_back,) = [e["t_s"] for e in events if e["kind"] == "reconnect"]
+    (who,) = {i - 1 for e in events if e["kind"] in ("trip", "reconnect") for i in e["inverters"]}
+    core = MicrogridCore(1, scenario="faults/trip")
+    core.reset_rows([0], [11])
+    alive = [core.observations()[0, :, ALIVE].copy()]
+    rng = np.random.default_rng(2024)
+    for _ in range(core.max_cycles):
+        core.step(0.4 * rng.uniform(-1.0, 1.0, size=(1, core.n_inv)))
+        alive.append(core.observations()[0, :, ALIVE].copy())
+    alive = np.array(alive)  # (1 + steps, n_inv): at reset, then after each step
+    t_start = np.arange(alive.shape[0] - 1) * core.dt  # start of the step each row ends
+    expected = np.ones_like(alive)
+    expected[1:, who] = np.where((t_start >= t_trip - 1e-9) & (t_start < t_back - 1e-9), 0.0, 1.0)
+    np.testing.assert_array_equal(alive, expected)
+    assert expected[:, who].sum() == alive.shape[0] - round((t_back - t_trip) / core.dt)  # 40 steps out
 
 
 def test_the_hash_sees_a_change_in_the_last_bit():

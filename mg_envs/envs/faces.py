@@ -54,16 +54,24 @@ def agent_action_space() -> spaces.Box:
 
 
 def state_space(n_inv: int) -> spaces.Box:
-    """The space of ``state()``: every agent's observation, concatenated, (9 N,) float32."""
+    """The space of ``state()``: every agent's observation, concatenated, (OBS_DIM N,) float32."""
     return spaces.Box(-OBS_CLIP, OBS_CLIP, (n_inv * OBS_DIM,), np.float32)
 
 
 #: Per-agent info keys and their types (the same on every reset and step, so RL libraries can
-#: stack them): the physical signals of the inverter (float, SI units), the clipping flags and
+#: stack them): the physical signals of the inverter (float, SI units), the clipping flags,
 #: three flags/counts whose text lives in the env's ``last_events()``, ``failure_reason()`` and
-#: ``dropped_buses()``.
+#: ``dropped_buses()``, and ``alive`` (False while the inverter is tripped).
 INFO_KEYS = {"v": float, "p": float, "q": float, "omega": float, "u": float, "t": float,
-             "clipped": bool, "clip_count": int, "event_fired": bool, "failed": bool, "n_dropped_buses": int}
+             "clipped": bool, "clip_count": int, "event_fired": bool, "failed": bool, "n_dropped_buses": int,
+             "alive": bool}
+
+
+def alive_rows(core: MicrogridCore) -> np.ndarray:
+    """(n_envs, n_inv) bool: True where the inverter is connected (all True without faults)."""
+    if core.faults is None:
+        return np.ones((core.n_envs, core.n_inv), dtype=bool)
+    return ~core.faults.tripped
 
 
 def agent_infos(core: MicrogridCore, r: int, events, clipped) -> list[dict]:
@@ -79,16 +87,18 @@ def agent_infos(core: MicrogridCore, r: int, events, clipped) -> list[dict]:
     fired = bool(events)
     failed = core.failure[r] is not None
     n_dropped = len(core.dropped[r])
+    alive = [True] * core.n_inv if core.faults is None else (~core.faults.tripped[r]).tolist()
     return [
         {"v": v[i], "p": p[i], "q": q[i], "omega": om[i], "u": u[i], "t": t, "clipped": flags[i],
-         "clip_count": counts[i], "event_fired": fired, "failed": failed, "n_dropped_buses": n_dropped}
+         "clip_count": counts[i], "event_fired": fired, "failed": failed, "n_dropped_buses": n_dropped,
+         "alive": alive[i]}
         for i in range(core.n_inv)
     ]
 
 
 def row_info(core: MicrogridCore, r: int, events, clipped) -> dict:
     """The physical signals of row ``r`` as arrays over inverters (Gymnasium face): the keys of
-    :data:`INFO_KEYS`, ``v`` ... ``u``, ``clipped`` and ``clip_count`` as (n_inv,) arrays."""
+    :data:`INFO_KEYS`, ``v`` ... ``u``, ``clipped``, ``clip_count`` and ``alive`` as (n_inv,) arrays."""
     return {
         "v": core.v[r].copy(),
         "p": core.p[r].copy(),
@@ -101,4 +111,5 @@ def row_info(core: MicrogridCore, r: int, events, clipped) -> dict:
         "event_fired": bool(events),
         "failed": core.failure[r] is not None,
         "n_dropped_buses": len(core.dropped[r]),
+        "alive": alive_rows(core)[r].copy(),
     }

@@ -7,7 +7,8 @@ Action space:
     ``Box(-1, 1, (N,), float32)``: one normalised secondary input per inverter (u = u_max * a).
 
 Observation space:
-    ``Box(-100, 100, (9 N,), float32)``: the agents' observations concatenated in agent order.
+    ``Box(-100, 100, (10 N,), float32)``: the agents' observations concatenated in agent order
+    (``observation_fields`` names the fields of each; entries ``ALIVE::OBS_DIM`` are the alive mask).
 
 Reward:
     The sum over inverters of the per-agent reward of :mod:`mg_envs.microgrid_v0`.
@@ -18,8 +19,8 @@ Termination and truncation, arguments:
     have n steps also beyond the scenario's duration.
 
 Infos:
-    ``v`` (V), ``p`` (W), ``q`` (var), ``omega`` (rad/s), ``u`` (V), ``clipped`` (bool) and
-    ``clip_count`` (int) as (N,) arrays over inverters; ``t`` (s), ``event_fired``, ``failed``
+    ``v`` (V), ``p`` (W), ``q`` (var), ``omega`` (rad/s), ``u`` (V), ``clipped`` (bool),
+    ``clip_count`` (int) and ``alive`` (bool, False while tripped) as (N,) arrays over inverters; ``t`` (s), ``event_fired``, ``failed``
     (bool) and ``n_dropped_buses`` (int) scalars, on every reset and step. The text lives in
     ``last_events()``, ``failure_reason()`` and ``dropped_buses()`` (in ``gym.make_vec``'s
     sync/async modes: ``envs.call("failure_reason")``).
@@ -41,7 +42,7 @@ from mg_envs.envs.faces import RENDER_MODES, check_keywords, check_render_mode, 
 from mg_envs.sim.actions import check_seed, joint_actions
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.sim.fault_channel import fault_status
-from mg_envs.sim.observation import OBS_CLIP, OBS_DIM
+from mg_envs.sim.observation import OBS_CLIP, OBS_DIM, OBS_FIELDS
 from mg_envs.envs.render import ansi_table, rgb_plot
 
 
@@ -94,6 +95,8 @@ class MicrogridEnv(gym.Env):
         self.action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)
         self.agents = self.core.agents
         self.obs_spec = self.core.obs_spec
+        #: the names of each agent's observation fields, in order
+        self.observation_fields = OBS_FIELDS
         self._history: list[tuple[float, np.ndarray]] = []
         self._last_events: list[str] = []
 
@@ -149,7 +152,7 @@ class MicrogridEnv(gym.Env):
         """Trips, lost links, packet drop probability, delays, noise stds and ``spanning_tree``.
 
         Fixed shapes: a tripped inverter's action is ignored and its observation is all zeros
-        but ``degree = -1`` (:mod:`mg_envs.sim.fault_channel`)."""
+        but ``degree = -1``, ``alive = 0`` (:mod:`mg_envs.sim.fault_channel`)."""
         return fault_status(self.core, 0)
 
     def dropped_buses(self) -> list[int]:

@@ -9,6 +9,8 @@ Description:
 
 Agents:
     ``inverter_1`` ... ``inverter_N`` (N = 5 on the paper's grid), in the paper's numbering.
+    ``possible_agents`` and ``agents`` are these N names for the whole episode, trips included
+    (``agent_names="fixed"``, the default; see Faults below).
 
 Action space (per agent):
     ``Box(-1, 1, (1,), float32)``; u_i = u_max * a_i with u_max = 0.1 V_ref (about 17 V).
@@ -18,9 +20,12 @@ Action space (per agent):
     The AEC form (:func:`env`) checks each action at ``env.step(action)``.
 
 Observation space (per agent):
-    ``Box(-100, 100, (9,), float32)``: v_dev, p, q, omega, u_last, v_nbr_dev, consensus_err,
-    q_share_err, degree (table with units and scales in :mod:`mg_envs.sim.observation` and
-    docs/env_api.md). ``env.obs_spec.decode(obs)`` returns physical quantities.
+    ``Box(-100, 100, (10,), float32)``: v_dev, p, q, omega, u_last, v_nbr_dev, consensus_err,
+    q_share_err, degree, alive (table with units and scales in :mod:`mg_envs.sim.observation` and
+    docs/env_api.md; ``env.observation_fields`` names them in order, new fields are appended).
+    ``env.obs_spec.decode(obs)`` returns physical quantities. ``observation_spaces`` and
+    ``action_spaces`` are the dicts {agent: space} of PettingZoo's convention, the same objects
+    as ``observation_space(agent)`` and ``action_space(agent)``.
 
 Reward (per agent):
     -(Q (V_i - V_ref)^2 + R (u_i - u_i,prev)^2 + S ((L V)_i)^2) / 2.88 V^2, minus 10 while V_i is
@@ -34,27 +39,38 @@ Termination and truncation:
 Infos (per agent, the same keys and types on every reset and step):
     ``v`` (V), ``p`` (W), ``q`` (var), ``omega`` (rad/s), ``u`` (V), ``t`` (s) floats;
     ``clipped`` bool, ``clip_count`` int; ``event_fired`` bool, ``failed`` bool,
-    ``n_dropped_buses`` int. The text behind the last three comes from the env:
+    ``n_dropped_buses`` int; ``alive`` bool (False while the inverter is tripped). The text behind
+    ``event_fired``, ``failed`` and ``n_dropped_buses`` comes from the env:
     ``last_events()`` (labels), ``failure_reason()`` (str or None), ``dropped_buses()``.
 
 State:
     ``state()`` is every agent's observation concatenated, in ``state_space`` =
-    ``Box(-100, 100, (9 N,), float32)``.
+    ``Box(-100, 100, (10 N,), float32)``; its entries ``ALIVE::OBS_DIM`` (9, 19, ...) are the
+    fixed-size alive mask of the N inverters.
 
 Arguments:
     scenario, preset, physics, grid, max_cycles (or its synonym max_episode_steps),
     reward_weights, u_max_frac, max_substep_s ("auto": from the grid's stiffness), backend,
     network ("auto": the sparse factored network from 10 inverters on),
-    render_mode (see :class:`mg_envs.sim.core.MicrogridCore`). Unknown keywords are an error.
+    render_mode (see :class:`mg_envs.sim.core.MicrogridCore`); agent_names (``"fixed"``, the
+    default, or ``"renamed"``; see Faults). Unknown keywords are an error.
 
 Faults (scenarios with a ``faults`` block or fault events, :mod:`mg_envs.scenarios.faults`):
-    A tripped inverter's agent is terminated (``terminations[agent] = True``) and leaves
-    ``env.agents``. A reconnection starts a new life under a new name: ``inverter_2`` trips,
-    ``inverter_2.r1`` enters ``env.agents`` at the step of the reconnection (it is in that
-    step's dicts, not terminated), ``inverter_2.r2`` after a second reconnection. The lives a
-    scenario can need are in ``possible_agents``; ``live_names()`` gives the current name of
-    every inverter. ``fault_status()`` reports trips, lost links, drop probability, delays,
-    noise and whether the communication graph has a spanning tree.
+    ``agent_names="fixed"`` (default): a tripped inverter stays in ``env.agents`` under its
+    name, neither terminated nor truncated (it comes back); while it is out its observation is
+    all zeros but ``degree = -1`` and ``alive = 0``, ``infos[agent]["alive"]`` is False, its
+    reward is 0 and its action is ignored (still checked as every action: a NaN is an error;
+    a value outside [-1, 1] is not counted as clipped). At the reconnection ``alive`` is 1 again,
+    under the same name. So ``len(env.agents)`` is N at every step, as RL libraries that batch
+    agents (TorchRL, SuperSuit, Tianshou, skrl, RLlib) expect.
+    ``agent_names="renamed"``: a tripped inverter's agent is terminated
+    (``terminations[agent] = True``) and leaves ``env.agents``. A reconnection starts a new life
+    under a new name: ``inverter_2`` trips, ``inverter_2.r1`` enters ``env.agents`` at the step
+    of the reconnection (it is in that step's dicts, not terminated), ``inverter_2.r2`` after a
+    second reconnection. The lives a scenario can need are in ``possible_agents``.
+    In both modes ``live_names()`` gives the current name of every inverter and
+    ``fault_status()`` reports trips, lost links, drop probability, delays, noise and whether the
+    communication graph has a spanning tree.
 
 Version history:
     v0: first release.
@@ -76,10 +92,13 @@ from mg_envs.sim.actions import F32, F64, agent_action, check_seed, show_value
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import ActionError, did_you_mean
 from mg_envs.sim.fault_channel import fault_status
+from mg_envs.sim.observation import OBS_FIELDS
 from mg_envs.scenarios.faults import max_reconnections
 from mg_envs.envs.render import ansi_table, rgb_plot
 
 ENV_ID = "mg_envs/Microgrid-v0"
+#: The values of ``agent_names``: the same N agents through trips, or a new agent per reconnection.
+AGENT_NAMES = ("fixed", "renamed")
 
 
 class raw_env(ParallelEnv):
@@ -88,20 +107,32 @@ class raw_env(ParallelEnv):
     metadata = {"name": "microgrid_v0", "render_modes": list(RENDER_MODES),
                 "is_parallelizable": True, "render_fps": 10}
 
-    def __init__(self, render_mode: str | None = None, **kwargs):
-        check_keywords(kwargs, "mg_envs.microgrid_v0")
+    def __init__(self, render_mode: str | None = None, agent_names: str = "fixed", **kwargs):
+        check_keywords(kwargs, "mg_envs.microgrid_v0", extra=("agent_names",))
         check_render_mode(render_mode)
+        if not (isinstance(agent_names, str) and agent_names in AGENT_NAMES):
+            raise ValueError(f"agent_names={agent_names!r}{did_you_mean(str(agent_names), AGENT_NAMES)}; expected "
+                             f"one of {AGENT_NAMES} (the same agents through trips, or a new agent per reconnection)")
         self.render_mode = render_mode
+        #: ``"fixed"`` or ``"renamed"`` (see Faults in the module docstring)
+        self.agent_names = agent_names
         self.core = MicrogridCore(1, **kwargs)
         base = list(self.core.agents)
-        caps = max_reconnections(self.core.scenario, self.core.n_inv)
+        caps = max_reconnections(self.core.scenario, self.core.n_inv) if agent_names == "renamed" else [0] * len(base)
         self._lives = [[a] + [f"{a}.r{k}" for k in range(1, int(caps[i]) + 1)] for i, a in enumerate(base)]
         self._life = [0] * self.core.n_inv
         self.possible_agents = base + [name for lives in self._lives for name in lives[1:]]
         self.agents: list[str] = []
         self._index = {a: i for i, lives in enumerate(self._lives) for a in lives}
+        # lives that come and go only when names change (with "fixed", a fault scenario steps as any other)
+        self._renames = agent_names == "renamed" and self.core.faults is not None
         self._obs_space = agent_observation_space()
         self._act_space = agent_action_space()
+        #: {agent: space} for every possible agent (PettingZoo's convention since 1.22)
+        self.observation_spaces = dict.fromkeys(self.possible_agents, self._obs_space)
+        self.action_spaces = dict.fromkeys(self.possible_agents, self._act_space)
+        #: the names of the observation's fields, in order (:data:`mg_envs.sim.observation.OBS_FIELDS`)
+        self.observation_fields = OBS_FIELDS
         self.state_space = state_space(self.core.n_inv)
         self._last_events: list[str] = []
         self._actions = np.zeros((1, self.core.n_inv))
@@ -125,7 +156,7 @@ class raw_env(ParallelEnv):
 
     def _observe(self) -> dict:
         obs = self.core.observations()[0]
-        if self.core.faults is None:
+        if not self._renames:
             return {a: obs[i] for i, a in enumerate(self.possible_agents)}
         return {a: obs[self._index[a]] for a in self.agents}
 
@@ -136,7 +167,7 @@ class raw_env(ParallelEnv):
     def _live(self) -> list[str]:
         f = self.core.faults
         names = self.live_names()
-        return names if f is None else [a for i, a in enumerate(names) if not f.tripped[0, i]]
+        return names if not self._renames else [a for i, a in enumerate(names) if not f.tripped[0, i]]
 
     def fault_status(self) -> dict:
         """Trips, lost links, packet drop probability, delays, noise stds and ``spanning_tree``
@@ -159,7 +190,7 @@ class raw_env(ParallelEnv):
             raise ResetNeeded("mg_envs/Microgrid-v0: call reset() before step() (the episode has ended or not started)")
         if not isinstance(actions, dict):
             raise ActionError(f"expected a dict {{agent: action}} for {self.agents}, got {type(actions).__name__}")
-        if self.core.faults is not None:
+        if self._renames:
             return self._step_with_faults(actions)
         if len(actions) != len(self.possible_agents):
             for agent in actions:
@@ -195,8 +226,8 @@ class raw_env(ParallelEnv):
         return obs, rewards, terminations, truncations, infos
 
     def _step_with_faults(self, actions):
-        """The step of a fault scenario: actions of the live agents only; trips end a life,
-        reconnections start one (see Faults in the module docstring)."""
+        """The step of a fault scenario with ``agent_names="renamed"``: actions of the live agents
+        only; trips end a life, reconnections start one (see Faults in the module docstring)."""
         buf = self._actions
         buf[:] = 0.0
         live = set(self.agents)
@@ -251,7 +282,8 @@ class raw_env(ParallelEnv):
         return text
 
     def state(self) -> np.ndarray:
-        """Global state: every agent's observation, concatenated, (9 N,) float32 in ``state_space``."""
+        """Global state: every agent's observation, concatenated, (OBS_DIM N,) float32 in
+        ``state_space``; ``state()[ALIVE::OBS_DIM]`` is the alive mask of the N inverters."""
         return self.core.observations()[0].reshape(-1)
 
     # the text behind the infos' flags (kept out of the infos so that every library can batch them)
@@ -273,7 +305,8 @@ class raw_env(ParallelEnv):
 
 
 def parallel_env(**kwargs) -> raw_env:
-    """The PettingZoo ParallelEnv."""
+    """The PettingZoo ParallelEnv (keywords: see the module docstring; ``agent_names="renamed"``
+    for a new agent per reconnection after a trip)."""
     return raw_env(**kwargs)
 
 
@@ -285,8 +318,8 @@ class CheckedAecWrapper(parallel_to_aec_wrapper):
     that cycle. Here ``env.step(action)`` refuses it at once, naming the agent, and stores
     nothing: the same agent may then give a valid action and the cycle goes on.
 
-    A terminated or truncated agent (a tripped inverter, or every agent at the end) steps with
-    ``None``, PettingZoo's convention. Any other action for it is an :class:`ActionError` that
+    A terminated or truncated agent (every agent at the end; a tripped inverter with
+    ``agent_names="renamed"``) steps with ``None``, PettingZoo's convention. Any other action for it is an :class:`ActionError` that
     changes nothing (PettingZoo's conversion would delete the agent's slot and then fail at every
     later step); the agent then steps with ``None`` and the cycle goes on.
     """

@@ -8,7 +8,8 @@ env reset with seed ``s + r``. ``reset(options={"reset_mask": mask})`` resets on
 the bool (num_envs,) ``mask`` is True, as Gymnasium's sync vector env (see :meth:`reset`).
 
 Infos, on every reset and step: ``v`` (V), ``p`` (W), ``q`` (var), ``omega`` (rad/s), ``u`` (V),
-``clipped`` (bool), ``clip_count`` (int) as (num_envs, N) arrays; ``t`` (s), ``event_fired``,
+``clipped`` (bool), ``clip_count`` (int), ``alive`` (bool, False while tripped) as (num_envs, N)
+arrays; ``t`` (s), ``event_fired``,
 ``failed`` (bool) and ``n_dropped_buses`` (int) as (num_envs,) arrays. The text lives in
 ``last_events()``, ``failure_reason()`` and ``dropped_buses()``, tuples with one entry per row.
 """
@@ -21,11 +22,11 @@ from gymnasium.error import ResetNeeded
 from gymnasium.vector import VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from mg_envs.envs.faces import check_keywords, check_render_mode
+from mg_envs.envs.faces import alive_rows, check_keywords, check_render_mode
 from mg_envs.sim.actions import check_seed, joint_actions
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.sim.fault_channel import fault_status
-from mg_envs.sim.observation import OBS_CLIP, OBS_DIM
+from mg_envs.sim.observation import OBS_CLIP, OBS_DIM, OBS_FIELDS
 from mg_envs.envs.render import ansi_table
 
 try:
@@ -56,6 +57,8 @@ class MicrogridVectorEnv(VectorEnv):
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.agents = self.core.agents
         self.obs_spec = self.core.obs_spec
+        #: the names of each agent's observation fields, in order
+        self.observation_fields = OBS_FIELDS
         self._started = False
         self._events: dict[int, list[str]] = {}
 
@@ -72,6 +75,7 @@ class MicrogridVectorEnv(VectorEnv):
             "t": c.steps * c.dt, "clipped": clipped.copy(), "clip_count": c.clip_total.copy(),
             "event_fired": fired, "failed": np.array([f is not None for f in c.failure], dtype=bool),
             "n_dropped_buses": np.array([len(d) for d in c.dropped], dtype=np.int64),
+            "alive": alive_rows(c).copy(),
         }
 
     # the text behind the infos' flags, one entry per row
@@ -86,7 +90,8 @@ class MicrogridVectorEnv(VectorEnv):
 
     def fault_status(self) -> tuple[dict, ...]:
         """Per row: trips, lost links, drop probability, delays, noise stds and ``spanning_tree``
-        (a tripped inverter's action is ignored, its observation all zeros but ``degree = -1``)."""
+        (a tripped inverter's action is ignored, its observation all zeros but ``degree = -1``,
+        ``alive = 0``)."""
         return tuple(fault_status(self.core, r) for r in range(self.num_envs))
 
     def dropped_buses(self) -> tuple[list[int], ...]:

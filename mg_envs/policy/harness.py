@@ -18,6 +18,9 @@ from mg_envs.policy.messages import Endpoint, PlanChannel
 from mg_envs.policy.protocol import DistributedPolicy, Policy, check_exchange_rounds
 from mg_envs.policy.trajectory import Trajectory
 
+#: the action a rollout gives a tripped inverter (the env ignores it)
+_IGNORED = np.zeros(1, dtype=np.float32)
+
 
 class PolicyStepper:
     """The harness's side of one episode of a policy: ``step(observations)`` runs one control step.
@@ -106,8 +109,9 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
       actions replace those of ``act``.
 
     Faults: the policy gets every inverter's observation under its own name (a tripped one's
-    is flagged, :mod:`mg_envs.sim.fault_channel`), and only the live agents' actions go to the
-    env, under their current PettingZoo names (``env.live_names()``). The signals are recorded
+    is flagged, ``alive = 0``, :mod:`mg_envs.sim.fault_channel`), and the actions go to the env
+    under the agents' current PettingZoo names (``env.live_names()``), a zero for a tripped
+    inverter (the env ignores it). The signals are recorded
     from the env's state.
 
     Timing (see :class:`Trajectory`): the wall time of ``act`` plus every ``refine`` of the step
@@ -162,8 +166,11 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         act, elapsed = stepper.step(view(obs))
         fleet_t.append(elapsed)
         current, live = names(), set(env.agents)
+        # a tripped inverter's action is ignored by the env: it gets a zero, never a policy's NaN
+        off = core.faults.tripped[0] if core.faults is not None else np.zeros(len(agents), dtype=bool)
         obs, rew, term, trunc, infos = env.step(
-            {name: act[a] for name, a in zip(current, agents) if name in live})
+            {name: (_IGNORED if off[i] else act[a]) for i, (name, a) in enumerate(zip(current, agents))
+             if name in live})
         # the message layer's notification: read from the links in force now, never the schedule
         if callable(notify) and not np.array_equal(core.adjacency[0], graph):
             graph = core.adjacency[0].copy()

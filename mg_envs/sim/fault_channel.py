@@ -24,7 +24,8 @@ same delay (:mod:`mg_envs.policy.messages`): no second draw, no generator of the
 The observation is then built from these values: fields v_dev, p, q, omega from the own
 measurement; v_nbr_dev, consensus_err and q_share_err from the received neighbour values; a
 tripped inverter's observation is all zeros except ``degree = -1`` (a value no connected
-inverter has). The reward and termination stay those of the true state.
+inverter has); ``alive`` is 1 while an inverter is connected and 0 while it is tripped. The
+reward and termination stay those of the true state (a tripped inverter's reward is 0).
 """
 
 from __future__ import annotations
@@ -32,7 +33,7 @@ from __future__ import annotations
 import numpy as np
 
 from mg_envs.scenarios.faults import FaultSpec
-from mg_envs.sim.observation import OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR
+from mg_envs.sim.observation import ALIVE, OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR
 
 #: The most memory the channel's buffers may take (bytes); more is refused at construction.
 MAX_CHANNEL_BYTES = 2 * 10**9
@@ -206,6 +207,7 @@ class FaultRuntime:
         obs[..., 6] = (deg * vm - s_v) / vs
         obs[..., 7] = (deg * nqm - s_q) / vs
         obs[..., 8] = deg / max(1, c.n_inv - 1)
+        obs[..., ALIVE] = 1.0
         obs[self.tripped] = 0.0
         obs[self.tripped, 8] = TRIPPED_DEGREE
         np.nan_to_num(obs, copy=False, nan=0.0, posinf=OBS_CLIP, neginf=-OBS_CLIP)

@@ -18,6 +18,7 @@ import numpy as np
 from numba.core import event
 
 from mg_envs.sim.droop_law import frequency_law, voltage_law
+from mg_envs.sim.observation import ALIVE
 from mg_envs.sim.reward import quadratic_cost, scaled_reward
 
 #: What a process says, once, when numba compiles a kernel of mg_envs: a warning of the
@@ -274,8 +275,9 @@ def post_step(v, p, q, om, u, u_prev, adj, nbr, deg, nq, v_ref, u_max, consts, b
     O(n_inv^2) per row, for the sparse network. The list sums skip only zero terms, so their
     finite results equal the adjacency's. One kernel for both, so that it compiles once.
 
-    Writes ``obs`` (n_rows, n_inv, 9) float32 (fields of :mod:`mg_envs.sim.observation`, non-finite
-    values set to 0 / +-clip, then clipped), ``rew`` (n_rows, n_inv) (non-finite -> -1e6),
+    Writes ``obs`` (n_rows, n_inv, OBS_DIM) float32 (fields of :mod:`mg_envs.sim.observation`: the
+    nine base fields, non-finite values set to 0 / +-clip, then clipped; ``alive`` = 1, a tripped
+    inverter being observed only through :mod:`mg_envs.sim.fault_channel`), ``rew`` (n_rows, n_inv) (non-finite -> -1e6),
     ``lv_out`` = (L V)_i and ``bad`` per row: 0 fine, 1 non-finite state, 2 voltage outside
     [band_lo, band_hi] x V_ref. ``consts`` packs p_scale, q_scale, omega_scale, degree_scale,
     clip, Q, R, S, delta_u (1.0 or 0.0), band_frac, band_penalty, cost_scale.
@@ -341,6 +343,7 @@ def post_step(v, p, q, om, u, u_prev, adj, nbr, deg, nq, v_ref, u_max, consts, b
                     x = -clip
                 obs[r, i, k] = x
                 k += 1
+            obs[r, i, ALIVE] = 1.0
             dv = v[r, i] - v_ref[i]
             inp = u[r, i] - u_prev[r, i] if delta_u else u[r, i]
             outside = 1.0 if abs(dv) > band_frac * v_ref[i] else 0.0

@@ -11,9 +11,16 @@
 | 6     | consensus_err   | (L V)_i = sum_j a_ij (V_i - V_j)                   | V     | 0.05 V_ref,i    |
 | 7     | q_share_err     | (L (n * Q))_i, zero when Q is shared as n_i Q_i    | V     | 0.05 V_ref,i    |
 | 8     | degree          | number of communication neighbours                 | 1     | N - 1           |
+| 9     | alive           | 1 while the inverter is connected, 0 while tripped | 1     | 1               |
 
 physical = normalised * scale (+ V_ref,i for the two voltages). An inverter without neighbours
 sees its own voltage as the neighbour mean. Values are clipped to [-OBS_CLIP, OBS_CLIP].
+
+Fields are addressed by name (:data:`OBS_FIELDS`, :func:`field_indices`), never by a number
+typed elsewhere: new fields are appended at the end, so the leading ones keep their index and
+their values. :data:`BASE_OBS_FIELDS` are the nine fields of the first release (``alive`` came
+later); a policy trained on them reads those columns by name (``agents`` checkpoints record the
+fields they were trained on).
 """
 
 from __future__ import annotations
@@ -23,13 +30,47 @@ from functools import cached_property
 
 import numpy as np
 
-OBS_FIELDS = ("v_dev", "p", "q", "omega", "u_last", "v_nbr_dev", "consensus_err", "q_share_err", "degree")
-OBS_UNITS = ("V", "W", "var", "rad/s", "V", "V", "V", "V", "1")
+from mg_envs.errors import did_you_mean
+
+#: The nine fields of the first release, in their order (a checkpoint without a record of its
+#: fields was trained on these).
+BASE_OBS_FIELDS = ("v_dev", "p", "q", "omega", "u_last", "v_nbr_dev", "consensus_err", "q_share_err", "degree")
+#: Every field of the observation, in order: the base fields, then the appended ones.
+OBS_FIELDS = BASE_OBS_FIELDS + ("alive",)
+OBS_UNITS = ("V", "W", "var", "rad/s", "V", "V", "V", "V", "1", "1")
 OBS_DIM = len(OBS_FIELDS)
+#: The index of ``alive`` (1.0 connected, 0.0 tripped; the post-step kernel writes it).
+ALIVE = OBS_FIELDS.index("alive")
 OBS_CLIP = 100.0
 P_SCALE_W = 1e4
 Q_SCALE_VAR = 1e4
 OMEGA_SCALE_RAD_S = 1.0
+
+
+def field_indices(fields) -> np.ndarray:
+    """The column of each name in ``fields`` (a sequence of :data:`OBS_FIELDS` names), int64.
+
+    Raises ValueError naming an unknown or repeated field (with a "did you mean").
+    """
+    if isinstance(fields, str) or not hasattr(fields, "__iter__"):
+        raise ValueError(f"observation fields {fields!r}: expected a sequence of names from {OBS_FIELDS}")
+    names = list(fields)
+    for name in names:
+        if name not in OBS_FIELDS:
+            raise ValueError(f"observation field {name!r}{did_you_mean(str(name), OBS_FIELDS)}; "
+                             f"expected names from {OBS_FIELDS}")
+    if len(set(names)) != len(names):
+        raise ValueError(f"observation fields {names}: a field is repeated; expected each at most once")
+    return np.array([OBS_FIELDS.index(name) for name in names], dtype=np.int64)
+
+
+def select_fields(obs: np.ndarray, fields) -> np.ndarray:
+    """The columns ``fields`` (names) of observations ``obs`` (..., OBS_DIM): a view when they are
+    the leading columns in order (the base fields of an older policy), else a copy."""
+    idx = field_indices(fields)
+    if np.array_equal(idx, np.arange(idx.size)):
+        return obs[..., :idx.size]
+    return obs[..., idx]
 
 
 @dataclass(frozen=True)
@@ -53,7 +94,7 @@ class ObservationSpec:
         v = 0.05 * self.v_ref_v
         return np.stack(
             [v, np.full_like(v, P_SCALE_W), np.full_like(v, Q_SCALE_VAR), np.full_like(v, OMEGA_SCALE_RAD_S),
-             self.u_max_v, v, v, v, np.full_like(v, max(1, self.n_inverters - 1))],
+             self.u_max_v, v, v, v, np.full_like(v, max(1, self.n_inverters - 1)), np.ones_like(v)],
             axis=-1,
         )
 
@@ -61,7 +102,7 @@ class ObservationSpec:
         """Physical quantities of observation(s): ``obs`` (..., OBS_DIM) of one agent or (n_inv, OBS_DIM).
 
         Returns a dict with keys ``v`` (V), ``p`` (W), ``q`` (var), ``omega`` (rad/s), ``u_last`` (V),
-        ``v_nbr`` (V), ``consensus_err`` (V), ``q_share_err`` (V), ``degree``.
+        ``v_nbr`` (V), ``consensus_err`` (V), ``q_share_err`` (V), ``degree``, ``alive`` (bool).
         """
         obs = np.asarray(obs, dtype=float)
         if obs.shape[-1] != OBS_DIM:
@@ -82,6 +123,7 @@ class ObservationSpec:
             "consensus_err": phys[..., 6],
             "q_share_err": phys[..., 7],
             "degree": np.rint(phys[..., 8]),
+            "alive": phys[..., ALIVE] > 0.5,
         }
 
 
@@ -111,6 +153,7 @@ def observe_numpy(v, p, q, omega, u, adjacency, lap, degree, n_v_per_var, v_ref_
     obs[..., 6] = lv / vs
     obs[..., 7] = qs / vs
     obs[..., 8] = degree / max(1, n_inv - 1)
+    obs[..., ALIVE] = 1.0  # a tripped inverter exists only with faults (mg_envs.sim.fault_channel)
     np.nan_to_num(obs, copy=False, nan=0.0, posinf=OBS_CLIP, neginf=-OBS_CLIP)
     np.clip(obs, -OBS_CLIP, OBS_CLIP, out=obs)
     return obs.astype(np.float32)
