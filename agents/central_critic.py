@@ -1,7 +1,7 @@
 """A centralised critic for shared PPO: the critic sees the env's global state, the actor does not.
 
 Used with :class:`agents.shared_vec_env.SharedPolicyVecEnv` built with ``global_state=True``,
-whose observation of inverter i in row r is ``[obs_i (9) | id_i (N) | state_r (9 N)]``. The
+whose observation of inverter i in row r is ``[obs_i (OBS_DIM) | id_i (N) | state_r (OBS_DIM N)]``. The
 actor reads the leading ``actor_dim = 9 + N`` entries (its own observation and id, exactly what
 the plain shared policy reads), the critic reads ``[id_i | state_r]``: the whole grid, plus
 which inverter's return it estimates (the rewards are per inverter). Training is centralised,
@@ -34,7 +34,7 @@ class SplitMlpExtractor(nn.Module):
     """Actor MLP on ``features[:, :actor_dim]``, critic MLP on ``features[:, OBS_DIM:]``.
 
     Args:
-        feature_dim: size of the whole observation (``9 + N + 9 N`` with ids).
+        feature_dim: size of the whole observation (``OBS_DIM + N + OBS_DIM N`` with ids).
         actor_dim: size of the actor's part (``9 + N`` with ids, ``9`` without).
         net_arch: hidden sizes, a list (both nets) or ``{"pi": [...], "vf": [...]}``.
         activation_fn: the activation between layers.

@@ -9,7 +9,7 @@ info dicts.
 
 Observation of sub-environment ``k = r * N + i`` (row r, inverter i), float32::
 
-    [ obs_i (9) | one-hot id of i (N, when agent_id) | state of row r (9 N, when global_state) ]
+    [ obs_i (OBS_DIM) | one-hot id of i (N, when agent_id) | state of row r (OBS_DIM N, when global_state) ]
 
 ``obs_i`` is inverter i's PettingZoo observation and the state is the PettingZoo env's
 ``state()`` (every inverter's observation, concatenated); the state block is for a centralised

@@ -6,21 +6,22 @@ call for every row; observations, rewards and flags are the simulator's batch-fi
 wrapped as tensors without a Python loop over rows or agents.
 
 Layout (TorchRL's multi-agent convention, one group, ``"agents"`` by default; n inverters,
-``OBS_DIM = 9`` observation fields)::
+``OBS_DIM`` observation fields, :data:`mg_envs.sim.observation.OBS_FIELDS`)::
 
     ("agents", "action")        (N, n, 1) float32 in [-1, 1]    u_i = u_max,i * a_i
-    ("agents", "observation")   (N, n, 9) float32               the PettingZoo env's per-agent observation
-    ("agents", "mask")          (N, n)    bool                  False while the inverter is tripped
+    ("agents", "observation")   (N, n, OBS_DIM) float32         the PettingZoo env's per-agent observation
+    ("agents", "mask")          (N, n)    bool                  the observation's alive field: False while tripped
     ("agents", "info", key)     (N, n)    float32               v (V), p (W), q (var), omega (rad/s), u (V); info=True only
     ("agents", "reward")        (N, n, 1) float32               the PettingZoo env's per-agent reward
     ("agents", "done" | "terminated" | "truncated")  (N, n, 1) bool   the row's flags, for every agent
     "done" | "terminated" | "truncated"              (N, 1)    bool   the row's flags
-    "state"                     (N, n * 9) float32              every agent's observation, concatenated
+    "state"                     (N, n * OBS_DIM) float32        every agent's observation, concatenated
 
 The agents are the grid's inverters (``env.group_map``: ``{"agents": ["inverter_1", ...]}``) and
 stay in the group for the whole episode. A tripped inverter (fault scenarios) keeps its slot: its
 action is ignored by the simulator, its reward is 0, its observation is all zeros with
-``degree = -1``, and its ``mask`` is False until it reconnects. An agent is done only when its row
+``degree = -1`` and ``alive = 0``, and its ``mask`` is False until it reconnects: the names,
+flags and zeros of the PettingZoo env's default (``agent_names="fixed"``). An agent is done only when its row
 is: truncation when the scenario's time is up (``max_cycles``), termination on a failure (a
 voltage outside the failure band, a diverged state); a row's failure reason is in
 ``env.core.failure[row]``.
@@ -53,7 +54,7 @@ try:  # the name since torchrl 0.11 (BenchMARL accepts torchrl 0.10, which has o
 except ImportError:  # pragma: no cover - torchrl 0.10
     from torchrl.collectors import SyncDataCollector as SyncCollector
 
-from mg_envs.envs.faces import CORE_KEYWORDS, check_keywords
+from mg_envs.envs.faces import CORE_KEYWORDS, alive_rows, check_keywords
 from mg_envs.sim.actions import check_seed
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import ActionError
@@ -210,7 +211,7 @@ class MicrogridTorchRLEnv(EnvBase):
         core = self.core
         nb, n = core.n_envs, self.n_agents
         obs = torch.from_numpy(core.observations())
-        mask = np.ones((nb, n), dtype=bool) if core.faults is None else ~core.faults.tripped
+        mask = alive_rows(core)  # the infos' alive of the PettingZoo env, the observation's alive field
         flag = torch.from_numpy
         agents = {
             "observation": obs,

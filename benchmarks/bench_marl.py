@@ -226,24 +226,13 @@ def supersuit_sb3(grids: int, steps: int):
     return steps * venv.num_envs, time.perf_counter() - t0
 
 
-def skrl(steps: int, with_spaces: bool):
+def skrl(steps: int):
     import torch
     from skrl.envs.wrappers.torch import wrap_env
 
     from mg_envs import microgrid_v0
 
-    cls = microgrid_v0.raw_env
-    if with_spaces:
-        class WithSpaces(microgrid_v0.raw_env):  # the face change skrl needs, added by a subclass
-            @property
-            def observation_spaces(self):
-                return {a: self.observation_space(a) for a in self.possible_agents}
-
-            @property
-            def action_spaces(self):
-                return {a: self.action_space(a) for a in self.possible_agents}
-
-        cls = WithSpaces
+    cls = microgrid_v0.raw_env  # skrl reads its observation_spaces / action_spaces dicts
     env = wrap_env(cls(scenario=SCENARIO), wrapper="pettingzoo", verbose=False)
     env.reset()
     agents = list(env.possible_agents)
@@ -261,8 +250,7 @@ def wrappers(quick: bool) -> dict:
         "torchrl_pettingzoo_wrapper": timed_wrapper(lambda: torchrl_pettingzoo_wrapper(100 * k)),
         "tianshou_pettingzoo_env": timed_wrapper(lambda: tianshou(500 * k)),
         "supersuit_sb3_vecenv": timed_wrapper(lambda: supersuit_sb3(64, 25 * k)),
-        "skrl_pettingzoo_wrapper": timed_wrapper(lambda: skrl(100 * k, with_spaces=False)),
-        "skrl_pettingzoo_wrapper_with_spaces": timed_wrapper(lambda: skrl(100 * k, with_spaces=True)),
+        "skrl_pettingzoo_wrapper": timed_wrapper(lambda: skrl(100 * k)),
     }
     return out
 
@@ -422,6 +410,8 @@ def table(res: dict, training: dict | None = None) -> str:
              "skrl_pettingzoo_wrapper_with_spaces": "skrl PettingZoo wrapper, the env given `observation_spaces` / "
                                                     "`action_spaces` by a subclass"}
     for key, name in names.items():
+        if key not in res["wrappers"]:  # the subclass row of results measured before the env had the dicts
+            continue
         row = res["wrappers"][key]
         where = " (in BenchMARL's venv)" if row.get("venv") == "benchmarl" else ""
         lines.append(f"| {name}{where} | {_wrapper_cell(row)} |")

@@ -14,7 +14,7 @@ from agents import load_policy  # noqa: E402
 from agents.shared_vec_env import SharedPolicyVecEnv  # noqa: E402
 from agents.train import TrainArgs, train  # noqa: E402
 from mg_envs import microgrid_v0  # noqa: E402
-from mg_envs.sim.observation import OBS_DIM  # noqa: E402
+from mg_envs.sim.observation import OBS_DIM, select_fields  # noqa: E402
 from mg_envs.policy import rollout  # noqa: E402
 
 
@@ -138,7 +138,7 @@ def test_the_numpy_actor_of_a_shipped_checkpoint_equals_sb3_predict(preset):
     assert policy.inference == "numpy" and policy.actor.output == "clip"
     rng = np.random.default_rng(1)
     for scale in (0.1, 1.0, 10.0, 100.0):
-        obs = rng.uniform(-scale, scale, (2000, OBS_DIM + 5)).astype(np.float32)
+        obs = rng.uniform(-scale, scale, (2000, len(policy.obs_fields) + 5)).astype(np.float32)
         np.testing.assert_allclose(policy.actor(obs), sb3_actions(policy.model, obs), rtol=0, atol=1e-6)
 
 
@@ -157,7 +157,8 @@ def test_the_fleet_act_equals_predict_with_the_ids_appended():
     for _ in range(50):
         fake = {a: rng.uniform(-3, 3, OBS_DIM).astype(np.float32) for a in obs}
         got, want = policy.act(fake), reference.act(fake)
-        stacked = np.concatenate([np.stack([fake[a] for a in policy.agents]), np.eye(5, dtype=np.float32)], axis=1)
+        own = select_fields(np.stack([fake[a] for a in policy.agents]), policy.obs_fields)  # its nine base fields
+        stacked = np.concatenate([own, np.eye(5, dtype=np.float32)], axis=1)
         direct = sb3_actions(reference.model, stacked)
         for i, a in enumerate(policy.agents):
             assert got[a].shape == (1,) and got[a].dtype == np.float32
@@ -268,7 +269,7 @@ def test_the_shipped_actor_file_holds_the_checkpoints_actor_and_acts_as_sb3_pred
         assert (mine.activation is None) == (theirs.activation is None)
     rng = np.random.default_rng(5)
     for scale in (0.1, 1.0, 10.0, 100.0):
-        obs = rng.uniform(-scale, scale, (2000, OBS_DIM + 5)).astype(np.float32)
+        obs = rng.uniform(-scale, scale, (2000, len(npz.obs_fields) + 5)).astype(np.float32)
         np.testing.assert_array_equal(npz.actor(obs), sb3_policy.actor(obs))
         np.testing.assert_allclose(npz.actor(obs), sb3_actions(sb3_policy.model, obs), rtol=0, atol=1e-6)
     from agents.export_actors import main as export_main

@@ -104,7 +104,8 @@ def test_one_step_is_the_documented_integral_law_with_anti_windup():
     ctrl = ConsensusVoltageController(k_v=2.0, k_q=0.5)
     ctrl.reset(context, 1)
     scale = spec.scales()[1]
-    obs = np.zeros(9, dtype=np.float32)
+    obs = np.zeros(len(OBS_FIELDS), dtype=np.float32)
+    obs[OBS_FIELDS.index("alive")] = 1.0
     obs[OBS_FIELDS.index("v_dev")] = -0.5 / scale[0]  # V = V_ref - 0.5 V
     obs[OBS_FIELDS.index("q_share_err")] = 0.2 / scale[7]  # (L n Q)_i = 0.2 V
     a = ctrl.act(obs)

@@ -367,7 +367,7 @@ def test_non_finite_observation_is_a_counted_failure_not_a_crash():
     policy = koopman_dmpc_policy(horizon=3)
     policy.reset(make_context(env))
     first = policy.act(obs)
-    bad = dict(obs, inverter_2=np.full(9, np.nan, dtype=np.float32))
+    bad = dict(obs, inverter_2=np.full(OBS_DIM, np.nan, dtype=np.float32))
     second = policy.act(bad)
     assert second["inverter_2"] == first["inverter_2"]
     assert policy.locals[1].n_failures == 1 and policy.n_failures == 1

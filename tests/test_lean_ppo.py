@@ -17,6 +17,7 @@ from agents.fast_tanh import fast_tanh, sequential_forward  # noqa: E402
 from agents.lean_ppo import LeanPPO  # noqa: E402
 from agents.shared_vec_env import SharedPolicyVecEnv  # noqa: E402
 from agents.train import TrainArgs, check_args, make_env, make_model, train  # noqa: E402
+from mg_envs.sim.observation import OBS_DIM  # noqa: E402
 
 
 def test_the_numba_tanh_is_tanh_and_differentiates_as_tanh():
@@ -137,7 +138,7 @@ def test_a_lean_checkpoint_loads_and_evaluates_as_an_sb3_one(tmp_path):
     assert set(summary["timing_s"]) >= {"env", "inference", "rollout", "update"}
     model = PPO.load(str(out), device="cpu")
     assert model.num_timesteps == 640
-    obs = np.random.default_rng(0).uniform(-1, 1, (64, 14)).astype(np.float32)
+    obs = np.random.default_rng(0).uniform(-1, 1, (64, OBS_DIM + 5)).astype(np.float32)
     policy = load_policy(out)
     np.testing.assert_allclose(policy.actor(obs), model.predict(obs, deterministic=True)[0], atol=1e-6)
     with zipfile.ZipFile(out) as zf:
@@ -180,7 +181,7 @@ def test_the_network_size_is_an_argument(tmp_path):
     out = train(TrainArgs(timesteps=160, n_grids=1, n_steps=32, batch_size=32, n_epochs=1, net_arch="32,16",
                           out=str(tmp_path / "small.zip")), progress=False)
     shapes = [tuple(p.shape) for p in PPO.load(str(out), device="cpu").policy.mlp_extractor.policy_net.parameters()]
-    assert shapes == [(32, 14), (32,), (16, 32), (16,)]
+    assert shapes == [(32, OBS_DIM + 5), (32,), (16, 32), (16,)]  # every field and the one-hot id
 
 
 def test_the_sb3_env_helper_still_builds_the_monitored_vecenv():

@@ -139,6 +139,40 @@ def test_per_inverter_on_a_remote_env_runner(local_ray, workdir):
         policy.reset(make_context(other))
 
 
+def test_rllib_runs_the_trip_scenario(local_ray):
+    """RLlib's ParallelPettingZooEnv on faults/trip: the five agents at every step (no agent
+    leaves, none is renamed), inverter_2's alive flag 0 during t = 3 ... 7 s, the episode truncated
+    at the scenario's 100 steps; one PPO iteration on it samples whole 100-step episodes."""
+    from ray.rllib.env.wrappers.pettingzoo_env import ParallelPettingZooEnv
+    from ray.rllib.utils.metrics import ENV_RUNNER_RESULTS, EPISODE_LEN_MEAN
+    from ray.tune.registry import register_env
+
+    from agents.rllib_train import ENV_NAME, build_config, make_env
+    from mg_envs.sim.observation import ALIVE
+
+    agents = [f"inverter_{i}" for i in range(1, N_INV + 1)]
+    env = ParallelPettingZooEnv(parallel_env(scenario="faults/trip"))
+    obs, _ = env.reset(seed=0)
+    alive = []
+    for k in range(100):
+        obs, rew, term, trunc, infos = env.step({a: np.zeros(1, np.float32) for a in agents})
+        assert sorted(obs) == sorted(rew) == agents and not any(term.values())
+        assert trunc["__all__"] == (k == 99)
+        alive.append([obs[a][ALIVE] for a in agents])
+        assert infos["inverter_2"]["alive"] == (not 30 <= k < 70)
+    expected = np.ones((100, N_INV))
+    expected[30:70, 1] = 0.0
+    np.testing.assert_array_equal(alive, expected)
+    args = replace(TINY, scenario="faults/trip", envs_per_runner=1)
+    register_env(ENV_NAME, make_env)
+    algo = build_config(args, agents).build_algo()
+    try:
+        result = algo.train()
+    finally:
+        algo.stop()
+    assert result[ENV_RUNNER_RESULTS][EPISODE_LEN_MEAN] == 100
+
+
 def test_env_runners_replay_no_other_runners_episodes():
     from ray.rllib.env.env_context import EnvContext
 

@@ -550,7 +550,7 @@ def test_consensus_holds_its_input_on_a_non_finite_observation():
     policy = consensus_policy()
     policy.reset(ctx)
     obs, last = _run(policy, env, obs, 10)
-    bad = dict(obs, inverter_2=np.full(9, np.nan, np.float32))
+    bad = dict(obs, inverter_2=np.full(obs["inverter_2"].shape, np.nan, np.float32))
     act = policy.act(bad)
     assert act["inverter_2"] == last["inverter_2"] and np.isfinite(act["inverter_2"]).all()
     assert [c.n_failures for c in policy.locals] == [0, 1, 0, 0, 0]
