@@ -14,7 +14,7 @@ from agents import load_policy  # noqa: E402
 from agents.shared_vec_env import SharedPolicyVecEnv  # noqa: E402
 from agents.train import TrainArgs, train  # noqa: E402
 from mg_envs import microgrid_v0  # noqa: E402
-from mg_envs.sim.observation import OBS_DIM, select_fields  # noqa: E402
+from mg_envs.sim.observation import OBS_DIM, OBS_FIELDS, select_fields  # noqa: E402
 from mg_envs.policy import rollout  # noqa: E402
 
 
@@ -78,7 +78,12 @@ def test_a_short_training_run_writes_a_checkpoint_that_acts_as_a_policy(tmp_path
     with zipfile.ZipFile(out) as zf:
         meta = json.loads(zf.read("mg_envs.json"))
     assert meta["algo"] == "ppo" and meta["agent_id"] is True
+    assert meta["obs_fields"] == list(OBS_FIELDS)  # a new checkpoint records every field it was trained on
     policy = load_policy(out)
+    assert policy.obs_fields == OBS_FIELDS and policy.actor.obs_dim == OBS_DIM + 5
+    from agents.actor_policy import load_actor_policy
+
+    assert load_actor_policy(out.with_suffix(".npz")).obs_fields == OBS_FIELDS  # and so does its actor file
     traj = rollout(policy, scenario="load_step", max_cycles=5, seed=0)
     assert traj.v.shape == (6, 5) and np.isfinite(traj.v).all()
     # the env applied exactly the policy's actions: none was outside [-1, 1] (the env would have clipped it)

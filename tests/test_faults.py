@@ -278,6 +278,15 @@ def test_agent_names_is_checked():
     assert microgrid_v0.env(agent_names="renamed").unwrapped.agent_names == "renamed"
 
 
+@pytest.mark.parametrize("agent_names", ["fixed", "renamed"])
+def test_the_space_dicts_hold_every_possible_agents_spaces(agent_names):
+    env = microgrid_v0.parallel_env(scenario="faults/trip", agent_names=agent_names)
+    assert list(env.observation_spaces) == list(env.action_spaces) == env.possible_agents
+    for a in env.possible_agents:
+        assert env.observation_spaces[a] is env.observation_space(a) and env.action_spaces[a] is env.action_space(a)
+    assert env.observation_space("inverter_1").shape == (OBS_DIM,) and env.state_space.shape == (5 * OBS_DIM,)
+
+
 def test_a_trip_on_the_sparse_network_is_refused():
     with pytest.raises(ValueError, match="network='sparse' cannot run scenario 'faults/trip'"):
         MicrogridCore(scenario="faults/trip", network="sparse")
