@@ -277,8 +277,8 @@ def post_step(v, p, q, om, u, u_prev, adj, nbr, deg, nq, v_ref, u_max, consts, b
 
     Writes ``obs`` (n_rows, n_inv, OBS_DIM) float32 (fields of :mod:`mg_envs.sim.observation`: the
     nine base fields, non-finite values set to 0 / +-clip, then clipped; ``alive`` = 1, a tripped
-    inverter being observed only through :mod:`mg_envs.sim.fault_channel`), ``rew`` (n_rows, n_inv) (non-finite -> -1e6),
-    ``lv_out`` = (L V)_i and ``bad`` per row: 0 fine, 1 non-finite state, 2 voltage outside
+    inverter being observed only through :mod:`mg_envs.sim.fault_channel`), ``rew`` (n_rows,
+    n_inv) (non-finite -> -1e6), ``lv_out`` = (L V)_i and ``bad`` per row: 0 fine, 1 non-finite state, 2 voltage outside
     [band_lo, band_hi] x V_ref. ``consts`` packs p_scale, q_scale, omega_scale, degree_scale,
     clip, Q, R, S, delta_u (1.0 or 0.0), band_frac, band_penalty, cost_scale.
     """
