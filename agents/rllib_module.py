@@ -19,7 +19,7 @@ LOG_STD_INIT_KEY = "log_std_init"
 class MicrogridPPOModule(DefaultPPOTorchRLModule):
     """DefaultPPOTorchRLModule whose free log-std starts at ``model_config["log_std_init"]``.
 
-    Observations: (B, 9) float32 per inverter; action distribution inputs: (B, 2) = mean and
+    Observations: (B, OBS_DIM) float32 per inverter; action distribution inputs: (B, 2) = mean and
     log standard deviation of the one action (scaled input u_i / u_max, in [-1, 1]).
     """
 
