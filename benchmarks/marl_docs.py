@@ -42,6 +42,8 @@ def table(res: dict, training: dict | None = None) -> str:
              "skrl_pettingzoo_wrapper_with_spaces": "skrl PettingZoo wrapper, the env given `observation_spaces` / "
                                                     "`action_spaces` by a subclass"}
     for key, name in names.items():
+        if key not in res["wrappers"]:  # the subclass row of results measured before the env had the dicts
+            continue
         row = res["wrappers"][key]
         where = " (in BenchMARL's venv)" if row.get("venv") == "benchmarl" else ""
         lines.append(f"| {name}{where} | {_wrapper_cell(row)} |")
