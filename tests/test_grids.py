@@ -157,7 +157,8 @@ def test_presets_and_scenarios_belong_to_their_grid():
         microgrid_v0.parallel_env(scenario="ieee33/load_step")
     with pytest.raises(PresetError, match=r"preset 'nominal': p_ref_w has 12 values, expected 1 or 5 \(one per inverter\)"):
         microgrid_v0.parallel_env(preset=get_preset(None, ieee33), scenario="load_step")
-    other = get_preset(None, ieee33).with_overrides(p_ref_w=1e4, q_ref_var=0.0, m_rad_s_per_w=1e-4, n_v_per_var=1e-4)
+    other = get_preset(None, ieee33).with_overrides(p_ref_w=1e4, q_ref_var=0.0, m_rad_s_per_w=1e-4, n_v_per_var=1e-4,
+                                                       s_rated_va=1e4)
     with pytest.raises(ScenarioError, match=r"base_load_p_w has 45 values, expected 1 or 14 \(one per bus of the grid\)"):
         microgrid_v0.parallel_env(preset=other, scenario="load_step")
 
@@ -367,3 +368,57 @@ def test_a_line_checks_its_own_ranges_with_the_messages_of_a_grid_file():
     data["lines"][1]["l_mh"] = -1.0
     with pytest.raises(GridError, match=r"^fuzzed: lines\[1\]: line L23 has l_mh=-1\.0; expected a positive inductance$"):
         grid_from_dict(data, "fuzzed")
+
+
+def test_pi_model_two_buses_and_the_line_charging_switch():
+    """A line with shunt admittance y_sh: half of it at each end of the bus admittance matrix; with
+    ``line_charging=False`` the series branch only; the sparse matrix equals the dense one."""
+    from dataclasses import replace
+
+    from mg_envs.grids.network import admittance_matrix_sparse
+
+    ln = Line("L1", 1, 2, l_mh=10.0, r_ohm=1.0, g_shunt_us=4.0, b_shunt_us=300.0)
+    grid = Grid(name="two", n_buses=2, lines=(ln,), inverter_buses=(1,), load_buses=(2,),
+                comm_graphs={"none": ()}, default_comm_graph="none", f0_hz=50.0)
+    y_s = 1 / complex(1.0, 2 * np.pi * 50.0 * 10e-3)
+    half = 0.5 * complex(4e-6, 300e-6)
+    y = admittance_matrix(grid, np.array([True]), np.zeros(2))
+    assert y == pytest.approx(np.array([[y_s + half, -y_s], [-y_s, y_s + half]]), abs=1e-15)
+    assert admittance_matrix_sparse(grid, np.array([True]), np.zeros(2)).toarray() == pytest.approx(y, abs=1e-18)
+    bare = admittance_matrix(replace(grid, line_charging=False), np.array([True]), np.zeros(2))
+    assert bare == pytest.approx(np.array([[y_s, -y_s], [-y_s, y_s]]), abs=1e-15)
+    # open at its "to" end, the line hangs from bus 1: y/2 + (y/2) / (1 + z y/2) there, nothing at bus 2
+    hanging = replace(grid, lines=(replace(ln, open_at="to"),))
+    y_open = admittance_matrix(hanging, np.array([False]), np.zeros(2))
+    assert y_open[0, 0] == pytest.approx(half + half / (1 + half / y_s)) and y_open[1, 1] == 0
+    assert admittance_matrix(grid, np.array([False]), np.zeros(2)) == pytest.approx(np.zeros((2, 2)))
+    # the grid file keeps all of it
+    data = grid_to_dict(replace(hanging, line_charging=False))
+    assert data["line_charging"] is False and data["lines"][0]["open_at"] == "to"
+    assert grid_from_dict(data) == replace(hanging, line_charging=False)
+
+
+@pytest.mark.parametrize("change, pattern", [
+    ({"g_shunt_us": -1.0}, r"line L1 has g_shunt_us=-1\.0; expected a shunt conductance in \[0, 1e\+09\] microsiemens"),
+    ({"b_shunt_us": 2e9}, r"line L1 has b_shunt_us=2000000000\.0; expected a shunt susceptance in \[-1e\+09, 1e\+09\]"),
+    ({"open_at": "middle"}, r"line 'L1': open_at='middle'; expected one of \['both', 'from', 'to'\]"),
+])
+def test_bad_shunts_are_named(change, pattern):
+    with pytest.raises(GridError, match=pattern):
+        Line("L1", 1, 2, l_mh=1.0, **change)
+
+
+def test_the_shipped_cigre_mv_carries_its_line_charging_and_sparse_equals_dense():
+    from mg_envs.grids.sparse_network import sparse_network
+
+    grid = load_grid("cigre_mv")
+    assert grid.has_shunts and sum(ln.b_shunt_us for ln in grid.lines) > 0
+    preset = get_preset(None, grid)
+    p, q = base_loads(grid, preset)
+    closed = grid.normally_closed()
+    dense = reduce_network(grid, closed, p, q, preset.v_ref_v).y_red
+    sparse = sparse_network(grid, closed, p, q, preset.v_ref_v).dense()
+    assert np.max(np.abs(sparse - dense)) < 1e-12 * np.max(np.abs(dense))
+    from dataclasses import replace
+    bare = reduce_network(replace(grid, line_charging=False), closed, p, q, preset.v_ref_v).y_red
+    assert np.max(np.abs(bare - dense)) > 1e-6 * np.max(np.abs(dense))

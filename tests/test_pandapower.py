@@ -5,6 +5,10 @@
 2. The simulator's droop equilibrium (u = 0, run to steady state) satisfies pandapower's AC power
    flow of the same network with the same injections: voltage magnitudes within 1e-6 p.u. at the
    inverter buses and at the load buses (rebuilt from the reduced network).
+3. The same equilibrium of every shipped benchmark grid satisfies pandapower's power flow of
+   pandapower's ORIGINAL network (its own lines with their capacitance, its transformers), with the
+   island's loads as constant-impedance shunts and the power each inverter's coupling delivers
+   injected at its bus: within 1e-6 p.u. at every bus.
 """
 
 from __future__ import annotations
@@ -83,7 +87,6 @@ def _same_flow(net, inverter_pp_buses, injections):
     grid = from_pandapower(net, inverter_pp_buses, coupling_x_pu=None)
     orig = copy.deepcopy(net)
     orig.ext_grid.drop(orig.ext_grid.index, inplace=True)
-    orig.line["c_nf_per_km"] = 0.0            # the grid model has no line capacitance
     for _, ld in orig.load.iterrows():         # loads are constant impedance: shunts at vn_kv
         pp.create_shunt(orig, ld.bus, p_mw=ld.p_mw * ld.scaling, q_mvar=ld.q_mvar * ld.scaling)
     orig.load.drop(orig.load.index, inplace=True)
@@ -334,3 +337,108 @@ def test_grid_convert_refuses_an_out_that_is_not_a_folder_and_writes_the_shipped
         for sc in ("load_step", "line_switch", "comm_change", "identification"):
             assert (tmp_path / "new" / "data" / "scenarios" / name / f"{sc}.json").read_text() == \
                 (shipped / "scenarios" / name / f"{sc}.json").read_text()
+
+
+# --------------------------------------------------------------------------- pandapower's original networks
+def _original_island(grid_name: str):
+    """pandapower's original network of a shipped grid, islanded as its grid file says: the external
+    grid and the DER removed, the shed loads dropped, the kept ones scaled and made constant-impedance
+    shunts (the simulator's load model); the lines keep their capacitance, the transformers their
+    pandapower model."""
+    if grid_name == "cigre_mv":
+        net, drop, scale = pn.create_cigre_network_mv(with_der="all"), [1, 12], 0.5
+    elif grid_name == "cigre_lv":
+        net, drop, scale = pn.create_cigre_network_lv(), [], 1.0
+    else:
+        net, drop, scale = pn.case33bw(), [], 1.0
+    net.ext_grid.drop(net.ext_grid.index, inplace=True)
+    for tab in ("sgen", "storage", "gen"):
+        getattr(net, tab).drop(getattr(net, tab).index, inplace=True)
+    for _, ld in net.load[~net.load.bus.isin(drop) & net.load.in_service.astype(bool)].iterrows():
+        pp.create_shunt(net, ld.bus, p_mw=ld.p_mw * ld.scaling * scale, q_mvar=ld.q_mvar * ld.scaling * scale)
+    net.load.drop(net.load.index, inplace=True)
+    return net
+
+
+def _pp_bus(net, name: str) -> int:
+    names = list(net.bus.name)
+    return names.index(name) if name in names else int(name.removeprefix("bus "))
+
+
+@pytest.mark.parametrize("grid_name", ["cigre_mv", "cigre_lv", "ieee33"])
+def test_droop_equilibrium_matches_pandapowers_original_network(grid_name):
+    """Every bus of pandapower's own network (cigre_mv with its 2.4 uF of line charging) at the
+    simulator's droop equilibrium: the reference inverter's network bus at the simulator's voltage,
+    every other inverter injecting what its coupling line delivers there; pandapower's voltage
+    magnitudes equal the simulator's to 1e-6 p.u."""
+    core, last_change = _equilibrium(grid_name, "phasor")
+    grid = core.grid
+    assert last_change < 1e-9 * core.v_nominal
+    theta = np.arctan2(core.zi[0], core.zr[0])
+    p_load, q_load = base_loads(grid, core.preset)
+    v_bus = bus_voltages(grid, core.v[0] * np.exp(1j * theta), p_load, q_load, core.v_nominal)
+    couplings = [ln for ln in grid.lines if ln.name.startswith("C")]
+    assert [ln.to_bus for ln in couplings] == list(grid.inverter_buses)
+    w = 2 * math.pi * grid.f0_hz
+    net = _original_island(grid_name)
+    base = grid.v_base_v
+    delivered: dict[int, complex] = {}
+    for ln in couplings:
+        at = v_bus[ln.from_bus - 1]
+        s = at * np.conj((v_bus[ln.to_bus - 1] - at) / complex(ln.r_ohm, w * ln.l_mh * 1e-3))
+        bus = _pp_bus(net, grid.bus_names[ln.from_bus - 1])
+        delivered[bus] = delivered.get(bus, 0j) + s
+    slack_bus = _pp_bus(net, grid.bus_names[couplings[0].from_bus - 1])
+    v_slack = v_bus[couplings[0].from_bus - 1]
+    pp.create_ext_grid(net, slack_bus, vm_pu=abs(v_slack) / base, va_degree=math.degrees(np.angle(v_slack)))
+    for bus, s in delivered.items():
+        if bus != slack_bus:
+            pp.create_sgen(net, bus, p_mw=s.real / 1e6, q_mvar=s.imag / 1e6)
+    pp.runpp(net, tolerance_mva=1e-10, max_iteration=50)
+    assert net.converged
+    n_net = grid.n_buses - grid.n_inverters
+    sim = {}
+    for k in range(n_net):
+        sim[_pp_bus(net, grid.bus_names[k])] = abs(v_bus[k]) / base
+    res = net.res_bus.vm_pu
+    assert len(sim) == n_net        # one pandapower bus per network bus (CIGRE LV's 20 kV breakers: one node)
+    err = max(abs(res.at[b] - sim[b]) for b in sim)
+    assert err < 1e-6, f"{grid_name}: voltage magnitudes differ by {err:.3g} p.u."
+    if grid_name == "cigre_mv":   # the check sees the line charging: without it the voltages move by far more
+        bare = _original_island(grid_name)
+        bare.line["c_nf_per_km"] = 0.0
+        for tab in ("ext_grid", "sgen"):
+            getattr(bare, tab).__init__(getattr(net, tab))
+        pp.runpp(bare, tolerance_mva=1e-10, max_iteration=50)
+        assert max(abs(bare.res_bus.vm_pu.at[b] - sim[b]) for b in sim) > 1e-3
+
+
+def test_a_transformer_magnetising_branch_and_line_charging_keep_pandapowers_power_flow():
+    """pandapower's T model of a transformer with iron losses and magnetising current, and lines with
+    capacitance and conductance: the converter's pi models give pandapower's own power flow."""
+    net = hand_built()
+    net.trafo["pfe_kw"] = 1.5
+    net.trafo["i0_percent"] = 2.0
+    net.line["c_nf_per_km"] = 400.0
+    net.line["g_us_per_km"] = 3.0
+    grid, _ = _assert_same_flow(net, [1, 2, 5])
+    t = {ln.name: ln for ln in grid.lines}["T0"]
+    assert t.g_shunt_us > 0 and t.b_shunt_us < 0          # iron losses; inductive magnetising current
+    line = {ln.name: ln for ln in grid.lines}["L1"]
+    assert line.b_shunt_us == pytest.approx(2 * math.pi * 50.0 * 400e-9 * 0.15 * 1e6)
+    assert line.g_shunt_us == pytest.approx(3.0 * 0.15)
+    # the line open at one end (the tie, switched at B4) hangs from B3 with its charging
+    assert {ln.name: ln for ln in grid.lines}["L3"].open_at == "to"
+    with pytest.raises(GridError, match=r"trafo 0 has leakage_resistance_ratio_hv=0\.3; only the symmetric T model"):
+        net["trafo"] = net.trafo.assign(leakage_resistance_ratio_hv=0.3)
+        from_pandapower(net, [1, 2, 5])
+
+
+def test_a_der_rated_below_its_active_power_is_rated_at_its_active_power():
+    """CIGRE MV's Battery 1 has sn_mva 0.2 and p_mw 0.6: its inverter is rated 0.6 MVA."""
+    net = pn.create_cigre_network_mv(with_der="all")
+    grid = from_pandapower(net, "der")
+    rated = grid.presets["nominal"].s_rated_va
+    k = len(net.sgen)                                   # sgens first, then storage
+    assert rated[k] == pytest.approx(0.6e6) and rated[k + 1] == pytest.approx(0.2e6)
+    assert rated[:k] == pytest.approx(tuple(net.sgen.sn_mva * 1e6))

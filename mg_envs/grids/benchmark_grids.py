@@ -33,8 +33,8 @@ IEEE33_SOURCE = ("M. E. Baran and F. F. Wu, 'Network reconfiguration in distribu
                  "shipped in pandapower {version} (pandapower.networks.case33bw).")
 COMMON = (" Islanded: the external grid is removed and grid-forming droop inverters hold voltage and "
           "frequency. Every impedance is referred to the {kv} kV level (voltages are line-to-line rms, "
-          "powers three-phase); line capacitance, transformer magnetising branches and phase shifts are "
-          "dropped; loads are constant impedance at their rated power. Each inverter sits behind a "
+          "powers three-phase); lines and transformers are pi models with the data's shunt admittances "
+          "({shunts}); transformer phase shifts are dropped; loads are constant impedance at their rated power. Each inverter sits behind a "
           "coupling impedance of 0.05 p.u. on its rating (R/X 0.1). Droop gains are scaled to ratings "
           "(1 % frequency and 2 % voltage deviation at rated power); set points share the base load in "
           "proportion to the ratings.")
@@ -66,7 +66,7 @@ def cigre_lv(pp) -> Grid:
             "network's load). The DER sites of the Papathanassiou et al. (2005) benchmark microgrid are not in "
             "pandapower's data and could not be checked, so they are not used.")
     return from_pandapower(net, buses, name="cigre_lv", ratings_va=ratings,
-                           description=desc + COMMON.format(kv=0.4),
+                           description=desc + COMMON.format(kv=0.4, shunts=shunt_summary(net)),
                            source=CIGRE_SOURCE.format(version=pp.__version__, function="create_cigre_network_lv"))
 
 
@@ -79,7 +79,7 @@ def ieee33(pp) -> Grid:
             f"{', '.join(map(str, IEEE33_INVERTERS))} (Baran-Wu numbering: the substation, the ends of the "
             "feeder and laterals, the DG sites 14, 24, 30 common in placement studies, and mid-points).")
     return from_pandapower(net, [b - 1 for b in IEEE33_INVERTERS], name="ieee33",
-                           description=desc + COMMON.format(kv=12.66),
+                           description=desc + COMMON.format(kv=12.66, shunts=shunt_summary(net)),
                            source=IEEE33_SOURCE.format(version=pp.__version__))
 
 
@@ -87,15 +87,36 @@ def cigre_mv(pp) -> Grid:
     import pandapower.networks as pn
 
     net = pn.create_cigre_network_mv(with_der="all")
-    bulk = [int(i) for i in net.load.index[net.load.bus.isin([1, 12])]]
+    heads = net.load.bus.isin([1, 12])
+    bulk = [int(i) for i in net.load.index[heads]]
+    kept = net.load[~heads]
+    scale = 0.5
+    grid = from_pandapower(net, "der", name="cigre_mv", drop_loads=bulk, load_scale=scale)
+    preset = grid.presets[grid.default_preset]
+    rated = sum(preset.s_rated_va) / 1e6
     desc = ("CIGRE European medium-voltage benchmark network (20 kV, two feeders, the 110 kV bus as the "
-            "island's junction through the two HV/MV transformers) with its DER variant: 13 generators and "
-            "2 storage units, one inverter each, rated at the DER's sn_mva (2.68 MVA in all). The island sheds "
-            "the aggregate loads at the feeder heads (buses 1 and 12, 40 MW, an order of magnitude beyond the "
-            "DER) and carries half of every other load (2.45 MW, 0.68 Mvar). Switches S1-S3 stay open.")
-    return from_pandapower(net, "der", name="cigre_mv", drop_loads=bulk, load_scale=0.5,
-                           description=desc + COMMON.format(kv=20.0),
+            "island's junction through the two HV/MV transformers) with its DER variant: "
+            f"{len(net.sgen)} generators and {len(net.storage)} storage units, one inverter each, rated at the "
+            f"DER's sn_mva, or at its rated active power where the data give more (Battery 1: sn_mva "
+            f"{float(net.storage.sn_mva.iat[0]):g} MVA, p_mw {float(net.storage.p_mw.iat[0]):g} MW), "
+            f"{rated:.3g} MVA in all. The island sheds the aggregate loads at the feeder heads (buses 1 and 12, "
+            f"{net.load.p_mw[heads].sum():.1f} MW, an order of magnitude beyond the DER) and carries half of every "
+            f"other load ({scale * (kept.p_mw * kept.scaling).sum():.3g} MW, "
+            f"{scale * (kept.q_mvar * kept.scaling).sum():.3g} Mvar at nominal voltage). Switches S1-S3 stay open.")
+    return from_pandapower(net, "der", name="cigre_mv", drop_loads=bulk, load_scale=scale,
+                           description=desc + COMMON.format(kv=20.0, shunts=shunt_summary(net)),
                            source=CIGRE_SOURCE.format(version=pp.__version__, function="create_cigre_network_mv"))
+
+
+def shunt_summary(net) -> str:
+    """What the network's data give of shunt admittances, in words, from the data."""
+    charging = float((net.line.c_nf_per_km * net.line.length_km * net.line.parallel).sum()) if len(net.line) else 0.0
+    magnetising = bool(len(net.trafo)) and bool(((net.trafo.pfe_kw != 0) | (net.trafo.i0_percent != 0)).any())
+    lines = (f"line charging {charging / 1e3:.3g} uF in all" if charging > 0 else "the lines have no capacitance")
+    trafos = ("" if not len(net.trafo) else
+              "; the transformers have a magnetising branch" if magnetising else
+              "; the transformers have no magnetising branch")
+    return lines + trafos
 
 
 def splittable_lines(grid: Grid) -> list[str]:

@@ -35,6 +35,10 @@ GRID_FORMAT_VERSION = 1
 MIN_L_MH, MAX_L_MH = 1e-6, 1e6
 #: Largest line resistance (ohm).
 MAX_R_OHM = 1e6
+#: Largest magnitude of a line's shunt conductance or susceptance (microsiemens).
+MAX_SHUNT_US = 1e9
+#: Where an open line is disconnected (:attr:`Line.open_at`).
+OPEN_AT = ("both", "from", "to")
 #: Nominal frequencies a grid may have (Hz).
 MIN_F0_HZ, MAX_F0_HZ = 1.0, 1000.0
 #: A grid's name is an identifier, never a path: letters, digits, ``_``, ``-`` and ``.``, starting
@@ -104,7 +108,12 @@ def _sequence(value: Any, where: str) -> tuple:
 
 @dataclass(frozen=True)
 class Line:
-    """One line between two buses: a series resistance and inductance (no shunt capacitance).
+    """One branch between two buses: the pi model of a line or a transformer.
+
+    A series resistance and inductance, and a shunt admittance ``g + j b`` split in two halves,
+    one at each end (the pi model: a line's charging capacitance, b = 2 pi f0 C > 0; a
+    transformer's magnetising branch, g >= 0 for the iron losses and b < 0 for the magnetising
+    current). The paper's lines are series inductances only (no shunt).
 
     Attributes:
         name: label used by scenarios (``"B4"``).
@@ -113,6 +122,11 @@ class Line:
         r_ohm: series resistance in ohm (the paper's lines are lossless: 0).
         normally_open: the line is open in the grid's normal state (a tie switch); scenarios
             may close it.
+        g_shunt_us, b_shunt_us: the whole shunt conductance and susceptance of the pi model at
+            f0 (microsiemens), half at each end; 0 for a series branch.
+        open_at: where the line is disconnected when it is open: ``"both"`` ends (default), or only
+            its ``"from"`` or ``"to"`` end (a line switch at that end, as in pandapower): the open
+            line then still hangs from its other end, and its charging loads that bus.
     """
 
     name: str
@@ -121,6 +135,9 @@ class Line:
     l_mh: float
     r_ohm: float = 0.0
     normally_open: bool = False
+    g_shunt_us: float = 0.0
+    b_shunt_us: float = 0.0
+    open_at: str = "both"
 
     def __post_init__(self) -> None:
         # the types, as the grid file's reader checks them (the ranges are checked by Grid, which
@@ -131,11 +148,13 @@ class Line:
         set_ = object.__setattr__
         for key in ("from_bus", "to_bus"):
             set_(self, key, bus_number(getattr(self, key), where + key))
-        for key in ("l_mh", "r_ohm"):
+        for key in ("l_mh", "r_ohm", "g_shunt_us", "b_shunt_us"):
             set_(self, key, check.number(getattr(self, key), where + key, GridError))
         if not isinstance(self.normally_open, (bool, np.bool_)):
             raise GridError(f"{where}normally_open={check.show(self.normally_open)}; expected true or false")
         set_(self, "normally_open", bool(self.normally_open))
+        if self.open_at not in OPEN_AT:
+            raise GridError(f"{where}open_at={check.show(self.open_at)}; expected one of {list(OPEN_AT)}")
         # the ranges, with the messages a grid gives (the buses' range needs the grid: Grid checks it)
         ln = f"line {self.name}"
         if self.from_bus == self.to_bus:
@@ -149,6 +168,17 @@ class Line:
             raise GridError(f"{ln} has r_ohm={self.r_ohm}; expected a resistance >= 0")
         if self.r_ohm > MAX_R_OHM:
             raise GridError(f"{ln} has r_ohm={self.r_ohm}; expected a resistance <= {MAX_R_OHM:g} ohm")
+        if not 0.0 <= self.g_shunt_us <= MAX_SHUNT_US:
+            raise GridError(f"{ln} has g_shunt_us={self.g_shunt_us}; expected a shunt conductance in "
+                            f"[0, {MAX_SHUNT_US:g}] microsiemens")
+        if not abs(self.b_shunt_us) <= MAX_SHUNT_US:
+            raise GridError(f"{ln} has b_shunt_us={self.b_shunt_us}; expected a shunt susceptance in "
+                            f"[-{MAX_SHUNT_US:g}, {MAX_SHUNT_US:g}] microsiemens")
+
+    @property
+    def has_shunt(self) -> bool:
+        """True when the branch has a shunt admittance (a pi model, not a series branch)."""
+        return self.g_shunt_us != 0.0 or self.b_shunt_us != 0.0
 
 
 @dataclass(frozen=True)
@@ -173,6 +203,9 @@ class Grid:
         presets: parameter presets that belong to this grid (name -> :class:`Preset`).
         default_preset: the preset used when none is given (``None``: the package's ``paper``).
         switchable_lines: names of the lines random scenarios may open or close (default: all).
+        line_charging: use the branches' shunt admittances (line charging, transformer
+            magnetising branches: the pi model); False keeps the series branches only, as if
+            every ``g_shunt_us`` and ``b_shunt_us`` were 0.
     """
 
     name: str
@@ -190,6 +223,7 @@ class Grid:
     presets: dict[str, Preset] = field(default_factory=dict, hash=False)
     default_preset: str | None = None
     switchable_lines: tuple[str, ...] | None = None
+    line_charging: bool = True
 
     def __post_init__(self) -> None:
         self._normalise()
@@ -300,6 +334,9 @@ class Grid:
             check.string(self.default_preset, where + "default_preset", GridError)
         if self.switchable_lines is not None:
             set_(self, "switchable_lines", check.strings(self.switchable_lines, where + "switchable_lines", GridError))
+        if not isinstance(self.line_charging, (bool, np.bool_)):
+            raise GridError(f"{where}line_charging={check.show(self.line_charging)}; expected true or false")
+        set_(self, "line_charging", bool(self.line_charging))
 
     @property
     def n_inverters(self) -> int:
@@ -308,6 +345,12 @@ class Grid:
     @property
     def n_lines(self) -> int:
         return len(self.lines)
+
+    @property
+    def has_shunts(self) -> bool:
+        """True when the network in force has shunt admittances (some branch is a pi model and
+        :attr:`line_charging` is on)."""
+        return self.line_charging and any(ln.has_shunt for ln in self.lines)
 
     @property
     def agents(self) -> tuple[str, ...]:

@@ -7,8 +7,8 @@ the value and what was expected. The format (version 1)::
      "v_base_v": 400.0, "n_buses": 44, "bus_names": [...],
      "inverter_buses": [...], "load_buses": [...],
      "lines": [{"name": "L1", "from_bus": 1, "to_bus": 2, "l_mh": 0.3, "r_ohm": 0.1,
-                "normally_open": false}, ...],
-     "switchable_lines": [...],
+                "normally_open": false, "g_shunt_us": 0.0, "b_shunt_us": 12.5}, ...],
+     "switchable_lines": [...], "line_charging": true,
      "comm_graphs": {"electrical": [[1, 2], ...]}, "default_comm_graph": "electrical",
      "presets": {"nominal": {<Preset fields>}}, "default_preset": "nominal"}
 
@@ -33,9 +33,9 @@ from mg_envs.grids.synthetic import synthetic_grid
 _GRID_KEYS = {
     "format_version", "name", "description", "source", "f0_hz", "v_base_v", "n_buses", "bus_names",
     "inverter_buses", "load_buses", "lines", "switchable_lines", "comm_graphs", "default_comm_graph",
-    "presets", "default_preset",
+    "presets", "default_preset", "line_charging",
 }
-_LINE_KEYS = {"name", "from_bus", "to_bus", "l_mh", "r_ohm", "normally_open"}
+_LINE_KEYS = {"name", "from_bus", "to_bus", "l_mh", "r_ohm", "normally_open", "g_shunt_us", "b_shunt_us", "open_at"}
 #: ``synthetic_<topology>_<n>`` or ``synthetic_<topology>_<n>_seed<k>``
 #: Largest synthetic grid by name (each inverter adds two buses and two lines). The env holds the
 #: communication graph as dense n x n matrices (adjacency and Laplacian per row, in the env and in
@@ -57,6 +57,12 @@ def _num(value, where: str) -> float:
 def _list(value, where: str) -> list:
     if not isinstance(value, list):
         raise GridError(f"{where}={value!r}; expected a list")
+    return value
+
+
+def _bool(value, where: str) -> bool:
+    if not isinstance(value, bool):
+        raise GridError(f"{where}={value!r}; expected true or false")
     return value
 
 
@@ -85,6 +91,9 @@ def _line(ln, where: str) -> Line:
             from_bus=bus_number(ln["from_bus"], f"{where}.from_bus"),
             to_bus=bus_number(ln["to_bus"], f"{where}.to_bus"),
             l_mh=l_mh, r_ohm=r, normally_open=is_open,
+            g_shunt_us=_num(ln.get("g_shunt_us", 0.0), f"{where}.g_shunt_us"),
+            b_shunt_us=_num(ln.get("b_shunt_us", 0.0), f"{where}.b_shunt_us"),
+            open_at=_str(ln.get("open_at", "both"), f"{where}.open_at"),
         )
     except GridError as exc:
         msg = str(exc)
@@ -158,6 +167,7 @@ def _grid_from_dict(data: dict[str, Any], source: str) -> Grid:
         default_preset=None if data.get("default_preset") is None else _str(data["default_preset"], "default_preset"),
         switchable_lines=None if switchable is None else tuple(
             _str(s, f"switchable_lines[{k}]") for k, s in enumerate(_list(switchable, "switchable_lines"))),
+        line_charging=_bool(data.get("line_charging", True), "line_charging"),
     )
 
 
@@ -181,10 +191,17 @@ def grid_to_dict(grid: Grid) -> dict[str, Any]:
         d = {"name": ln.name, "from_bus": ln.from_bus, "to_bus": ln.to_bus, "l_mh": ln.l_mh, "r_ohm": ln.r_ohm}
         if ln.normally_open:
             d["normally_open"] = True
+        for key in ("g_shunt_us", "b_shunt_us"):
+            if getattr(ln, key) != 0.0:
+                d[key] = getattr(ln, key)
+        if ln.open_at != "both":
+            d["open_at"] = ln.open_at
         lines.append(d)
     out["lines"] = lines
     if grid.switchable_lines is not None:
         out["switchable_lines"] = list(grid.switchable_lines)
+    if not grid.line_charging:
+        out["line_charging"] = False
     out["comm_graphs"] = {g: [list(e) for e in edges] for g, edges in grid.comm_graphs.items()}
     out["default_comm_graph"] = grid.default_comm_graph
     if grid.presets:

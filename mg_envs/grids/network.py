@@ -1,5 +1,9 @@
 """Network algebra: bus admittance matrix, constant-impedance loads, Kron reduction, Laplacians.
 
+Every branch is a pi model: its series admittance between its ends and half its shunt admittance
+(line charging, a transformer's magnetising branch) at each end; a grid whose ``line_charging``
+is off, or whose branches have no shunt (the paper's), has the series branches only.
+
 All functions are pure; arrays are indexed from 0 (bus b of a file is row b - 1). Besides the
 reduction of a grid onto its inverter buses (:func:`reduce_network`) there are the reduction onto
 the inverters that are still connected when some have tripped (:func:`reduce_without`), the
@@ -24,6 +28,38 @@ def line_admittances(grid: Grid) -> np.ndarray:
     omega0 = 2.0 * math.pi * grid.f0_hz
     z = np.array([ln.r_ohm + 1j * omega0 * ln.l_mh * 1e-3 for ln in grid.lines])
     return 1.0 / z
+
+
+def line_shunts(grid: Grid) -> np.ndarray:
+    """Whole shunt admittance g + j b of every branch's pi model (S), shape (n_lines,); zeros when
+    ``grid.line_charging`` is off. Half of it sits at each end of the branch."""
+    if not grid.has_shunts:
+        return np.zeros(grid.n_lines, dtype=complex)
+    return np.array([complex(ln.g_shunt_us, ln.b_shunt_us) * 1e-6 for ln in grid.lines])
+
+
+def shunt_injections(grid: Grid, line_closed: np.ndarray) -> np.ndarray:
+    """complex (n_buses,): the shunt admittance (S) the pi models put at every bus for one line status.
+
+    A closed branch puts half its shunt at each end. An open line whose switch sits at one end only
+    (``open_at`` ``"from"`` or ``"to"``) still hangs from its other end: that bus sees half the
+    shunt plus the other half through the series impedance, ``y/2 + (y/2) / (1 + z y/2)``.
+    """
+    out = np.zeros(grid.n_buses, dtype=complex)
+    if not grid.has_shunts:
+        return out
+    y_sh = line_shunts(grid)
+    z = 1.0 / line_admittances(grid)
+    for k, ln in enumerate(grid.lines):
+        half = 0.5 * y_sh[k]
+        if half == 0:
+            continue
+        if line_closed[k]:
+            out[ln.from_bus - 1] += half
+            out[ln.to_bus - 1] += half
+        elif ln.open_at != "both":
+            out[(ln.to_bus if ln.open_at == "from" else ln.from_bus) - 1] += half + half / (1.0 + z[k] * half)
+    return out
 
 
 def load_admittances(p_w: np.ndarray, q_var: np.ndarray, v_ref_v: float) -> np.ndarray:
@@ -51,6 +87,8 @@ def admittance_matrix(
         y[b, b] += y_line[k]
         y[a, b] -= y_line[k]
         y[b, a] -= y_line[k]
+    if grid.has_shunts:  # the series-only grids (the paper's) keep their arithmetic bit for bit
+        y[np.diag_indices(n)] += shunt_injections(grid, line_closed)
     y[np.diag_indices(n)] += bus_load_y
     return y
 
@@ -66,6 +104,10 @@ def admittance_matrix_sparse(grid: Grid, line_closed: np.ndarray, bus_load_y: np
     rows = np.concatenate([a, b, a, b, diag])
     cols = np.concatenate([a, b, b, a, diag])
     data = np.concatenate([y_line, y_line, -y_line, -y_line, np.asarray(bus_load_y, dtype=complex)])
+    if grid.has_shunts:
+        rows = np.concatenate([rows, diag])
+        cols = np.concatenate([cols, diag])
+        data = np.concatenate([data, shunt_injections(grid, line_closed)])
     return coo_matrix((data, (rows, cols)), shape=(grid.n_buses, grid.n_buses)).tocsr()
 
 

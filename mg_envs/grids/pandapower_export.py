@@ -2,7 +2,7 @@
 (needs the ``pandapower`` extra: ``pip install mg-envs[pandapower]``).
 
 :func:`to_pandapower` turns a grid (and a load level) into a pandapower network whose loads are
-constant-impedance shunts; :func:`add_injections` puts the inverters' powers in;
+constant-impedance shunts (and whose pi models' shunt halves are shunts at the branches' ends); :func:`add_injections` puts the inverters' powers in;
 :func:`bus_voltages` rebuilds every bus voltage from the inverters' voltages (the Kron
 reduction's eliminated buses carry no injection), for comparison with pandapower's result.
 The other direction, a pandapower network to a grid, is :mod:`mg_envs.grids.pandapower_import`.
@@ -15,7 +15,7 @@ import math
 import numpy as np
 
 from mg_envs.grids.grid import Grid
-from mg_envs.grids.network import admittance_matrix, energized_buses, load_admittances
+from mg_envs.grids.network import admittance_matrix, energized_buses, load_admittances, shunt_injections
 from mg_envs.grids.pandapower_import import require_pandapower
 from mg_envs.grids.presets import Preset, get_preset
 from mg_envs.grids.network import base_loads
@@ -62,6 +62,14 @@ def to_pandapower(
             x_ohm_per_km=omega0 * ln.l_mh * 1e-3, c_nf_per_km=0.0, max_i_ka=1e6, name=ln.name,
             in_service=bool(closed[k]), index=k,
         )
+    # the pi models' shunt halves (line charging, magnetising branches) as shunts at both ends:
+    # pandapower's shunt draws p_mw + j q_mvar at vn_kv, so y = (p - j q) / vn^2 gives p = g vn^2
+    # and q = -b vn^2
+    # (an open line switched at one end only keeps its charging at the other: shunt_injections)
+    for bus, y_sh in enumerate(shunt_injections(grid, closed)):
+        if y_sh != 0:
+            s_mva = y_sh * v_nom**2 / 1e6
+            pp.create_shunt(net, bus, p_mw=s_mva.real, q_mvar=-s_mva.imag, name=f"bus {bus + 1} pi shunts")
     # constant-impedance loads as shunts: pandapower puts them into its admittance matrix. (A
     # voltage-dependent pandapower load at a bus that also has an sgen is scaled together with
     # the sgen's power in pandapower 3.5, which is not a constant impedance.)

@@ -14,10 +14,14 @@ Conventions of the conversion (the grid model is a series R-L network at one vol
   scenarios may close); an element at an out-of-service bus is out of service, as in pandapower;
   a bus that no line, transformer or inverter touches (e.g. behind an open bus-bus switch) is
   isolated, as pandapower's power flow finds it, and is left out with its loads;
-- a two-winding transformer becomes a series impedance (vk, vkr on its rating, referred to its
-  low-voltage side); magnetising branch, off-nominal taps and phase shift are dropped (the shift
-  is exact to drop when, as in the CIGRE networks, no loop closes through transformers);
-- line shunt capacitance is dropped (the grid model has series branches only);
+- a line is a pi model: its series impedance and its shunt admittance (``c_nf_per_km``,
+  ``g_us_per_km``), half at each end, as pandapower models it;
+- a two-winding transformer is pandapower's T model (vk, vkr on its rating, the leakage split
+  half and half between its windings, the magnetising admittance from ``pfe_kw`` and
+  ``i0_percent`` in the middle) turned into the equivalent pi model by the star-delta
+  transformation, as pandapower's power flow does; off-nominal taps and phase shift are dropped
+  (the shift is exact to drop when, as in the CIGRE networks, no loop closes through
+  transformers);
 - loads are constant impedance drawing their rated ``p_mw``, ``q_mvar`` at the nominal voltage;
 - each inverter gets its own bus behind a coupling impedance (its output filter or interface
   transformer) of ``coupling_x_pu`` on its own rating, with ``coupling_r_over_x``; with
@@ -124,7 +128,12 @@ def _der_table(net):
             label = f"{table} {idx} ({row['name']})"
             sn = row.get("sn_mva", float("nan"))
             try:
-                rating = float(sn) if np.isfinite(sn) and sn > 0 else abs(float(row.p_mw))
+                # the rating covers the DER's rated active power too: a unit whose data give an
+                # sn_mva below its p_mw (CIGRE MV's Battery 1: 0.2 MVA, 0.6 MW) is rated at its p_mw
+                powers = [abs(float(row[k])) for k in ("p_mw", "max_p_mw", "min_p_mw")
+                          if k in row and row[k] is not None and np.isfinite(float(row[k]))]
+                rated = [float(sn)] if np.isfinite(sn) and sn > 0 else []
+                rating = max(rated + powers) if rated + powers else math.nan
             except (TypeError, ValueError):
                 rating = math.nan
             if not (math.isfinite(rating) and rating > 0):
@@ -172,8 +181,9 @@ def from_pandapower(
         inverter_buses: pandapower bus indices of the inverters, or ``"der"``: one inverter per
             in-service ``sgen``, ``storage`` and ``gen`` row, in that order.
         name, description, source: the grid's identifier and documentation.
-        ratings_va: apparent-power rating of every inverter (VA). Default: the DER's ``sn_mva``
-            (or ``|p_mw|``) for ``"der"``, otherwise an equal share of 1.25 times the base load.
+        ratings_va: apparent-power rating of every inverter (VA). Default: for ``"der"`` the
+            DER's ``sn_mva``, or its rated active power (``p_mw``, ``max_p_mw``, ``min_p_mw``)
+            where that is larger; otherwise an equal share of 1.25 times the base load.
         coupling_x_pu: reactance of each inverter's coupling impedance, per unit of its rating
             (``None``: no coupling bus; the inverter buses must then differ).
         coupling_r_over_x: R/X of the coupling impedance.
@@ -239,10 +249,16 @@ def from_pandapower(
     def refer(vn_kv: float) -> float:
         return (v_base_kv / float(vn_kv)) ** 2
 
-    # the branches, as (name, pandapower end buses, x and r in ohm referred to v_base, closed)
+    # the branches, as (name, pandapower end buses, x and r in ohm and the whole shunt admittance
+    # in siemens, referred to v_base, closed)
     branches = []
     sw = net.switch
     open_line_sw = set(int(e) for e in sw[(sw.et == "l") & ~sw.closed.astype(bool)].element)
+    # the end at which a line is switched off: "from", "to" or "both" (pandapower keeps a line open
+    # at one end connected at the other, charged)
+    open_ends: dict[int, set] = {}
+    for _, row in sw[(sw.et == "l") & ~sw.closed.astype(bool)].iterrows():
+        open_ends.setdefault(int(row.element), set()).add(int(row.bus))
     open_trafo_sw = set(int(e) for e in sw[(sw.et == "t") & ~sw.closed.astype(bool)].element)
     for idx, ln in net.line.iterrows():
         where = _element("line", idx, ln)
@@ -255,8 +271,15 @@ def from_pandapower(
         length = _value(ln, "length_km", where, positive=True)
         r_km = _value(ln, "r_ohm_per_km", where, minimum=0.0)
         x_km = _value(ln, "x_ohm_per_km", where, positive=True)
-        k = refer(_value(net.bus.loc[ends[0]], "vn_kv", _bus_label(net, ends[0]), positive=True)) * length / int(parallel)
-        branches.append((f"L{idx}", ends, x_km * k, r_km * k, bool(ln.in_service) and idx not in open_line_sw))
+        c_km = _value(ln, "c_nf_per_km", where, minimum=0.0) if "c_nf_per_km" in ln else 0.0
+        g_km = _value(ln, "g_us_per_km", where, minimum=0.0) if "g_us_per_km" in ln else 0.0
+        to_base = refer(_value(net.bus.loc[ends[0]], "vn_kv", _bus_label(net, ends[0]), positive=True))
+        k = to_base * length / int(parallel)
+        y_sh = complex(g_km * 1e-6, omega0 * c_km * 1e-9) * length * int(parallel) / to_base
+        at = open_ends.get(int(idx), set())
+        open_at = "both" if not bool(ln.in_service) or len(at) != 1 else ("from" if ends[0] in at else "to")
+        branches.append((f"L{idx}", ends, x_km * k, r_km * k, y_sh, bool(ln.in_service) and idx not in open_line_sw,
+                         open_at))
     for idx, tr in net.trafo.iterrows():
         where = _element("trafo", idx, tr)
         ends = (int(tr.hv_bus), int(tr.lv_bus))
@@ -272,7 +295,8 @@ def from_pandapower(
         if not x > 0:
             raise GridError(f"pandapower net: {where} has no reactance (vk_percent={vk:g}, vkr_percent={vkr:g}); "
                             "expected vk_percent > vkr_percent")
-        branches.append((f"T{idx}", ends, x, r, bool(tr.in_service) and idx not in open_trafo_sw))
+        x, r, y_sh = _trafo_pi(tr, where, complex(r, x), sn, vn_lv, refer(vn_lv))
+        branches.append((f"T{idx}", ends, x, r, y_sh, bool(tr.in_service) and idx not in open_trafo_sw, "both"))
 
     # the grid's buses: the merged buses a branch or an inverter touches (a bus left with neither,
     # e.g. behind an open bus-bus switch, is isolated: pandapower's power flow leaves it unsupplied,
@@ -285,10 +309,12 @@ def from_pandapower(
     number = {r: k + 1 for k, r in enumerate(reps)}   # representative -> 1-based grid bus
     inv_net_bus = [number[rep[b]] for b in pp_buses]
     lines: list[Line] = []
-    for bname, (a, b), x, r, closed in branches:
+    for bname, (a, b), x, r, y_sh, closed, open_at in branches:
         if rep[a] == rep[b]:
             continue  # both ends merged by closed bus-bus switches: the switch bypasses the branch
-        lines.append(Line(bname, number[rep[a]], number[rep[b]], x / omega0 * 1e3, r, normally_open=not closed))
+        lines.append(Line(bname, number[rep[a]], number[rep[b]], x / omega0 * 1e3, r, normally_open=not closed,
+                          g_shunt_us=y_sh.real * 1e6, b_shunt_us=y_sh.imag * 1e6,
+                          open_at=open_at if y_sh != 0 else "both"))
 
     n_net = len(reps)
     load_p = np.zeros(n_net)
@@ -347,7 +373,7 @@ def from_pandapower(
         v_ref_v=float(v_ref), tau_s=float(tau_s),
         base_load_p_w=tuple(float(x) for x in load_p), base_load_q_var=tuple(float(x) for x in load_q),
         step_load_p_w=tuple(float(x) for x in load_p), step_load_q_var=tuple(float(x) for x in load_q),
-        u_max_frac=float(u_max_frac),
+        u_max_frac=float(u_max_frac), s_rated_va=tuple(float(x) for x in ratings),
     )
     return Grid(
         name=name, n_buses=n_buses, lines=tuple(lines), inverter_buses=tuple(inv_buses),
@@ -357,6 +383,31 @@ def from_pandapower(
         v_base_v=v_base, bus_names=tuple(bus_names), presets={preset_name: preset},
         default_preset=preset_name,
     )
+
+
+def _trafo_pi(tr, where: str, z_ohm: complex, sn_mva: float, vn_lv_kv: float, refer_lv: float):
+    """(x, r, whole shunt admittance) of a transformer's pi model, referred to v_base.
+
+    pandapower's T model has half the leakage impedance ``z_ohm`` on each side of the magnetising
+    admittance ``y_m = g + j b`` (g from ``pfe_kw``, b = -sqrt((i0 S)^2 - pfe^2) / V^2, inductive);
+    the star-delta transformation gives the series impedance ``z_a z_b / z_m + z_a + z_b`` and equal
+    shunts ``z_b / sum`` at both ends (z_a = z_b = z / 2, z_m = 1 / y_m), as in pandapower's power flow."""
+    pfe = _value(tr, "pfe_kw", where, minimum=0.0) * 1e-3 if "pfe_kw" in tr else 0.0
+    i0 = _value(tr, "i0_percent", where, minimum=0.0) if "i0_percent" in tr else 0.0
+    if pfe == 0.0 and i0 == 0.0:
+        return z_ohm.imag, z_ohm.real, 0j
+    for key in ("leakage_resistance_ratio_hv", "leakage_reactance_ratio_hv"):
+        ratio = tr.get(key) if hasattr(tr, "get") else None
+        if ratio is not None and np.isfinite(float(ratio)) and float(ratio) != 0.5:
+            raise GridError(f"pandapower net: {where} has {key}={float(ratio):g}; only the symmetric T model "
+                            "(0.5) is converted")
+    b_mva = -math.sqrt(max((i0 / 100 * sn_mva) ** 2 - pfe**2, 0.0))
+    y_m = complex(pfe, b_mva) / vn_lv_kv**2 / refer_lv            # S, referred to v_base
+    za = zb = 0.5 * z_ohm
+    zm = 1.0 / y_m
+    total = za * zb + za * zm + zb * zm
+    series = total / zm
+    return series.imag, series.real, 2.0 / (total / zb)
 
 
 def _index(value, where: str) -> int:

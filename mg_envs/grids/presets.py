@@ -39,6 +39,10 @@ class Preset:
         step_load_p_w, step_load_q_var: the load switched on by ``load_step`` (W, var); one
             number or one per bus.
         u_max_frac: the action scale u_max as a fraction of V_ref (u = u_max * a).
+        s_rated_va: apparent-power rating S_n per inverter (VA); its rated current is
+            I_n = S_n / V_ref, its loading |S| / S_n. ``None``: unrated (no loading, no limit).
+        i_max_pu: the current limit per inverter, per unit of its rated current (grid-forming
+            inverters limit at 1.1-1.5); applied when the simulator's ``current_limit`` is on.
     """
 
     name: str
@@ -53,14 +57,17 @@ class Preset:
     step_load_p_w: float | tuple[float, ...] = 1_000.0
     step_load_q_var: float | tuple[float, ...] = 1_000.0
     u_max_frac: float = 0.1
+    s_rated_va: float | tuple[float, ...] | None = None
+    i_max_pu: float | tuple[float, ...] = 1.2
 
     def __post_init__(self) -> None:
         where = f"preset {self.name!r}"
         for f in fields(self):
-            if f.name == "name":
+            if f.name == "name" or (f.name == "s_rated_va" and self.s_rated_va is None):
                 continue
             low, high, unit = FIELD_RANGES[f.name]
-            bounds = {"minimum": low, "maximum": high, "unit": unit, "positive": f.name == "u_max_frac"}
+            bounds = {"minimum": low, "maximum": high, "unit": unit,
+                      "positive": f.name in ("u_max_frac", "s_rated_va", "i_max_pu")}
             value = getattr(self, f.name)
             if f.name == "u_max_frac":
                 value = check.number(value, f"{where}: u_max_frac", PresetError, **bounds)
@@ -71,9 +78,13 @@ class Preset:
             object.__setattr__(self, f.name, value)
 
     def per_inverter(self, n_inverters: int) -> "InverterParams":
-        """Broadcast the inverter parameters to arrays of shape (n_inverters,)."""
-        out = {}
-        for key in ("p_ref_w", "q_ref_var", "m_rad_s_per_w", "n_v_per_var", "v_ref_v", "tau_s"):
+        """Broadcast the inverter parameters to arrays of shape (n_inverters,) (``s_rated_va`` of an
+        unrated preset stays None)."""
+        out = {"s_rated_va": None}
+        for key in ("p_ref_w", "q_ref_var", "m_rad_s_per_w", "n_v_per_var", "v_ref_v", "tau_s", "s_rated_va",
+                    "i_max_pu"):
+            if getattr(self, key) is None:
+                continue
             value = np.asarray(getattr(self, key), dtype=float)
             if value.ndim == 0:
                 value = np.full(n_inverters, float(value))
@@ -125,6 +136,13 @@ class InverterParams:
     n_v_per_var: np.ndarray
     v_ref_v: np.ndarray
     tau_s: np.ndarray
+    s_rated_va: np.ndarray | None = None
+    i_max_pu: np.ndarray | None = None
+
+    @property
+    def i_rated(self) -> np.ndarray | None:
+        """Rated current I_n = S_n / V_ref per inverter (A in the model's units: |S| = |E| |I|), or None."""
+        return None if self.s_rated_va is None else self.s_rated_va / self.v_ref_v
 
 
 _LOAD_KEYS = ("base_load_p_w", "base_load_q_var", "step_load_p_w", "step_load_q_var")
@@ -142,6 +160,8 @@ FIELD_RANGES = {
     "step_load_p_w": (0.0, check.MAX_POWER_W, "W"),
     "step_load_q_var": (-check.MAX_POWER_W, check.MAX_POWER_W, "var"),
     "u_max_frac": (0.0, 1.0, "x V_ref"),
+    "s_rated_va": (0.0, check.MAX_POWER_W, "VA"),
+    "i_max_pu": (0.0, 10.0, "x rated current"),
 }
 
 
@@ -165,16 +185,22 @@ def preset_to_dict(preset: Preset) -> dict[str, Any]:
     """The JSON structure of ``preset`` (without its name)."""
     out = {}
     for f in fields(preset):
-        if f.name != "name":
+        if f.name != "name" and not (f.name == "s_rated_va" and preset.s_rated_va is None):
             value = getattr(preset, f.name)
             out[f.name] = list(value) if isinstance(value, tuple) else value
     return out
 
 
+#: The paper gives no inverter rating: each inverter is rated here at the apparent power of its
+#: set point, |P_ref + j Q_ref| = |10 kW + j 5 kvar| (our choice, used only for the loading and the
+#: optional current limit).
+S_RATED_PAPER_VA = math.hypot(10_000.0, 5_000.0)
+
 PRESETS: dict[str, Preset] = {
-    "paper": Preset(name="paper"),
+    "paper": Preset(name="paper", s_rated_va=S_RATED_PAPER_VA),
     "stressed": Preset(
         name="stressed",
+        s_rated_va=S_RATED_PAPER_VA,
         q_ref_var=0.0,
         n_v_per_var=1e-3,
         base_load_p_w=3_000.0,
