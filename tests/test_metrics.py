@@ -203,8 +203,10 @@ def test_compute_metrics_collects_every_metric_and_is_json_serialisable():
     out = metrics.compute_metrics(t, TOY_V, np.ones((3, 2)), TOY_U, TOY_LV, V_REF, [1.0, 1.0],
                                   event_times_s=[0.1], act_time_fleet_s=[4e-6, 8e-6, 6e-6],
                                   cycle_time_per_inverter_s=[[1e-6, 2e-6], [3e-6, np.nan], [2e-6, 2e-6]],
-                                  solver_time_per_inverter_s=[[1e-6, 3e-6], [np.nan, np.nan], [np.nan, np.nan]])
+                                  solver_time_per_inverter_s=[[1e-6, 3e-6], [np.nan, np.nan], [np.nan, np.nan]],
+                                  loading=[[0.5, 0.9], [1.1, 0.2], [0.3, 1.0]])
     assert list(out) == list(metrics.METRIC_UNITS)
+    assert out["max_loading"] == pytest.approx(1.1) and out["time_over_rating_s"] == pytest.approx(0.1)
     assert out["episode_cost"] == pytest.approx(22.66)
     assert out["v_max_dev_pct"] == pytest.approx(1.0)
     assert out["settling_time_s"] == pytest.approx([0.1])  # sample 0.1 s is out (1 %), 0.2 s in (0.4 %)
@@ -272,3 +274,12 @@ def test_bad_shapes_and_inputs_raise_with_expected_and_found():
         metrics.settling_times_s(t, TOY_V, V_REF, [0.3, 0.1])
     with pytest.raises(ValueError, match="pass dt_s"):
         metrics.time_outside_band_s([0.1], TOY_V[:1], V_REF)
+
+
+def test_loading_metrics_count_the_time_any_inverter_is_over_its_rating():
+    t = grid(4)
+    out = metrics.loading_metrics(t, [[0.5, 1.2], [1.01, 1.3], [0.9, 0.99], [np.nan, 0.5]])
+    assert out["max_loading"] == pytest.approx(1.3)
+    assert out["time_over_rating_s"] == pytest.approx(0.3)   # two steps over, and the non-finite one
+    assert "max_loading" not in metrics.compute_metrics(t, np.full((4, 2), 1.0), np.zeros((4, 2)), np.zeros((4, 2)),
+                                                        np.zeros((4, 2)), 1.0, [1.0, 1.0])

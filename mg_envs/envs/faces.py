@@ -63,7 +63,8 @@ def state_space(n_inv: int) -> spaces.Box:
 #: three flags/counts whose text lives in the env's ``last_events()``, ``failure_reason()`` and
 #: ``dropped_buses()``.
 INFO_KEYS = {"v": float, "p": float, "q": float, "omega": float, "u": float, "t": float,
-             "clipped": bool, "clip_count": int, "event_fired": bool, "failed": bool, "n_dropped_buses": int}
+             "clipped": bool, "clip_count": int, "event_fired": bool, "failed": bool, "n_dropped_buses": int,
+             "loading": float}
 
 
 def agent_infos(core: MicrogridCore, r: int, events, clipped) -> list[dict]:
@@ -73,6 +74,7 @@ def agent_infos(core: MicrogridCore, r: int, events, clipped) -> list[dict]:
     ``clipped`` is (n_inv,) bool or None (nothing clipped, as after a reset).
     """
     v, p, q, om, u = (a[r].tolist() for a in (core.v, core.p, core.q, core.omega, core.u))
+    loading = core.loading()[r].tolist()
     counts = core.clip_total[r].tolist()
     flags = [False] * core.n_inv if clipped is None else np.asarray(clipped, dtype=bool).tolist()
     t = core.time_s(r)
@@ -81,7 +83,8 @@ def agent_infos(core: MicrogridCore, r: int, events, clipped) -> list[dict]:
     n_dropped = len(core.dropped[r])
     return [
         {"v": v[i], "p": p[i], "q": q[i], "omega": om[i], "u": u[i], "t": t, "clipped": flags[i],
-         "clip_count": counts[i], "event_fired": fired, "failed": failed, "n_dropped_buses": n_dropped}
+         "clip_count": counts[i], "event_fired": fired, "failed": failed, "n_dropped_buses": n_dropped,
+         "loading": loading[i]}
         for i in range(core.n_inv)
     ]
 
@@ -101,4 +104,5 @@ def row_info(core: MicrogridCore, r: int, events, clipped) -> dict:
         "event_fired": bool(events),
         "failed": core.failure[r] is not None,
         "n_dropped_buses": len(core.dropped[r]),
+        "loading": core.loading()[r].copy(),
     }

@@ -18,8 +18,8 @@ Termination and truncation, arguments:
     have n steps also beyond the scenario's duration.
 
 Infos:
-    ``v`` (V), ``p`` (W), ``q`` (var), ``omega`` (rad/s), ``u`` (V), ``clipped`` (bool) and
-    ``clip_count`` (int) as (N,) arrays over inverters; ``t`` (s), ``event_fired``, ``failed``
+    ``v`` (V), ``p`` (W), ``q`` (var), ``omega`` (rad/s), ``u`` (V), ``clipped`` (bool),
+    ``clip_count`` (int) and ``loading`` (|S| / S_n) as (N,) arrays over inverters; ``t`` (s), ``event_fired``, ``failed``
     (bool) and ``n_dropped_buses`` (int) scalars, on every reset and step. The text lives in
     ``last_events()``, ``failure_reason()`` and ``dropped_buses()`` (in ``gym.make_vec``'s
     sync/async modes: ``envs.call("failure_reason")``).

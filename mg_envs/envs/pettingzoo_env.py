@@ -34,7 +34,8 @@ Termination and truncation:
 Infos (per agent, the same keys and types on every reset and step):
     ``v`` (V), ``p`` (W), ``q`` (var), ``omega`` (rad/s), ``u`` (V), ``t`` (s) floats;
     ``clipped`` bool, ``clip_count`` int; ``event_fired`` bool, ``failed`` bool,
-    ``n_dropped_buses`` int. The text behind the last three comes from the env:
+    ``n_dropped_buses`` int; ``loading`` float (|S| / S_n). The text behind ``event_fired``, ``failed``
+    and ``n_dropped_buses`` comes from the env:
     ``last_events()`` (labels), ``failure_reason()`` (str or None), ``dropped_buses()``.
 
 State:

@@ -72,6 +72,7 @@ class MicrogridVectorEnv(VectorEnv):
             "t": c.steps * c.dt, "clipped": clipped.copy(), "clip_count": c.clip_total.copy(),
             "event_fired": fired, "failed": np.array([f is not None for f in c.failure], dtype=bool),
             "n_dropped_buses": np.array([len(d) for d in c.dropped], dtype=np.int64),
+            "loading": c.loading(),
         }
 
     # the text behind the infos' flags, one entry per row

@@ -15,13 +15,13 @@ import numpy as np
 
 from mg_envs.policy.metrics import (
     BOX_TOL_V, METRIC_UNITS, TIMING_UNITS, ControlEffort, compute_metrics, consensus_error_v, control_effort,
-    episode_cost, q_sharing_error, settling_times_per_inverter_s, settling_times_s, time_outside_band_s,
+    episode_cost, loading_metrics, q_sharing_error, settling_times_per_inverter_s, settling_times_s, time_outside_band_s,
     time_outside_box_s, timing_metrics, timing_stats, voltage_max_deviation_pct, voltage_rms_deviation_pct,
 )
 
 __all__ = [
     "BOX_TOL_V", "METRIC_UNITS", "TIMING_UNITS", "ControlEffort", "compute_metrics", "consensus_error_v",
-    "control_effort", "episode_cost", "format_table", "q_sharing_error", "settling_times_per_inverter_s",
+    "control_effort", "episode_cost", "format_table", "loading_metrics", "q_sharing_error", "settling_times_per_inverter_s",
     "settling_times_s", "time_outside_band_s", "time_outside_box_s", "timing_metrics", "timing_stats",
     "voltage_max_deviation_pct", "voltage_rms_deviation_pct",
 ]

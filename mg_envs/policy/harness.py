@@ -130,6 +130,7 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
     names = getattr(env, "live_names", lambda: list(agents))
     n_steps = core.max_cycles
     rows = {k: [] for k in ("v", "p", "q", "omega", "u", "lv")}
+    loading = [] if core.s_rated is not None else None
     t_s, actions_log, rewards_log, events, solver_t, cycle_t, fleet_t = [], [], [], [], [], [], []
     per_inverter = isinstance(policy, DistributedPolicy)
     no_times = np.full(len(agents), np.nan)
@@ -139,6 +140,8 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         for key in ("v", "p", "q", "omega", "u"):
             rows[key].append(getattr(core, key)[0].tolist())
         rows["lv"].append(core.consensus_error()[0].tolist())  # (L V)_i in float64, not the clipped float32 obs
+        if loading is not None:
+            loading.append(core.loading()[0].tolist())
         # events fire at the start of the step that just ended: at (steps - 1) T_s, or 0 at reset
         t_event = max(int(core.steps[0]) - 1, 0) * core.dt
         events.extend((t_event, e) for e in env.last_events())
@@ -190,4 +193,5 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         solver_time_s=np.array(solver_t).reshape(-1, len(agents)),
         cycle_time_s=np.array(cycle_t).reshape(-1, len(agents)),
         act_time_fleet_s=np.array(fleet_t, dtype=float),
+        loading=None if loading is None else np.array(loading, dtype=float),
     )

@@ -13,6 +13,7 @@ where users import them from. Conventions (units in the names):
 - ``q_var`` (T, n_inv): reactive powers in var; ``n_v_per_var`` (n_inv,): droop gains in V/var.
 - ``u_v`` (T, n_inv): secondary input applied during step k, in V.
 - ``lv_v`` (T, n_inv): consensus error (L V)_i of the sample ``v_v[k]``, in V.
+- ``loading`` (T, n_inv): each inverter's loading |S| / S_n (1), when its preset rates it.
 
 Non-finite voltages (a failed episode) are allowed. The single-metric functions propagate NaN,
 except the band-based ones (settling, time outside the band or a box), which count a non-finite
@@ -327,6 +328,18 @@ def timing_metrics(act_time_fleet_s=None, cycle_time_per_inverter_s=None,
     return out
 
 
+def loading_metrics(t_s, loading, dt_s: float | None = None) -> dict[str, float]:
+    """``max_loading`` (the largest |S| / S_n of any inverter) and ``time_over_rating_s`` (the time
+    any inverter is loaded above its rating, loading > 1) of a (T, n_inv) record. A non-finite
+    sample counts as over the rating; an empty record gives NaN and 0."""
+    x = _as_2d("loading", loading)
+    dt = _control_period_s(_times(t_s, x.shape[0])) if dt_s is None else float(dt_s)
+    finite = x[np.all(np.isfinite(x), axis=1)]
+    over = ~np.all(np.isfinite(x) & (x <= 1.0), axis=1)
+    return {"max_loading": float(np.max(finite)) if finite.size else math.nan,
+            "time_over_rating_s": float(np.sum(over) * dt)}
+
+
 METRIC_UNITS: dict[str, str] = {
     "failed": "bool: a non-finite value in the record",
     "n_steps": "samples",
@@ -342,6 +355,8 @@ METRIC_UNITS: dict[str, str] = {
     "control_effort_v2s": "V^2 s (sum u^2 dt)",
     "du_rms_v": "V (RMS of u_k - u_{k-1})",
     "episode_cost": "V^2 (sum of stage_cost)",
+    "max_loading": "1 (largest |S| / S_n of any inverter; rated presets)",
+    "time_over_rating_s": "s (any inverter above |S| = S_n; rated presets)",
     **TIMING_UNITS,
 }
 
@@ -349,8 +364,9 @@ METRIC_UNITS: dict[str, str] = {
 def compute_metrics(t_s, v_v, q_var, u_v, lv_v, v_ref_v, n_v_per_var, event_times_s: Sequence[float] = (),
                     weights: RewardWeights | dict | None = None, act_time_fleet_s=None,
                     cycle_time_per_inverter_s=None, solver_time_per_inverter_s=None,
-                    dt_s: float | None = None) -> dict[str, float | list]:
-    """Every metric of one episode in a flat JSON-serialisable dict; keys and units in METRIC_UNITS.
+                    dt_s: float | None = None, loading=None) -> dict[str, float | list]:
+    """Every metric of one episode in a flat JSON-serialisable dict; keys and units in METRIC_UNITS
+    (``max_loading`` and ``time_over_rating_s`` only when ``loading`` (T, n_inv) is given).
 
     Arrays as in the module docstring; the three timing arguments are per-step durations in s
     as in :func:`timing_metrics` (None: NaN columns); ``dt_s`` the control period in s (None:
@@ -385,5 +401,6 @@ def compute_metrics(t_s, v_v, q_var, u_v, lv_v, v_ref_v, n_v_per_var, event_time
         "control_effort_v2s": effort.total_v2s if n else math.nan,
         "du_rms_v": effort.du_rms_v,
         "episode_cost": episode_cost(v[:n], u[:n], lv[:n], ref, w) if n else math.nan,
+        **({} if loading is None else loading_metrics(t, _like("loading", loading, v), dt)),
         **timing_metrics(act_time_fleet_s, cycle_time_per_inverter_s, solver_time_per_inverter_s),
     }

@@ -57,6 +57,8 @@ class Trajectory:
     cycle_time_s: np.ndarray | None = None
     act_time_fleet_s: np.ndarray | None = None
     weights: RewardWeights = field(default_factory=RewardWeights)
+    #: (T + 1, n_inv) loading |S| / S_n, when the preset rates its inverters (None otherwise)
+    loading: np.ndarray | None = None
 
     @property
     def event_times_s(self) -> list[float]:
@@ -76,4 +78,5 @@ class Trajectory:
             act_time_fleet_s=self.act_time_fleet_s, cycle_time_per_inverter_s=self.cycle_time_s,
             solver_time_per_inverter_s=self.solver_time_s,
             dt_s=float(self.t_s[1] - self.t_s[0]) if len(self.t_s) > 1 else None,
+            loading=None if self.loading is None else self.loading[1:],
         )

@@ -23,6 +23,7 @@ from mg_envs.scenarios.schedule import CompiledScenario, NetworkConfig, apply_ev
 from mg_envs.scenarios.shipped import load_scenario
 from mg_envs.sim import rows as row_book
 from mg_envs.sim.actions import REAL_KINDS, check_entropy, joint_actions
+from mg_envs.sim.current_limit import limited_powers, rk4_step_limited
 from mg_envs.sim.fault_channel import FaultRuntime
 from mg_envs.sim.networks import NETWORKS, RowNetworks, auto_network
 from mg_envs.sim.observation import (
@@ -60,12 +61,18 @@ class MicrogridCore:
             from :data:`mg_envs.sim.networks.SPARSE_MIN_INVERTERS` inverters on when numba is available,
             dense below, built by a sparse LU on large grids (:func:`mg_envs.sim.networks.auto_network`). In sparse
             mode ``g``, ``b``, ``g_t``, ``b_t`` are None and ``nets[r]`` holds row r's network.
+        current_limit: apply each inverter's grid-forming current limit, ``i_max_pu`` times its rated
+            current S_n / V_ref (:mod:`mg_envs.sim.current_limit`; needs a preset with ``s_rated_va``
+            and runs on the dense network). Default False: the paper's model, bit for bit. With it
+            on, the reward's band penalty also applies to every inverter loaded above its rating.
     """
 
     def __init__(self, n_envs: int = 1, *, scenario="load_step", preset=None, physics="phasor",
                  grid=None, max_cycles=None, max_episode_steps=None, reward_weights=None,
-                 u_max_frac=None, max_substep_s="auto", backend="auto", network="auto"):
+                 u_max_frac=None, max_substep_s="auto", backend="auto", network="auto", current_limit=False):
         check_core_keywords(n_envs, u_max_frac, max_substep_s, physics=physics, backend=backend, network=network)
+        if not isinstance(current_limit, (bool, np.bool_)):
+            raise ValueError(f"current_limit={current_limit!r}; expected True or False")
         if not (isinstance(n_envs, (int, np.integer)) and n_envs >= 1):
             raise ValueError(f"n_envs={n_envs!r}: expected an integer >= 1")
         if physics not in PHYSICS:
@@ -92,6 +99,21 @@ class MicrogridCore:
         self.backend = backend
         self.weights = RewardWeights.from_any(reward_weights)
         n = self.n_inv = self.grid.n_inverters
+        ip = self.preset.per_inverter(n)
+        #: the inverters' ratings S_n (VA, (n_inv,)) and current limits (|S| = |E| |I| units, (n_inv,));
+        #: None for an unrated preset / with the limit off
+        self.s_rated = ip.s_rated_va
+        self.current_limit = bool(current_limit)
+        self.i_max = None
+        if self.current_limit:
+            if ip.s_rated_va is None:
+                raise ValueError(f"current_limit=True needs inverter ratings, but preset {self.preset.name!r} has "
+                                 "no s_rated_va; give one (VA, one value or one per inverter)")
+            if network == "sparse":
+                raise ValueError("current_limit=True runs on the dense network; network='sparse' cannot run it: "
+                                 "use network='dense' or 'auto'")
+            network = "dense"
+            self.i_max = ip.i_max_pu * ip.i_rated
         trips = may_trip(self.scenario)  # a tripped inverter's network is dense (grids.network.reduce_without)
         if network == "auto":
             network = auto_network(n, HAVE_NUMBA and backend != "numpy" and not trips)
@@ -102,7 +124,6 @@ class MicrogridCore:
         self.faults: FaultRuntime | None = None
         self.network = network
         self.sparse = network == "sparse"
-        ip = self.preset.per_inverter(n)
         self.params = DroopParams(ip.p_ref_w, ip.q_ref_var, ip.m_rad_s_per_w, ip.n_v_per_var, ip.v_ref_v, ip.tau_s)
         self.v_ref = ip.v_ref_v
         #: the voltage at which every load draws its rated power (the mean V_ref; one value for
@@ -143,6 +164,8 @@ class MicrogridCore:
         self.zr, self.zi, self.omega, self.v, self.p, self.q = self._state
         self.zr[:] = 1.0
         self.v[:] = self.v_ref
+        #: |I| of every inverter at the end of the last step with the current limit on
+        self._i_mag = np.zeros(shape)
         self.u = np.zeros(shape)
         self.u_prev = np.zeros(shape)
         if has_faults(self.scenario):
@@ -269,7 +292,11 @@ class MicrogridCore:
         self.steps[rows] = 0
         self.clip_total[rows] = 0
         self.needs_reset[rows] = False
-        if self.sparse:
+        if self.current_limit:
+            p, q, i_mag, _ = limited_powers(self.zr[rows], self.zi[rows], self.v[rows], self.g[rows], self.b[rows],
+                                            self.i_max)
+            self.p[rows], self.q[rows], self._i_mag[rows] = p, q, i_mag
+        elif self.sparse:
             sparse_bus_powers(self.zr, self.zi, self.omega, self.v, self.u, self.networks.nets, rows.tolist(),
                               self._par, self.phasor, self.p, self.q)
         else:
@@ -341,7 +368,9 @@ class MicrogridCore:
         else:
             for k, a in enumerate((self.zr, self.zi, self.omega, self.v, self.p, self.q)):
                 self._pre[k] = a
-        if self.sparse:
+        if self.current_limit:
+            self._step_limited(slice(None), self.n_sub)
+        elif self.sparse:
             rk4_step_sparse(self.zr, self.zi, self.omega, self.v, self.u, self.networks.groups(), self._par,
                             self.dt, self.n_sub, self.phasor, self.p, self.q)
         elif self._fast:
@@ -369,6 +398,8 @@ class MicrogridCore:
             rew = np.where(np.isfinite(rew), rew, -1e6)
         if self.substeps.uneven or failures.count(None) != self.n_envs:
             self._end_failed_rows(terminated, failures)
+        if self.current_limit:  # the band penalty covers loading above the rating too
+            rew = rew - self.weights.band_penalty * (self.loading() > 1.0)
         if self.faults is not None:
             rew = self.faults.after_step(rew)
         truncated = (self.steps >= self._max_cycles) & ~terminated
@@ -389,6 +420,9 @@ class MicrogridCore:
             sel = rows[subs == n]
             if n > MAX_SUBSTEPS:
                 continue
+            if self.current_limit:
+                self._step_limited(sel, n)
+                continue
             if self.sparse:
                 rk4_step_sparse(self.zr, self.zi, self.omega, self.v, self.u, self.networks.groups(), self._par,
                                 self.dt, n, self.phasor, self.p, self.q, only=sel)
@@ -403,6 +437,28 @@ class MicrogridCore:
                 zr, zi, om, v, p, q = rk4_step(zr, zi, om, v, u, g, b, self.params, self.dt, n, self.phasor,
                                                self.backend)
             self.zr[sel], self.zi[sel], self.omega[sel], self.v[sel], self.p[sel], self.q[sel] = zr, zi, om, v, p, q
+
+    def _step_limited(self, rows, n_sub: int) -> None:
+        """RK4 of ``rows`` (a slice or an index array) with the current limit, in place."""
+        out = rk4_step_limited(self.zr[rows], self.zi[rows], self.omega[rows], self.v[rows], self.u[rows],
+                               self.g[rows], self.b[rows], self.params, self.i_max, self.dt, n_sub, self.phasor,
+                               self._fast)
+        for dst, src in zip((self.zr, self.zi, self.omega, self.v, self.p, self.q, self._i_mag), out):
+            dst[rows] = src
+
+    def loading(self) -> np.ndarray:
+        """(n_envs, n_inv) loading |S| / S_n of every inverter (NaN for an unrated preset)."""
+        if self.s_rated is None:
+            return np.full(self.v.shape, np.nan)
+        return np.hypot(self.p, self.q) / self.s_rated
+
+    def current(self) -> np.ndarray:
+        """(n_envs, n_inv) current magnitude |I| = |S| / |E| of every inverter (model units: |S| = |E| |I|);
+        with the limit on, at most ``i_max`` (the terminal voltage of a limited inverter is the
+        network's, not its droop voltage)."""
+        if self.current_limit:
+            return self._i_mag.copy()
+        return np.hypot(self.p, self.q) / np.abs(self.v)
 
     def _end_failed_rows(self, terminated: np.ndarray, failures: list) -> None:
         """Rows whose network needs more than MAX_SUBSTEPS end here (their state is the start of the

@@ -83,13 +83,15 @@ def voltage_only_rate(v, u, g, b, params: DroopParams):
     return voltage_rate(v, u, q, params)
 
 
-def droop_rhs(zr, zi, omega, v, u, g, b, params: DroopParams, phasor: bool = True):
+def droop_rhs(zr, zi, omega, v, u, g, b, params: DroopParams, phasor: bool = True, powers=None):
     """Time derivatives (zr_dot, zi_dot, omega_dot, v_dot) of the droop model, plus (P, Q).
 
     The angle enters through its unit phasor z = e^{j theta}, whose derivative is j omega z; this
-    is Schiffer's model in other coordinates and keeps sin/cos out of the integrator.
+    is Schiffer's model in other coordinates and keeps sin/cos out of the integrator. ``powers``
+    replaces :func:`bus_powers` (same arguments, returns (P, Q)): the current limiter's
+    (:mod:`mg_envs.sim.current_limit`).
     """
-    p, q = bus_powers(zr, zi, v, g, b)
+    p, q = bus_powers(zr, zi, v, g, b) if powers is None else powers(zr, zi, v, g, b)
     dv = voltage_rate(v, u, q, params)
     if phasor:
         dzr = -omega * zi
@@ -103,19 +105,19 @@ def droop_rhs(zr, zi, omega, v, u, g, b, params: DroopParams, phasor: bool = Tru
 
 
 def rk4_step_numpy(zr, zi, omega, v, u, g, b, params: DroopParams, dt_s: float, n_sub: int,
-                   phasor: bool = True):
+                   phasor: bool = True, powers=None):
     """Advance every row by ``dt_s`` with ``n_sub`` classical RK4 substeps (u held constant).
 
     Returns the new (zr, zi, omega, v), with z renormalised to |z| = 1 at the end of the interval,
-    and (P, Q) there.
+    and (P, Q) there. ``powers`` as in :func:`droop_rhs`.
     """
     h = dt_s / n_sub
     x = (zr, zi, omega, v)
     for _ in range(n_sub):
-        k1 = droop_rhs(*x, u, g, b, params, phasor)
-        k2 = droop_rhs(*(x[i] + 0.5 * h * k1[i] for i in range(4)), u, g, b, params, phasor)
-        k3 = droop_rhs(*(x[i] + 0.5 * h * k2[i] for i in range(4)), u, g, b, params, phasor)
-        k4 = droop_rhs(*(x[i] + h * k3[i] for i in range(4)), u, g, b, params, phasor)
+        k1 = droop_rhs(*x, u, g, b, params, phasor, powers)
+        k2 = droop_rhs(*(x[i] + 0.5 * h * k1[i] for i in range(4)), u, g, b, params, phasor, powers)
+        k3 = droop_rhs(*(x[i] + 0.5 * h * k2[i] for i in range(4)), u, g, b, params, phasor, powers)
+        k4 = droop_rhs(*(x[i] + h * k3[i] for i in range(4)), u, g, b, params, phasor, powers)
         x = tuple(
             x[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]) for i in range(4)
         )
@@ -123,7 +125,7 @@ def rk4_step_numpy(zr, zi, omega, v, u, g, b, params: DroopParams, dt_s: float, 
     norm = np.sqrt(zr * zr + zi * zi)
     zr = zr / norm
     zi = zi / norm
-    p, q = bus_powers(zr, zi, v, g, b)
+    p, q = bus_powers(zr, zi, v, g, b) if powers is None else powers(zr, zi, v, g, b)
     return zr, zi, omega, v, p, q
 
 
