@@ -117,3 +117,17 @@ def test_bad_current_limit_settings_are_named():
     with pytest.raises(Exception, match=r"i_max_pu"):
         MicrogridCore(1, current_limit=True, preset={"base": "paper", "i_max_pu": -1.0})
     assert MicrogridCore(1, grid="cigre_mv", current_limit=True).network == "dense"
+
+
+def test_the_loading_field_of_the_observation():
+    from mg_envs.sim.observation import LOADING, OBS_FIELDS
+
+    assert OBS_FIELDS[-2:] == ("alive", "loading")
+    env = microgrid_v0.parallel_env(preset="stressed")
+    env.reset(seed=0)
+    obs, _, _, _, infos = env.step({a: np.array([0.5], np.float32) for a in env.agents})
+    for a in env.agents:
+        assert obs[a][LOADING] == pytest.approx(infos[a]["loading"], rel=1e-6)
+        assert env.core.obs_spec.decode(obs[a], 0)["loading"] == pytest.approx(infos[a]["loading"], rel=1e-6)
+    core = env.core
+    assert np.array_equal(core.observations_numpy()[..., LOADING], core.observations()[..., LOADING])

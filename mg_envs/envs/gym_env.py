@@ -7,7 +7,7 @@ Action space:
     ``Box(-1, 1, (N,), float32)``: one normalised secondary input per inverter (u = u_max * a).
 
 Observation space:
-    ``Box(-100, 100, (10 N,), float32)``: the agents' observations concatenated in agent order
+    ``Box(-100, 100, (11 N,), float32)``: the agents' observations concatenated in agent order
     (``observation_fields`` names the fields of each; entries ``ALIVE::OBS_DIM`` are the alive mask).
 
 Reward:

@@ -20,8 +20,8 @@ Action space (per agent):
     The AEC form (:func:`env`) checks each action at ``env.step(action)``.
 
 Observation space (per agent):
-    ``Box(-100, 100, (10,), float32)``: v_dev, p, q, omega, u_last, v_nbr_dev, consensus_err,
-    q_share_err, degree, alive (table with units and scales in :mod:`mg_envs.sim.observation` and
+    ``Box(-100, 100, (11,), float32)``: v_dev, p, q, omega, u_last, v_nbr_dev, consensus_err,
+    q_share_err, degree, alive, loading (table with units and scales in :mod:`mg_envs.sim.observation` and
     docs/env_api.md; ``env.observation_fields`` names them in order, new fields are appended).
     ``env.obs_spec.decode(obs)`` returns physical quantities. ``observation_spaces`` and
     ``action_spaces`` are the dicts {agent: space} of PettingZoo's convention, the same objects
@@ -45,7 +45,7 @@ Infos (per agent, the same keys and types on every reset and step):
 
 State:
     ``state()`` is every agent's observation concatenated, in ``state_space`` =
-    ``Box(-100, 100, (10 N,), float32)``; its entries ``ALIVE::OBS_DIM`` (9, 19, ...) are the
+    ``Box(-100, 100, (11 N,), float32)``; its entries ``ALIVE::OBS_DIM`` (9, 20, ...) are the
     fixed-size alive mask of the N inverters.
 
 Arguments:

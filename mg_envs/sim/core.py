@@ -27,7 +27,8 @@ from mg_envs.sim.current_limit import limited_powers, rk4_step_limited
 from mg_envs.sim.fault_channel import FaultRuntime
 from mg_envs.sim.networks import NETWORKS, RowNetworks, auto_network
 from mg_envs.sim.observation import (
-    OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR, ObservationSpec, observe_numpy,
+    LOADING, OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR, ObservationSpec, loading_column,
+    observe_numpy,
 )
 from mg_envs.sim.physics import (
     HAVE_NUMBA, PHYSICS, DroopParams, bus_powers, pack_params, rk4_step, rk4_step_into, rk4_step_sparse,
@@ -491,6 +492,7 @@ class MicrogridCore:
         post_step(self.v, self.p, self.q, self.omega, self.u, self.u_prev, net.adjacency, net.neighbour_lists(), net.degree,
                   self.params.n_v_per_var, self.v_ref, self.u_max, self._post_consts,
                   self.band_lo, self.band_hi, obs, rew, lv, bad)
+        obs[..., LOADING] = loading_column(self.p, self.q, self.s_rated)
         return obs, rew, lv, bad
 
     def _reasons(self, bad: np.ndarray) -> list[str | None]:
@@ -522,7 +524,7 @@ class MicrogridCore:
         """The numpy reference of the observation (the kernel's twin; the tests compare them)."""
         net = self.networks
         return observe_numpy(self.v, self.p, self.q, self.omega, self.u, net.adjacency, net.lap, net.degree,
-                             self.params.n_v_per_var, self.v_ref, self.u_max)
+                             self.params.n_v_per_var, self.v_ref, self.u_max, self.s_rated)
 
     def time_s(self, r: int) -> float:
         return float(self.steps[r]) * self.dt

@@ -33,7 +33,9 @@ from __future__ import annotations
 import numpy as np
 
 from mg_envs.scenarios.faults import FaultSpec
-from mg_envs.sim.observation import ALIVE, OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR
+from mg_envs.sim.observation import (
+    ALIVE, LOADING, OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR, loading_column,
+)
 
 #: The most memory the channel's buffers may take (bytes); more is refused at construction.
 MAX_CHANNEL_BYTES = 2 * 10**9
@@ -208,6 +210,7 @@ class FaultRuntime:
         obs[..., 7] = (deg * nqm - s_q) / vs
         obs[..., 8] = deg / max(1, c.n_inv - 1)
         obs[..., ALIVE] = 1.0
+        obs[..., LOADING] = loading_column(self.meas[..., 1], self.meas[..., 2], c.s_rated)  # measured P, Q
         obs[self.tripped] = 0.0
         obs[self.tripped, 8] = TRIPPED_DEGREE
         np.nan_to_num(obs, copy=False, nan=0.0, posinf=OBS_CLIP, neginf=-OBS_CLIP)

@@ -12,14 +12,15 @@
 | 7     | q_share_err     | (L (n * Q))_i, zero when Q is shared as n_i Q_i    | V     | 0.05 V_ref,i    |
 | 8     | degree          | number of communication neighbours                 | 1     | N - 1           |
 | 9     | alive           | 1 while the inverter is connected, 0 while tripped | 1     | 1               |
+| 10    | loading         | |S_i| / S_n,i, the loading against the rating    | 1     | 1               |
 
 physical = normalised * scale (+ V_ref,i for the two voltages). An inverter without neighbours
 sees its own voltage as the neighbour mean. Values are clipped to [-OBS_CLIP, OBS_CLIP].
 
 Fields are addressed by name (:data:`OBS_FIELDS`, :func:`field_indices`), never by a number
 typed elsewhere: new fields are appended at the end, so the leading ones keep their index and
-their values. :data:`BASE_OBS_FIELDS` are the nine fields of the first release (``alive`` came
-later); a policy trained on them reads those columns by name (``agents`` checkpoints record the
+their values. :data:`BASE_OBS_FIELDS` are the nine fields of the first release (``alive`` and
+``loading`` came later; ``loading`` is 0 for a preset without ratings); a policy trained on them reads those columns by name (``agents`` checkpoints record the
 fields they were trained on).
 """
 
@@ -36,11 +37,13 @@ from mg_envs.errors import did_you_mean
 #: fields was trained on these).
 BASE_OBS_FIELDS = ("v_dev", "p", "q", "omega", "u_last", "v_nbr_dev", "consensus_err", "q_share_err", "degree")
 #: Every field of the observation, in order: the base fields, then the appended ones.
-OBS_FIELDS = BASE_OBS_FIELDS + ("alive",)
-OBS_UNITS = ("V", "W", "var", "rad/s", "V", "V", "V", "V", "1", "1")
+OBS_FIELDS = BASE_OBS_FIELDS + ("alive", "loading")
+OBS_UNITS = ("V", "W", "var", "rad/s", "V", "V", "V", "V", "1", "1", "1")
 OBS_DIM = len(OBS_FIELDS)
 #: The index of ``alive`` (1.0 connected, 0.0 tripped; the post-step kernel writes it).
 ALIVE = OBS_FIELDS.index("alive")
+#: The index of ``loading`` (|S| / S_n; written after the post-step kernel, :func:`loading_column`).
+LOADING = OBS_FIELDS.index("loading")
 OBS_CLIP = 100.0
 P_SCALE_W = 1e4
 Q_SCALE_VAR = 1e4
@@ -94,7 +97,7 @@ class ObservationSpec:
         v = 0.05 * self.v_ref_v
         return np.stack(
             [v, np.full_like(v, P_SCALE_W), np.full_like(v, Q_SCALE_VAR), np.full_like(v, OMEGA_SCALE_RAD_S),
-             self.u_max_v, v, v, v, np.full_like(v, max(1, self.n_inverters - 1)), np.ones_like(v)],
+             self.u_max_v, v, v, v, np.full_like(v, max(1, self.n_inverters - 1)), np.ones_like(v), np.ones_like(v)],
             axis=-1,
         )
 
@@ -102,7 +105,8 @@ class ObservationSpec:
         """Physical quantities of observation(s): ``obs`` (..., OBS_DIM) of one agent or (n_inv, OBS_DIM).
 
         Returns a dict with keys ``v`` (V), ``p`` (W), ``q`` (var), ``omega`` (rad/s), ``u_last`` (V),
-        ``v_nbr`` (V), ``consensus_err`` (V), ``q_share_err`` (V), ``degree``, ``alive`` (bool).
+        ``v_nbr`` (V), ``consensus_err`` (V), ``q_share_err`` (V), ``degree``, ``alive`` (bool),
+        ``loading`` (|S| / S_n).
         """
         obs = np.asarray(obs, dtype=float)
         if obs.shape[-1] != OBS_DIM:
@@ -124,10 +128,21 @@ class ObservationSpec:
             "q_share_err": phys[..., 7],
             "degree": np.rint(phys[..., 8]),
             "alive": phys[..., ALIVE] > 0.5,
+            "loading": phys[..., LOADING],
         }
 
 
-def observe_numpy(v, p, q, omega, u, adjacency, lap, degree, n_v_per_var, v_ref_v, u_max_v) -> np.ndarray:
+def loading_column(p, q, s_rated_va) -> np.ndarray:
+    """The ``loading`` field, |S| / S_n clipped to [0, OBS_CLIP] (0 where non-finite, or for an
+    unrated preset: ``s_rated_va`` None); ``p``, ``q`` (n_envs, n_inv) in W and var."""
+    if s_rated_va is None:
+        return np.zeros(np.shape(p))
+    out = np.hypot(p, q) / s_rated_va
+    return np.clip(np.nan_to_num(out, nan=0.0, posinf=OBS_CLIP), 0.0, OBS_CLIP)
+
+
+def observe_numpy(v, p, q, omega, u, adjacency, lap, degree, n_v_per_var, v_ref_v, u_max_v,
+                  s_rated_va=None) -> np.ndarray:
     """(n_envs, n_inv, OBS_DIM) float32 observations of the true state, in numpy.
 
     The reference of the post-step kernel (:func:`mg_envs.sim.kernels.post_step`, which the env
@@ -154,6 +169,7 @@ def observe_numpy(v, p, q, omega, u, adjacency, lap, degree, n_v_per_var, v_ref_
     obs[..., 7] = qs / vs
     obs[..., 8] = degree / max(1, n_inv - 1)
     obs[..., ALIVE] = 1.0  # a tripped inverter exists only with faults (mg_envs.sim.fault_channel)
+    obs[..., LOADING] = loading_column(p, q, s_rated_va)
     np.nan_to_num(obs, copy=False, nan=0.0, posinf=OBS_CLIP, neginf=-OBS_CLIP)
     np.clip(obs, -OBS_CLIP, OBS_CLIP, out=obs)
     return obs.astype(np.float32)
