@@ -16,7 +16,7 @@ whole by ``mg-eval reproduce``; the controller-timing block is appended to it wh
 ``reproduce`` has removed it. The blocks' writers live beside their benchmarks
 (``envs_docs.py``, ``baselines_docs.py``, ``bench_dmpc.py``, ``bench_policies.py``,
 ``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``bench_marl.py``, ``agents_results.py``,
-``bench_scale.py``, ``bench_training.py``, ``bench_imitation.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
+``bench_scale.py``, ``bench_training.py``, ``bench_imitation.py``, ``bench_rk4.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
 and the registry. Figures (PNG) are drawn by the benchmark scripts, not here.
 """
 
@@ -54,6 +54,7 @@ SOURCES = {
     "ci": "benchmarks/results_ci.json", "first_call": "benchmarks/results_first_call.json",
     "marl": "benchmarks/results_marl.json",
     "imitation": "benchmarks/results_imitation.json",
+    "rk4": "benchmarks/results_rk4.json",
 }
 
 
@@ -299,6 +300,12 @@ def _sb3_training(res: dict) -> list[str]:
     return bench_training.markdown(res)
 
 
+def _rk4(res: dict) -> list[str]:
+    from benchmarks import bench_rk4
+
+    return bench_rk4.markdown(res)
+
+
 def _imitation(res: dict) -> list[str]:
     from benchmarks import bench_imitation
 
@@ -330,6 +337,7 @@ BLOCKS: tuple[Block, ...] = (
     Block("docs/scale-out.md", "sb3-training", ("training",), _sb3_training),
     Block("docs/marl.md", "marl-throughput", ("marl", "training"), _marl),
     *(Block("docs/model.md", k, ("scale",), _model(k)) for k in MODEL_KEYS),
+    Block("docs/model.md", "model-rk4-error", ("rk4",), _rk4),
 )
 
 

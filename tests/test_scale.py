@@ -165,12 +165,24 @@ def _accuracy_cases():
 
 
 @pytest.mark.parametrize(("grid", "preset"), _accuracy_cases())
-def test_automatic_substep_is_within_1e6_volt_of_a_1ms_reference(grid, preset):
-    """Actions redrawn at random every step (the worst case) and a load step at 1 s."""
-    ref, _ = _trajectory(grid, preset, 0.001)
+def test_automatic_substep_is_within_1e6_volt_per_169_7_volt_of_a_finer_reference(grid, preset):
+    """Actions redrawn at random every step (the worst case) and a load step at 1 s; the reference
+    takes substeps 10 times shorter than the automatic ones. The bound is per unit: 1e-6 V on the
+    paper's 169.7 V (5.9e-9 p.u.) at every voltage level."""
+    from mg_envs.grids.presets import V_REF_PAPER_V
+
     got, core = _trajectory(grid, preset, None)
-    err = np.abs(got - ref).max()
-    assert err < 1e-6, f"{grid.name}/{preset}: {err:.2e} V with {core.n_sub} substeps"
+    ref, fine = _trajectory(grid, preset, core.dt / (10 * core.n_sub) * (1 + 1e-9))
+    assert fine.n_sub == 10 * core.n_sub
+    err = np.abs(got - ref).max() / float(np.max(core.v_ref))
+    assert err < 1e-6 / V_REF_PAPER_V, f"{grid.name}/{preset}: {err:.2e} p.u. with {core.n_sub} substeps"
+
+
+def test_the_substep_rule_is_per_unit_the_mv_grids_take_fewer_substeps():
+    """The same per-unit accuracy at 20 kV as at 169.7 V: the substep does not shrink with the
+    voltage level, so cigre_mv takes about as many substeps as the paper grid's stressed preset."""
+    core = MicrogridCore(1, grid="cigre_mv", scenario="load_step")
+    assert core.n_sub < 50 and core.max_substep_s > 2e-3
 
 
 def test_stiffer_lines_get_a_shorter_substep():
@@ -214,7 +226,7 @@ def test_sparse_rows_are_bit_identical_alone_and_in_batches(rows):
 def test_probe_keeps_the_paper_substeps_and_refines_a_lossy_grid():
     """The eigenvalue rule's n_sub on the paper grid passes the probe (unchanged: 23 and 36
     substeps of load_step); on a lossy synthetic grid the probe adds substeps to the rule's."""
-    from mg_envs.sim.substep import PROBE_TOL_V, substep_for
+    from mg_envs.sim.substep import PROBE_TOL_V, substep_for  # at 169.7 V the tolerance is PROBE_TOL_V
 
     for preset, n_sub in (("paper", 23), ("stressed", 35)):
         core = MicrogridCore(1, scenario="load_step", preset=preset)

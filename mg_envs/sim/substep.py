@@ -7,9 +7,9 @@ Three steps, all at construction of the env (``max_substep_s="auto"``):
    matrix-free with ARPACK on Jacobian-vector products of the sparse right-hand side
    (:func:`fastest_eigenvalue_sparse`, O(nnz) per product: no O(n^3) for 1000 inverters);
 2. the substep bound :func:`substep_for`: h * |lambda_max| <= STIFFNESS_STEP, at most
-   DEFAULT_MAX_SUBSTEP_S, shortened for grids above the paper's voltage level;
+   DEFAULT_MAX_SUBSTEP_S (the same at every voltage level: the accuracy asked for is per unit);
 3. a probe (:func:`refine_substep`) that runs the grid with n_sub and 2 n_sub substeps and adds
-   substeps when the Richardson error estimate exceeds PROBE_TOL_V.
+   substeps when the Richardson error estimate exceeds PROBE_TOL_PU of V_ref.
 """
 
 from __future__ import annotations
@@ -33,8 +33,9 @@ DEFAULT_MAX_SUBSTEP_S = 0.005
 #: 2.9 ms (24.5 1/s: 35 substeps). Inputs redrawn at random every step are the worst case.
 STIFFNESS_STEP = 0.07
 #: The voltage level the two constants above were set on (the paper's V_ref, 169.7 V). RK4's
-#: error in volts scales with the voltage and with (h lambda)^4, so a grid at a higher voltage
-#: level gets the substep shortened by (VOLTAGE_SCALE_V / V_ref)^(1/4) to keep 1e-6 V absolute.
+#: error scales with the voltage and with (h lambda)^4: in per unit of V_ref it does not depend
+#: on the voltage level, so the rule is the same at every level and the probe's tolerance is per
+#: unit (an absolute 1e-6 V would ask a 20 kV grid for 1e-6 / 20000 p.u. and triple its substeps).
 VOLTAGE_SCALE_V = V_REF_PAPER_V
 #: The eigenvalue rule is then checked on the grid itself: the first PROBE_STEPS control steps
 #: of the scenario from its initial state, with full-scale random inputs redrawn every step, are
@@ -44,6 +45,9 @@ VOLTAGE_SCALE_V = V_REF_PAPER_V
 #: substeps are unchanged; lossy grids whose error per h*lambda is larger get more substeps.
 PROBE_STEPS = 10
 PROBE_TOL_V = 6.5e-7
+#: The probe's tolerance per unit of the largest V_ref: PROBE_TOL_V at the paper's 169.7 V
+#: (3.8e-9 p.u.), so the paper grid's substeps are those it always had.
+PROBE_TOL_PU = PROBE_TOL_V / VOLTAGE_SCALE_V
 #: A network change (an event, a trip or reconnection, a configuration drawn at reset) keeps a
 #: row's n_sub while the new network's |lambda_max| is at most CHANGE_SLACK times the one n_sub
 #: was sized for: RK4's error grows like (h lambda)^4, so within it the probe's 6.5e-7 V becomes at
@@ -56,11 +60,10 @@ CHANGE_SLACK = 1.1
 CHANGE_TOL = 1e-3
 
 def substep_for(lam: float, v_ref_v: float) -> float:
-    """The automatic RK4 substep (s) of a grid whose fastest eigenvalue is ``lam`` (1/s) and
-    whose largest V_ref is ``v_ref_v`` (V): ``min(DEFAULT_MAX_SUBSTEP_S, STIFFNESS_STEP / lam)``,
-    times ``(VOLTAGE_SCALE_V / v_ref_v)^(1/4)`` above the paper's voltage level."""
-    level = min(1.0, (VOLTAGE_SCALE_V / v_ref_v) ** 0.25)
-    return min(DEFAULT_MAX_SUBSTEP_S, STIFFNESS_STEP / max(lam, 1e-9)) * level
+    """The automatic RK4 substep (s) of a grid whose fastest eigenvalue is ``lam`` (1/s):
+    ``min(DEFAULT_MAX_SUBSTEP_S, STIFFNESS_STEP / lam)``, whatever the voltage level ``v_ref_v``
+    (V; the accuracy is per unit, :data:`VOLTAGE_SCALE_V`)."""
+    return min(DEFAULT_MAX_SUBSTEP_S, STIFFNESS_STEP / max(lam, 1e-9))
 
 
 def fastest_eigenvalue(g: np.ndarray, b: np.ndarray, params: DroopParams, phasor: bool) -> float:
@@ -223,17 +226,20 @@ def probe_voltages(core, n_sub: int, steps: int) -> np.ndarray:
 
 
 def refine_substep(core) -> tuple[int, float, float]:
-    """(n_sub, max_substep_s, probe error in V) after the probe (see :data:`PROBE_TOL_V`),
-    starting from ``core.n_sub`` as the eigenvalue rule set it. Never fewer substeps."""
+    """(n_sub, max_substep_s, probe error in V) after the probe (see :data:`PROBE_TOL_PU`: its
+    tolerance is PROBE_TOL_PU times the largest V_ref), starting from ``core.n_sub`` as the
+    eigenvalue rule set it. Never fewer substeps."""
     steps = min(PROBE_STEPS, core.scenario.n_steps)
     n_sub = core.n_sub
+    v_max = float(np.max(core.v_ref))
+    tol = PROBE_TOL_V if v_max == VOLTAGE_SCALE_V else PROBE_TOL_PU * v_max
     for _ in range(4):
         # the check run takes 2 n_sub substeps: refuse a grid too stiff for it with the stiffness message
         checked_substeps(2 * n_sub, core.dt, getattr(core, "fastest_eigenvalue", None))
         err = float(np.abs(probe_voltages(core, n_sub, steps) - probe_voltages(core, 2 * n_sub, steps)).max()) * 16 / 15
-        if not (math.isfinite(err) and err > PROBE_TOL_V):
+        if not (math.isfinite(err) and err > tol):
             break
-        n_sub = int(math.ceil(n_sub * (err / PROBE_TOL_V) ** 0.25 * 1.05))
+        n_sub = int(math.ceil(n_sub * (err / tol) ** 0.25 * 1.05))
     if n_sub == core.n_sub:
         return n_sub, core.max_substep_s, err
     return n_sub, core.dt / n_sub, err
@@ -244,13 +250,13 @@ def sized_stiffness(lam_initial: float, n_sub: int, dt_s: float, v_ref_v: float,
 
     With the automatic substep it is ``lam_initial``, the eigenvalue of the initial network that
     the rule and the probe chose n_sub for. With a substep given by the user, the larger of
-    ``lam_initial`` and what the eigenvalue rule allows for that substep (``STIFFNESS_STEP / h``,
-    at the voltage level of ``v_ref_v``): a fine substep is not refined until the rule needs it.
+    ``lam_initial`` and what the eigenvalue rule allows for that substep (``STIFFNESS_STEP / h``;
+    ``v_ref_v`` does not enter: the rule is per unit): a fine substep is not refined until the rule
+    needs it.
     """
     if auto:
         return float(lam_initial)
-    level = min(1.0, (VOLTAGE_SCALE_V / v_ref_v) ** 0.25)
-    return max(float(lam_initial), STIFFNESS_STEP * level * n_sub / dt_s)
+    return max(float(lam_initial), STIFFNESS_STEP * n_sub / dt_s)
 
 
 def substeps_after_change(n_sub: int, lam_new: float, lam_sized: float) -> int:
