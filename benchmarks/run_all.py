@@ -91,6 +91,8 @@ STEPS = (
          (f"{B}/bench_marl.py", "--quick", "--out", "{tmp}/results_marl.json")),
     Step("imitation", (f"{B}/bench_imitation.py", "--no-docs", "--out", _r("imitation")),
          (f"{B}/bench_imitation.py", "--quick", "--figure", "", "--out", "{tmp}/results_imitation.json")),
+    Step("grid-character", (f"{B}/bench_grid_character.py", "--out", _r("grid_character")),
+         (f"{B}/bench_grid_character.py", "--out", "{tmp}/results_grid_character.json")),
     Step("rk4", (f"{B}/bench_rk4.py", "--out", _r("rk4")),
          (f"{B}/bench_rk4.py", "--quick", "--out", "{tmp}/results_rk4.json")),
     Step("rllib", (f"{B}/bench_rllib.py", "--out", _r("rllib")),

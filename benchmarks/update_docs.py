@@ -16,7 +16,7 @@ whole by ``mg-eval reproduce``; the controller-timing block is appended to it wh
 ``reproduce`` has removed it. The blocks' writers live beside their benchmarks
 (``envs_docs.py``, ``baselines_docs.py``, ``bench_dmpc.py``, ``bench_policies.py``,
 ``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``bench_marl.py``, ``agents_results.py``,
-``bench_scale.py``, ``bench_training.py``, ``bench_imitation.py``, ``bench_rk4.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
+``bench_scale.py``, ``bench_training.py``, ``bench_imitation.py``, ``bench_rk4.py``, ``bench_grid_character.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
 and the registry. Figures (PNG) are drawn by the benchmark scripts, not here.
 """
 
@@ -55,6 +55,7 @@ SOURCES = {
     "marl": "benchmarks/results_marl.json",
     "imitation": "benchmarks/results_imitation.json",
     "rk4": "benchmarks/results_rk4.json",
+    "grid_character": "benchmarks/results_grid_character.json",
 }
 
 
@@ -300,6 +301,12 @@ def _sb3_training(res: dict) -> list[str]:
     return bench_training.markdown(res)
 
 
+def _grid_character(res: dict) -> list[str]:
+    from benchmarks import bench_grid_character
+
+    return bench_grid_character.markdown(res)
+
+
 def _rk4(res: dict) -> list[str]:
     from benchmarks import bench_rk4
 
@@ -338,6 +345,7 @@ BLOCKS: tuple[Block, ...] = (
     Block("docs/marl.md", "marl-throughput", ("marl", "training"), _marl),
     *(Block("docs/model.md", k, ("scale",), _model(k)) for k in MODEL_KEYS),
     Block("docs/model.md", "model-rk4-error", ("rk4",), _rk4),
+    Block("docs/model.md", "model-grid-character", ("grid_character",), _grid_character),
 )
 
 
