@@ -128,15 +128,20 @@ def run() -> dict:
             "grids": rows}
 
 
+def _g(x: float) -> str:
+    """Two significant digits; 0 for round-off (a lossless grid's R/X is 0 up to 1e-16)."""
+    return "0" if abs(x) < 1e-9 else f"{x:.2g}"
+
+
 def markdown(res: dict) -> list[str]:
     """docs/model.md's ``model-grid-character`` block (lines)."""
     lines = ["| grid | inverters | R/X seen by the droop: median (range) | R/X of the network alone: median (range) | "
              "least damping ratio | its \\|λ\\| (1/s) |", "|---|---|---|---|---|---|"]
     for r in res["grids"]:
         net = ("— (no coupling impedances)" if r["rx_network_median"] is None else
-               f"{r['rx_network_median']:.2g} ({r['rx_network_min']:.2g} to {r['rx_network_max']:.2g})")
-        lines.append(f"| `{r['grid']}` | {r['n_inverters']} | {r['rx_median']:.2g} ({r['rx_min']:.2g} to "
-                     f"{r['rx_max']:.2g}) | {net} | {r['least_damping_ratio']:.3f} | {r['least_damped_mode_abs_1_s']:.3g} |")
+               f"{_g(r['rx_network_median'])} ({_g(r['rx_network_min'])} to {_g(r['rx_network_max'])})")
+        lines.append(f"| `{r['grid']}` | {r['n_inverters']} | {_g(r['rx_median'])} ({_g(r['rx_min'])} to "
+                     f"{_g(r['rx_max'])}) | {net} | {r['least_damping_ratio']:.3f} | {r['least_damped_mode_abs_1_s']:.3g} |")
     lines += ["", "From `benchmarks/results_grid_character.json` (`bench_grid_character.py`): R/X of the effective "
               "impedance between every pair of inverters (the network without its loads); the damping of the droop "
               "dynamics (phasor, u = 0) linearised at the equilibrium."]
