@@ -263,6 +263,8 @@ def test_any_preset_override_is_a_preset_or_names_the_field(field, value):
     else:
         assert getattr(preset, field) == (tuple(value) if isinstance(value, list) else value)
         for name, (low, high, _) in FIELD_RANGES.items():
+            if name == "s_rated_va" and preset.s_rated_va is None:   # None: an unrated preset
+                continue
             values = np.atleast_1d(np.asarray(getattr(preset, name), dtype=float))
             assert np.all((values >= low) & (values <= high)), name
 

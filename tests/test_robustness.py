@@ -617,14 +617,15 @@ def test_the_stiffness_models_change_of_basis_is_the_three_operand_product_to_1e
 def test_a_trip_scenario_on_a_15_inverter_grid_keeps_its_trajectory_with_the_fast_stiffness_model():
     """cigre_mv with faults/random_train runs on the dense network (trips) and checks its network
     changes with the stiffness model (15 inverters); its trajectory hash was recorded with the
-    three-operand einsum, before the change of basis became two batched products."""
+    three-operand einsum, before the change of basis became two batched products (and recorded
+    again when cigre_mv's line charging entered its network and the substep rule became per unit)."""
     import sys
 
     sys.path.insert(0, str(Path(__file__).parent))
     from test_trajectory_hashes import trajectory_hash
 
     assert trajectory_hash("cigre_mv", "faults/random_train", "default", "phasor", 2) == \
-        "4850282b7890d1e50d70cfdb3d42f3e08426a96d364a48785a525e42ad7ca28c"
+        "804a41877f7bf2b889b09a55e3716e7576d28b50fcfde628e48ee3b13007e0a4"
 
 
 def load_grid_inverter_buses(name: str) -> list[int]:

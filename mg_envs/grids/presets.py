@@ -66,8 +66,7 @@ class Preset:
             if f.name == "name" or (f.name == "s_rated_va" and self.s_rated_va is None):
                 continue
             low, high, unit = FIELD_RANGES[f.name]
-            bounds = {"minimum": low, "maximum": high, "unit": unit,
-                      "positive": f.name in ("u_max_frac", "s_rated_va", "i_max_pu")}
+            bounds = {"minimum": low, "maximum": high, "unit": unit, "positive": f.name == "u_max_frac"}
             value = getattr(self, f.name)
             if f.name == "u_max_frac":
                 value = check.number(value, f"{where}: u_max_frac", PresetError, **bounds)
@@ -160,8 +159,8 @@ FIELD_RANGES = {
     "step_load_p_w": (0.0, check.MAX_POWER_W, "W"),
     "step_load_q_var": (-check.MAX_POWER_W, check.MAX_POWER_W, "var"),
     "u_max_frac": (0.0, 1.0, "x V_ref"),
-    "s_rated_va": (0.0, check.MAX_POWER_W, "VA"),
-    "i_max_pu": (0.0, 10.0, "x rated current"),
+    "s_rated_va": (1e-6, check.MAX_POWER_W, "VA"),
+    "i_max_pu": (0.01, 10.0, "x rated current"),
 }
 
 
