@@ -474,6 +474,9 @@ class MicrogridCore:
         if bad.size:
             for k, a in enumerate(state):
                 a[bad] = self._pre[k, bad]
+            if self.current_limit:  # the limited currents of the restored state
+                self._i_mag[bad] = limited_powers(self.zr[bad], self.zi[bad], self.v[bad], self.g[bad], self.b[bad],
+                                                  self.i_max)[2]
             for r in bad.tolist():
                 failures[r] = (failures[r] or row_book.DIVERGED) + row_book.KEPT_START
             self._last_obs = self._post_step_numba()[0] if self._fast else None
