@@ -16,7 +16,8 @@ whole by ``mg-eval reproduce``; the controller-timing block is appended to it wh
 ``reproduce`` has removed it. The blocks' writers live beside their benchmarks
 (``envs_docs.py``, ``baselines_docs.py``, ``bench_dmpc.py``, ``bench_policies.py``,
 ``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``marl_docs.py``, ``agents_results.py``,
-``bench_scale.py``, ``training_docs.py``, ``bench_imitation.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
+``bench_scale.py``, ``training_docs.py``, ``bench_imitation.py``, ``bench_rk4.py``, ``bench_grid_character.py``,
+``grid_agents.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
 and the registry. Figures (PNG) are drawn by the benchmark scripts, not here.
 """
 
@@ -54,6 +55,8 @@ SOURCES = {
     "ci": "benchmarks/results_ci.json", "first_call": "benchmarks/results_first_call.json",
     "marl": "benchmarks/results_marl.json",
     "imitation": "benchmarks/results_imitation.json", "grid_agents": "benchmarks/results_grid_agents.json",
+    "rk4": "benchmarks/results_rk4.json",
+    "grid_character": "benchmarks/results_grid_character.json",
 }
 
 
@@ -288,6 +291,18 @@ def _sb3_training(res: dict) -> list[str]:
     return training_docs.markdown(res)
 
 
+def _grid_character(res: dict) -> list[str]:
+    from benchmarks import bench_grid_character
+
+    return bench_grid_character.markdown(res)
+
+
+def _rk4(res: dict) -> list[str]:
+    from benchmarks import bench_rk4
+
+    return bench_rk4.markdown(res)
+
+
 def _imitation(res: dict) -> list[str]:
     from benchmarks import bench_imitation
 
@@ -320,6 +335,8 @@ BLOCKS: tuple[Block, ...] = (
     Block("docs/scale-out.md", "sb3-training", ("training",), _sb3_training),
     Block("docs/marl.md", "marl-throughput", ("marl", "training"), _marl),
     *(Block("docs/model.md", k, ("scale",), _model(k)) for k in MODEL_KEYS),
+    Block("docs/model.md", "model-rk4-error", ("rk4",), _rk4),
+    Block("docs/model.md", "model-grid-character", ("grid_character",), _grid_character),
 )
 
 

@@ -64,7 +64,7 @@ def state_space(n_inv: int) -> spaces.Box:
 #: ``dropped_buses()``, and ``alive`` (False while the inverter is tripped).
 INFO_KEYS = {"v": float, "p": float, "q": float, "omega": float, "u": float, "t": float,
              "clipped": bool, "clip_count": int, "event_fired": bool, "failed": bool, "n_dropped_buses": int,
-             "alive": bool}
+             "alive": bool, "loading": float}
 
 
 def alive_rows(core: MicrogridCore) -> np.ndarray:
@@ -81,6 +81,7 @@ def agent_infos(core: MicrogridCore, r: int, events, clipped) -> list[dict]:
     ``clipped`` is (n_inv,) bool or None (nothing clipped, as after a reset).
     """
     v, p, q, om, u = (a[r].tolist() for a in (core.v, core.p, core.q, core.omega, core.u))
+    loading = core.loading()[r].tolist()
     counts = core.clip_total[r].tolist()
     flags = [False] * core.n_inv if clipped is None else np.asarray(clipped, dtype=bool).tolist()
     t = core.time_s(r)
@@ -91,7 +92,7 @@ def agent_infos(core: MicrogridCore, r: int, events, clipped) -> list[dict]:
     return [
         {"v": v[i], "p": p[i], "q": q[i], "omega": om[i], "u": u[i], "t": t, "clipped": flags[i],
          "clip_count": counts[i], "event_fired": fired, "failed": failed, "n_dropped_buses": n_dropped,
-         "alive": alive[i]}
+         "alive": alive[i], "loading": loading[i]}
         for i in range(core.n_inv)
     ]
 
@@ -112,4 +113,5 @@ def row_info(core: MicrogridCore, r: int, events, clipped) -> dict:
         "failed": core.failure[r] is not None,
         "n_dropped_buses": len(core.dropped[r]),
         "alive": alive_rows(core)[r].copy(),
+        "loading": core.loading()[r].copy(),
     }

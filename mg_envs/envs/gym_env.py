@@ -7,7 +7,7 @@ Action space:
     ``Box(-1, 1, (N,), float32)``: one normalised secondary input per inverter (u = u_max * a).
 
 Observation space:
-    ``Box(-100, 100, (10 N,), float32)``: the agents' observations concatenated in agent order
+    ``Box(-100, 100, (11 N,), float32)``: the agents' observations concatenated in agent order
     (``observation_fields`` names the fields of each; entries ``ALIVE::OBS_DIM`` are the alive mask).
 
 Reward:
@@ -20,7 +20,7 @@ Termination and truncation, arguments:
 
 Infos:
     ``v`` (V), ``p`` (W), ``q`` (var), ``omega`` (rad/s), ``u`` (V), ``clipped`` (bool),
-    ``clip_count`` (int) and ``alive`` (bool, False while tripped) as (N,) arrays over inverters; ``t`` (s), ``event_fired``, ``failed``
+    ``clip_count`` (int), ``alive`` (bool, False while tripped) and ``loading`` (|S| / S_n) as (N,) arrays over inverters; ``t`` (s), ``event_fired``, ``failed``
     (bool) and ``n_dropped_buses`` (int) scalars, on every reset and step. The text lives in
     ``last_events()``, ``failure_reason()`` and ``dropped_buses()`` (in ``gym.make_vec``'s
     sync/async modes: ``envs.call("failure_reason")``).

@@ -76,6 +76,7 @@ class MicrogridVectorEnv(VectorEnv):
             "event_fired": fired, "failed": np.array([f is not None for f in c.failure], dtype=bool),
             "n_dropped_buses": np.array([len(d) for d in c.dropped], dtype=np.int64),
             "alive": alive_rows(c).copy(),
+            "loading": c.loading(),
         }
 
     # the text behind the infos' flags, one entry per row
