@@ -12,6 +12,7 @@ from typing import Any
 
 from mg_envs import validate as check
 from mg_envs.errors import ScenarioError, did_you_mean, reject_unknown_keys
+from mg_envs.scenarios.task import VfWeights, check_task
 from mg_envs.scenarios.faults import FAULT_EVENT_KINDS, fault_event_fields, faults_from_dict
 from mg_envs.scenarios.scenario import (
     EVENT_KINDS, LEVEL_WORDS, SCENARIO_FORMAT_VERSION, VOLTAGE_KINDS, Event, Excitation, LoadLevel, RandomSpec,
@@ -21,7 +22,7 @@ from mg_envs.scenarios.scenario import (
 
 _TOP_KEYS = {
     "format_version", "name", "description", "paper_section", "grid", "duration_s", "control_period_s",
-    "initial", "events", "excitation", "random", "controller", "faults",
+    "initial", "events", "excitation", "random", "controller", "faults", "task", "task_weights",
 }
 _INITIAL_KEYS = {"loads", "open_lines", "comm_graph", "voltage", "failure_band_frac"}
 E = ScenarioError
@@ -156,6 +157,18 @@ def _scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
             raise ScenarioError("faults.random: random faults are drawn at every reset with the scenario's "
                                 "'random' block; add one (e.g. that of random_train)")
     controller = _controller(data.get("controller", {}), "controller")
+    task = data.get("task")
+    if task is not None:
+        check_task(task, E, "task")
+    weights = None
+    if data.get("task_weights") is not None:
+        block = check.mapping(data["task_weights"], "task_weights", E, '{"w_freq": 1.0, "w_q_share": 0.1}')
+        try:
+            weights = VfWeights.from_any(dict(block), E)
+        except ScenarioError:
+            raise
+        except (TypeError, ValueError) as exc:
+            raise ScenarioError(str(exc)) from None
     return Scenario(
         name=name,
         duration_s=duration,
@@ -175,6 +188,8 @@ def _scenario_from_dict(data: dict[str, Any], source: str) -> Scenario:
         random=random,
         controller=dict(controller),
         faults=faults,
+        task=task,
+        task_weights=weights,
     )
 
 

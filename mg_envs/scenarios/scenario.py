@@ -21,6 +21,7 @@ from typing import Any
 from mg_envs import validate as check
 from mg_envs.errors import ScenarioError, did_you_mean
 from mg_envs.scenarios.faults import FaultSpec
+from mg_envs.scenarios.task import VfWeights, check_task
 
 SCENARIO_FORMAT_VERSION = 1
 EVENT_KINDS = ("load", "line", "comm")
@@ -140,9 +141,18 @@ class Scenario:
     random: RandomSpec | None = None
     controller: dict[str, Any] = field(default_factory=dict, hash=False)
     faults: FaultSpec | None = None
+    #: the control task the scenario is written for (None: either; :mod:`mg_envs.scenarios.task`)
+    task: str | None = None
+    #: the V+f reward's weights (:class:`mg_envs.scenarios.task.VfWeights`), None: the defaults
+    task_weights: VfWeights | None = None
 
     def __post_init__(self) -> None:
         where = f"scenario {self.name!r}"
+        if self.task is not None:
+            check_task(self.task, ScenarioError, f"{where}: task")
+        if self.task_weights is not None and self.task == "voltage":
+            raise ScenarioError(f"{where}: task_weights are the weights of task 'voltage_frequency', but the "
+                                "scenario is written for task 'voltage'; drop task_weights or the task")
         if not (math.isfinite(self.duration_s) and self.duration_s > 0):
             raise ScenarioError(f"{where}: duration_s={self.duration_s!r}; expected a positive number of seconds")
         if not (math.isfinite(self.control_period_s) and 0 < self.control_period_s <= self.duration_s):

@@ -35,6 +35,7 @@ from mg_envs.sim.physics import (
 from mg_envs.sim.reward import RewardWeights, reward
 from mg_envs.sim.row_substeps import RowSubsteps
 from mg_envs.sim.substep import fastest_eigenvalue, fastest_eigenvalue_sparse, refine_substep, substep_for
+from mg_envs.sim import vf_task
 from mg_envs.validate import MAX_SUBSTEPS, check_core_keywords, checked_substeps, substep_count
 
 
@@ -60,11 +61,16 @@ class MicrogridCore:
             from :data:`mg_envs.sim.networks.SPARSE_MIN_INVERTERS` inverters on when numba is available,
             dense below, built by a sparse LU on large grids (:func:`mg_envs.sim.networks.auto_network`). In sparse
             mode ``g``, ``b``, ``g_t``, ``b_t`` are None and ``nets[r]`` holds row r's network.
+        task: ``"voltage"`` (one input per inverter, the default) or ``"voltage_frequency"`` (the
+            inputs (a_V, a_omega) per inverter, :mod:`mg_envs.sim.vf_task`); None (default): the
+            scenario's ``task``, else ``"voltage"``. A task other than the scenario's is an error.
+        u_omega_max_rad_s: the V+f task's frequency-input scale (rad/s; default 2).
     """
 
     def __init__(self, n_envs: int = 1, *, scenario="load_step", preset=None, physics="phasor",
                  grid=None, max_cycles=None, max_episode_steps=None, reward_weights=None,
-                 u_max_frac=None, max_substep_s="auto", backend="auto", network="auto"):
+                 u_max_frac=None, max_substep_s="auto", backend="auto", network="auto", task=None,
+                 u_omega_max_rad_s=None):
         check_core_keywords(n_envs, u_max_frac, max_substep_s, physics=physics, backend=backend, network=network)
         if not (isinstance(n_envs, (int, np.integer)) and n_envs >= 1):
             raise ValueError(f"n_envs={n_envs!r}: expected an integer >= 1")
@@ -90,6 +96,17 @@ class MicrogridCore:
         self.physics = physics
         self.phasor = physics == "phasor"
         self.backend = backend
+        self.task = _task_of(task, self.scenario)
+        #: True in the voltage-and-frequency task: actions (n_envs, n_inv, 2), the frequency input u_omega
+        self.vf = self.task == vf_task.VOLTAGE_FREQUENCY
+        if u_omega_max_rad_s is not None and not self.vf:
+            raise ValueError(f"u_omega_max_rad_s={u_omega_max_rad_s!r} is the frequency input's scale of "
+                             "task='voltage_frequency'; the voltage task has no frequency input")
+        if self.vf:
+            # the V+f reward's weights: the keyword, else the scenario's task_weights
+            self.vf_weights = vf_task.VfWeights.from_any(
+                reward_weights if reward_weights is not None else self.scenario.task_weights)
+            reward_weights = None
         self.weights = RewardWeights.from_any(reward_weights)
         n = self.n_inv = self.grid.n_inverters
         trips = may_trip(self.scenario)  # a tripped inverter's network is dense (grids.network.reduce_without)
@@ -109,7 +126,12 @@ class MicrogridCore:
         #: the whole network since loads sit at buses, not at inverters)
         self.v_nominal = float(np.mean(ip.v_ref_v))
         self.u_max = self.preset.u_max_frac * ip.v_ref_v
-        self.obs_spec = ObservationSpec(self.v_ref, self.u_max, n)
+        if self.vf:
+            self.u_omega_max = vf_task.check_u_omega_max(
+                vf_task.U_OMEGA_MAX_RAD_S if u_omega_max_rad_s is None else u_omega_max_rad_s)
+            self.obs_spec = vf_task.VfObservationSpec(self.v_ref, self.u_max, n, self.u_omega_max)
+        else:
+            self.obs_spec = ObservationSpec(self.v_ref, self.u_max, n)
         self.dt = self.scenario.control_period_s
         self._fixed = None if self.scenario.random is not None else compile_scenario(self.scenario, self.grid, self.preset)
         base = self._fixed or compile_scenario(self.scenario, self.grid, self.preset)  # validates a random base too
@@ -145,6 +167,11 @@ class MicrogridCore:
         self.v[:] = self.v_ref
         self.u = np.zeros(shape)
         self.u_prev = np.zeros(shape)
+        #: the V+f task's frequency input (rad/s) and its previous value; None in the voltage task,
+        #: whose kernels then run their own specialisation (:mod:`mg_envs.sim.kernels`)
+        self.u_omega = np.zeros(shape) if self.vf else None
+        self.u_omega_prev = np.zeros(shape) if self.vf else None
+        self._a_omega: np.ndarray | None = None
         if has_faults(self.scenario):
             self.faults = FaultRuntime(self)
         self.steps = np.zeros(self.n_envs, dtype=np.int64)
@@ -266,6 +293,9 @@ class MicrogridCore:
         self.omega[rows] = 0.0
         self.u[rows] = 0.0
         self.u_prev[rows] = 0.0
+        if self.vf:
+            self.u_omega[rows] = 0.0
+            self.u_omega_prev[rows] = 0.0
         self.steps[rows] = 0
         self.clip_total[rows] = 0
         self.needs_reset[rows] = False
@@ -304,8 +334,12 @@ class MicrogridCore:
         where ``events`` maps a row to the labels of the events that fired at the start of the
         step (rows without events are absent) and
         ``clipped`` (n_envs, n_inv) flags actions that were outside [-1, 1]. State, observation
-        and info arrays are updated in place.
+        and info arrays are updated in place. In the V+f task ``actions`` is (n_envs, n_inv, 2),
+        (a_V, a_omega) per inverter, and ``clipped`` flags either component.
         """
+        a_omega = clipped_omega = None
+        if self.vf:
+            actions, a_omega, clipped_omega = self._split_vf_actions(actions)
         if type(actions) is not np.ndarray or actions.dtype.kind not in REAL_KINDS or actions.dtype.itemsize > 8:
             # "0.5", True, objects, longdouble beyond float64
             actions = joint_actions(actions, self.agents, (self.n_envs, self.n_inv), check_finite=False)
@@ -313,8 +347,12 @@ class MicrogridCore:
         self.check_actions(actions)
         clipped = np.abs(actions) > 1.0
         a = np.clip(actions, -1.0, 1.0)
+        if a_omega is not None:
+            clipped = clipped | clipped_omega
         if self.faults is not None:  # a tripped inverter's action is ignored
             a, clipped = self.faults.ignore_tripped(a, clipped)
+            if a_omega is not None:
+                a_omega = np.where(self.faults.tripped, 0.0, a_omega)
         events: dict[int, list[str]] = {}
         # rows that share configuration, scenario and step share the event's result: group them
         groups: dict[tuple, list[int]] = {}
@@ -336,6 +374,9 @@ class MicrogridCore:
             self.substeps.flush()
         self.u_prev[:] = self.u
         np.multiply(a, self.u_max, out=self.u)
+        if a_omega is not None:
+            self.u_omega_prev[:] = self.u_omega
+            np.multiply(a_omega, self.u_omega_max, out=self.u_omega)
         if self._fast:  # the six arrays are still views of self._state
             np.copyto(self._pre, self._state)
         else:
@@ -343,14 +384,14 @@ class MicrogridCore:
                 self._pre[k] = a
         if self.sparse:
             rk4_step_sparse(self.zr, self.zi, self.omega, self.v, self.u, self.networks.groups(), self._par,
-                            self.dt, self.n_sub, self.phasor, self.p, self.q)
+                            self.dt, self.n_sub, self.phasor, self.p, self.q, u_omega=self.u_omega)
         elif self._fast:
             rk4_step_into(self.zr, self.zi, self.omega, self.v, self.u, self.g, self.b, self._par,
-                          self.dt, self.n_sub, self.phasor, self.p, self.q, self.g_t, self.b_t)
+                          self.dt, self.n_sub, self.phasor, self.p, self.q, self.g_t, self.b_t, u_omega=self.u_omega)
         else:
             self.zr, self.zi, self.omega, self.v, self.p, self.q = rk4_step(
                 self.zr, self.zi, self.omega, self.v, self.u, self.g, self.b, self.params,
-                self.dt, self.n_sub, self.phasor, self.backend,
+                self.dt, self.n_sub, self.phasor, self.backend, u_omega=self.u_omega,
             )
         if self.substeps.uneven:
             self._rerun_uneven_rows()
@@ -369,6 +410,8 @@ class MicrogridCore:
             rew = np.where(np.isfinite(rew), rew, -1e6)
         if self.substeps.uneven or failures.count(None) != self.n_envs:
             self._end_failed_rows(terminated, failures)
+        if self.vf:
+            rew = self._vf_reward()
         if self.faults is not None:
             rew = self.faults.after_step(rew)
         truncated = (self.steps >= self._max_cycles) & ~terminated
@@ -391,17 +434,19 @@ class MicrogridCore:
                 continue
             if self.sparse:
                 rk4_step_sparse(self.zr, self.zi, self.omega, self.v, self.u, self.networks.groups(), self._par,
-                                self.dt, n, self.phasor, self.p, self.q, only=sel)
+                                self.dt, n, self.phasor, self.p, self.q, only=sel, u_omega=self.u_omega)
                 continue
             zr, zi, om, v = (np.ascontiguousarray(a[sel]) for a in (self.zr, self.zi, self.omega, self.v))
             u, g, b = (np.ascontiguousarray(a[sel]) for a in (self.u, self.g, self.b))
+            uw = None if self.u_omega is None else np.ascontiguousarray(self.u_omega[sel])
             if self._fast:
                 p, q = np.empty_like(v), np.empty_like(v)
                 rk4_step_into(zr, zi, om, v, u, g, b, self._par, self.dt, n, self.phasor, p, q,
-                              np.ascontiguousarray(self.g_t[:, :, sel]), np.ascontiguousarray(self.b_t[:, :, sel]))
+                              np.ascontiguousarray(self.g_t[:, :, sel]), np.ascontiguousarray(self.b_t[:, :, sel]),
+                              u_omega=uw)
             else:
                 zr, zi, om, v, p, q = rk4_step(zr, zi, om, v, u, g, b, self.params, self.dt, n, self.phasor,
-                                               self.backend)
+                                               self.backend, u_omega=uw)
             self.zr[sel], self.zi[sel], self.omega[sel], self.v[sel], self.p[sel], self.q[sel] = zr, zi, om, v, p, q
 
     def _end_failed_rows(self, terminated: np.ndarray, failures: list) -> None:
@@ -449,11 +494,18 @@ class MicrogridCore:
 
     # ------------------------------------------------------------------ observation / info
     def observations(self) -> np.ndarray:
-        """(n_envs, n_inv, OBS_DIM) float32 observations (see :mod:`mg_envs.sim.observation`).
+        """(n_envs, n_inv, OBS_DIM) float32 observations (see :mod:`mg_envs.sim.observation`); in the
+        V+f task (n_envs, n_inv, VF_OBS_DIM), the fields of :data:`mg_envs.sim.vf_task.VF_FIELDS` appended.
 
         Computed by the numba post-step kernel (during ``step``, or here after a reset), or by the
         numpy reference :meth:`observations_numpy` when ``backend="numpy"``.
         """
+        obs = self._voltage_observations()
+        if not self.vf:
+            return obs
+        return np.concatenate([obs, self._vf_fields()], axis=2)
+
+    def _voltage_observations(self) -> np.ndarray:
         if self.faults is not None:
             return self.faults.observe()
         if not self._fast:
@@ -474,3 +526,70 @@ class MicrogridCore:
     def consensus_error(self) -> np.ndarray:
         """(L V)_i per row and inverter (V), float64."""
         return np.einsum("bij,bj->bi", self.lap, self.v)
+
+    # ------------------------------------------------------------------ the voltage-and-frequency task
+    def _split_vf_actions(self, actions):
+        """(a_V (n_envs, n_inv), a_omega clipped to [-1, 1], a_omega's clipping flags) of V+f ``actions``
+        (n_envs, n_inv, 2), checked (shape, real and finite entries, naming the agent) before any state changes."""
+        shape = (self.n_envs, self.n_inv, 2)
+        if type(actions) is not np.ndarray or actions.dtype.kind not in REAL_KINDS or actions.dtype.itemsize > 8:
+            actions = joint_actions(actions, self.agents, shape, check_finite=False)
+        actions = np.asarray(actions, dtype=np.float64)
+        if actions.shape != shape:
+            raise ActionError(f"expected actions of shape {shape} (n_envs, n_inverters, 2: a_V and a_omega) of "
+                              f"task='voltage_frequency' but found {actions.shape}")
+        bad = ~np.isfinite(actions)
+        if bad.any():
+            r, i, k = map(int, np.argwhere(bad)[0])
+            where = f"row {r}, " if self.n_envs > 1 else ""
+            raise ActionError(f"action for {where}agent {self.agents[i]!r}, component {('a_V', 'a_omega')[k]}, is "
+                              f"{float(actions[r, i, k])!r}; expected a finite number in [-1, 1]")
+        a_omega = actions[..., 1]
+        return np.ascontiguousarray(actions[..., 0]), np.clip(a_omega, -1.0, 1.0), np.abs(a_omega) > 1.0
+
+    def sharing_terms(self):
+        """((L m P)_i in rad/s, (L n Q)_i in V), each (n_envs, n_inv), of the true state on the graph in force."""
+        net = self.networks
+        lists = net.neighbour_lists()
+        mp = self.params.m_rad_s_per_w * self.p
+        nq = self.params.n_v_per_var * self.q
+        deg = net.degree
+        p_share = deg * mp - vf_task.neighbour_sums(mp, net.adjacency, lists)
+        q_share = deg * nq - vf_task.neighbour_sums(nq, net.adjacency, lists)
+        return p_share, q_share
+
+    def _vf_reward(self) -> np.ndarray:
+        """The V+f reward (n_envs, n_inv) of :func:`mg_envs.sim.vf_task.vf_stage_cost` on the true state."""
+        p_share, q_share = self.sharing_terms()
+        cost = vf_task.vf_stage_cost(self.omega, p_share, self.v, self.v_ref, q_share, self.u - self.u_prev,
+                                     self.u_omega - self.u_omega_prev, self.u_max, self.u_omega_max, self.vf_weights)
+        return vf_task.vf_reward(cost, self.v, self.v_ref, self.vf_weights)
+
+    def _vf_fields(self) -> np.ndarray:
+        """The V+f task's extra observation fields (n_envs, n_inv, 4): from the true state, or, in a
+        fault scenario, from the measurements and what the channel delivered (as the voltage fields)."""
+        net, m = self.networks, self.params.m_rad_s_per_w
+        f = self.faults
+        if f is None:
+            lists = net.neighbour_lists()
+            s_om = vf_task.neighbour_sums(self.omega, net.adjacency, lists)
+            s_mp = vf_task.neighbour_sums(m * self.p, net.adjacency, lists)
+            return vf_task.vf_fields(self.u_omega, self.omega, self.p, m, net.degree, s_om, s_mp, self.u_omega_max)
+        a = net.adjacency
+        deg = a.sum(axis=2)
+        s_om = np.einsum("bij,bij->bi", a, f.recv[..., 2])
+        s_mp = np.einsum("bij,bij->bi", a, f.recv[..., 3])
+        out = vf_task.vf_fields(self.u_omega, f.meas[..., 3], f.meas[..., 1], m, deg, s_om, s_mp, self.u_omega_max)
+        out[f.tripped] = 0.0
+        return out
+
+
+def _task_of(task, scenario: Scenario) -> str:
+    """The task of an env: the keyword, else the scenario's, else the voltage task; they must agree."""
+    if task is not None:
+        vf_task.check_task(task)
+        if scenario.task is not None and scenario.task != task:
+            raise ValueError(f"task={task!r} but scenario {scenario.name!r} is written for task={scenario.task!r}; "
+                             "leave task out or pass the scenario's")
+        return task
+    return scenario.task or vf_task.VOLTAGE

@@ -17,3 +17,11 @@ def voltage_law(v, v_ref, u, n, q, q_ref, tau):
 def frequency_law(omega, m, p, p_ref, tau):
     """d(omega)/dt (rad/s^2) from tau omega_dot = -omega - m (P - P_ref)."""
     return (-omega - m * (p - p_ref)) / tau
+
+
+def frequency_input_law(omega, m, p, p_ref, tau, u_omega):
+    """d(omega)/dt (rad/s^2) from tau omega_dot = -omega - m (P - P_ref) + u_omega: the frequency
+    droop of the voltage-and-frequency task, whose secondary input u_omega (rad/s) enters the
+    frequency droop as u enters the voltage droop. With u_omega = 0 it equals
+    :func:`frequency_law` (x + 0.0 is x), so the two tasks' trajectories agree bit for bit then."""
+    return (-omega - m * (p - p_ref) + u_omega) / tau

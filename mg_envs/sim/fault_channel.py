@@ -54,7 +54,8 @@ class FaultRuntime:
     Attributes:
         meas: (n_envs, n_inv, 4) the current measurement of (V, P, Q, omega) (V, W, var, rad/s).
         recv: (n_envs, n_inv, n_inv, 2) ``recv[r, i, j]`` is what inverter i last received from
-            j: (V_j in V, n_j Q_j in V).
+            j: (V_j in V, n_j Q_j in V); in the voltage-and-frequency task (n_envs, n_inv, n_inv, 4),
+            also (omega_j in rad/s, m_j P_j in rad/s).
         tripped: (n_envs, n_inv) bool.
         link_up: (n_envs, n_inv, n_inv) bool, False for a lost link.
         delivered: (n_envs, n_inv, n_inv) bool, the links whose message arrived at the last step
@@ -66,7 +67,8 @@ class FaultRuntime:
         self.core = core
         nb, n = core.n_envs, core.n_inv
         self.dm, self.dc = _max_delays(core.scenario)
-        need = 8 * ((self.dm + 1) * nb * n * 4 + (self.dc + 1) * nb * n * 2 + nb * n * n * 2) + 3 * nb * n * n
+        ch = self.channels = 4 if getattr(core, "vf", False) else 2  # what a message carries
+        need = 8 * ((self.dm + 1) * nb * n * 4 + (self.dc + 1) * nb * n * ch + nb * n * n * ch) + 3 * nb * n * n
         if need > MAX_CHANNEL_BYTES:
             raise ValueError(
                 f"scenario {core.scenario.name!r}: the fault channel of n_envs={nb} rows x {n} inverters with "
@@ -74,9 +76,9 @@ class FaultRuntime:
                 f"(a value per link and row); expected at most {MAX_CHANNEL_BYTES / 1e9:.3g} GB: use fewer rows "
                 "or shorter delays")
         self.hist_true = np.zeros((self.dm + 1, nb, n, 4))
-        self.hist_sent = np.zeros((self.dc + 1, nb, n, 2))
+        self.hist_sent = np.zeros((self.dc + 1, nb, n, ch))
         self.meas = np.zeros((nb, n, 4))
-        self.recv = np.zeros((nb, n, n, 2))
+        self.recv = np.zeros((nb, n, n, ch))
         self.tripped = np.zeros((nb, n), dtype=bool)
         self.bus_map: list[np.ndarray | None] = [None] * nb
         self.link_up = np.ones((nb, n, n), dtype=bool)
@@ -159,6 +161,9 @@ class FaultRuntime:
 
     def _sent(self, r: int) -> np.ndarray:
         m = self.meas[r]
+        if self.channels == 4:
+            par = self.core.params
+            return np.stack([m[:, 0], par.n_v_per_var * m[:, 2], m[:, 3], par.m_rad_s_per_w * m[:, 1]], axis=-1)
         return np.stack([m[:, 0], self.core.params.n_v_per_var * m[:, 2]], axis=-1)
 
     def after_step(self, rew: np.ndarray) -> np.ndarray:
@@ -175,7 +180,10 @@ class FaultRuntime:
             self.meas[r] += self.std[r] * self.meas_rng[r].standard_normal(self.meas[r].shape)
         self.hist_sent[k % (self.dc + 1), rows, :, 0] = self.meas[..., 0]
         self.hist_sent[k % (self.dc + 1), rows, :, 1] = c.params.n_v_per_var * self.meas[..., 2]
-        sent = self.hist_sent[(k - self.cdelay) % (self.dc + 1), rows]  # (n_envs, n_inv, 2)
+        if self.channels == 4:
+            self.hist_sent[k % (self.dc + 1), rows, :, 2] = self.meas[..., 3]
+            self.hist_sent[k % (self.dc + 1), rows, :, 3] = c.params.m_rad_s_per_w * self.meas[..., 1]
+        sent = self.hist_sent[(k - self.cdelay) % (self.dc + 1), rows]  # (n_envs, n_inv, channels)
         ok = self.link_up & (c.adjacency > 0)
         for r in np.flatnonzero(self.drop > 0).tolist():
             ok[r] &= self.chan_rng[r].random(ok[r].shape) >= self.drop[r]

@@ -17,7 +17,7 @@ import numba
 import numpy as np
 from numba.core import event
 
-from mg_envs.sim.droop_law import frequency_law, voltage_law
+from mg_envs.sim.droop_law import frequency_input_law, frequency_law, voltage_law
 from mg_envs.sim.reward import quadratic_cost, scaled_reward
 
 #: What a process says, once, when numba compiles a kernel of mg_envs: a warning of the
@@ -61,13 +61,14 @@ _cost = HELPER(quadratic_cost)
 _reward = HELPER(scaled_reward)
 _dv = HELPER(voltage_law)
 _domega = HELPER(frequency_law)
+_domega_u = HELPER(frequency_input_law)
 
 BLOCK = 64
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
 def _block(r0, r1, zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, h, n_sub, phasor,
-           p_out, q_out):
+           p_out, q_out, uw):
     n = v.shape[0]
     w = r1 - r0
     x = np.empty((4, n, w))
@@ -101,11 +102,18 @@ def _block(r0, r1, zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, h, n
                 for r in range(w):
                     k[s, 3, i, r] = _dv(x[3, i, r], v_ref[i], u[i, r0 + r], nq[i], q[i, r], q_ref[i], tau[i])
             if phasor:
-                for i in range(n):
-                    for r in range(w):
-                        k[s, 0, i, r] = -x[2, i, r] * x[1, i, r]
-                        k[s, 1, i, r] = x[2, i, r] * x[0, i, r]
-                        k[s, 2, i, r] = _domega(x[2, i, r], m[i], p[i, r], p_ref[i], tau[i])
+                if uw is None:  # the voltage task (numba prunes the other branch per signature)
+                    for i in range(n):
+                        for r in range(w):
+                            k[s, 0, i, r] = -x[2, i, r] * x[1, i, r]
+                            k[s, 1, i, r] = x[2, i, r] * x[0, i, r]
+                            k[s, 2, i, r] = _domega(x[2, i, r], m[i], p[i, r], p_ref[i], tau[i])
+                else:  # the voltage-and-frequency task: u_omega in the frequency droop
+                    for i in range(n):
+                        for r in range(w):
+                            k[s, 0, i, r] = -x[2, i, r] * x[1, i, r]
+                            k[s, 1, i, r] = x[2, i, r] * x[0, i, r]
+                            k[s, 2, i, r] = _domega_u(x[2, i, r], m[i], p[i, r], p_ref[i], tau[i], uw[i, r0 + r])
             else:
                 for i in range(n):
                     for r in range(w):
@@ -156,8 +164,13 @@ def _powers(x, g, b, r0, w, er, ei, ir, ii, p, q):
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def rk4_kernel_blocks(zr, zi, om, v, u, g, b, par, dt, n_sub, phasor, p_out, q_out):
+def rk4_kernel_blocks(zr, zi, om, v, u, g, b, par, dt, n_sub, phasor, p_out, q_out, uw=None):
     """In-place RK4 on transposed arrays: state (n_inv, n_rows), g and b (n_inv, n_inv, n_rows).
+
+    ``uw``: None (the voltage task) or the frequency inputs u_omega (n_inv, n_rows) (rad/s) of the
+    voltage-and-frequency task. numba compiles one specialisation per type of ``uw`` and prunes
+    the branch of the other, so the voltage task runs exactly the arithmetic it always ran and
+    the second specialisation is compiled only when the V+f task first steps.
 
     ``par`` (6, n_inv) packs p_ref, q_ref, m, n, v_ref, tau (one argument instead of six: numba's
     dispatch costs per argument).
@@ -167,11 +180,11 @@ def rk4_kernel_blocks(zr, zi, om, v, u, g, b, par, dt, n_sub, phasor, p_out, q_o
     h = dt / n_sub
     for r0 in range(0, nb, BLOCK):
         _block(r0, min(nb, r0 + BLOCK), zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, h,
-               n_sub, phasor, p_out, q_out)
+               n_sub, phasor, p_out, q_out, uw)
 
 
 @numba.njit(cache=True, nogil=True, parallel=True, error_model="numpy")
-def rk4_kernel_blocks_parallel(zr, zi, om, v, u, g, b, par, dt, n_sub, phasor, p_out, q_out):
+def rk4_kernel_blocks_parallel(zr, zi, om, v, u, g, b, par, dt, n_sub, phasor, p_out, q_out, uw=None):
     """:func:`rk4_kernel_blocks` with the blocks of rows shared among threads."""
     p_ref, q_ref, m, nq, v_ref, tau = par[0], par[1], par[2], par[3], par[4], par[5]
     nb = v.shape[1]
@@ -180,15 +193,16 @@ def rk4_kernel_blocks_parallel(zr, zi, om, v, u, g, b, par, dt, n_sub, phasor, p
     for blk in numba.prange(n_blocks):
         r0 = blk * BLOCK
         _block(r0, min(nb, r0 + BLOCK), zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, h,
-               n_sub, phasor, p_out, q_out)
+               n_sub, phasor, p_out, q_out, uw)
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def rk4_kernel_rows(zr, zi, om, v, u, g, b, par, dt, n_sub, phasor, p_out, q_out):
+def rk4_kernel_rows(zr, zi, om, v, u, g, b, par, dt, n_sub, phasor, p_out, q_out, uw=None):
     """The same RK4 on the API layout, state (n_rows, n_inv), g and b (n_rows, n_inv, n_inv).
 
     Used for small batches (no transposes); the arithmetic, operation by operation, is that of
-    :func:`_block`, so the result is bit-identical to :func:`rk4_kernel_blocks`.
+    :func:`_block`, so the result is bit-identical to :func:`rk4_kernel_blocks`. ``uw``: None or
+    u_omega (n_rows, n_inv), as in :func:`rk4_kernel_blocks`.
     """
     p_ref, q_ref, m, nq, v_ref, tau = par[0], par[1], par[2], par[3], par[4], par[5]
     nb, n = v.shape
@@ -222,7 +236,10 @@ def rk4_kernel_rows(zr, zi, om, v, u, g, b, par, dt, n_sub, phasor, p_out, q_out
                     if phasor:
                         k[s, 0, i] = -x[2, i] * x[1, i]
                         k[s, 1, i] = x[2, i] * x[0, i]
-                        k[s, 2, i] = _domega(x[2, i], m[i], p[i], p_ref[i], tau[i])
+                        if uw is None:  # the voltage task (numba prunes the other branch per signature)
+                            k[s, 2, i] = _domega(x[2, i], m[i], p[i], p_ref[i], tau[i])
+                        else:  # the voltage-and-frequency task
+                            k[s, 2, i] = _domega_u(x[2, i], m[i], p[i], p_ref[i], tau[i], uw[r, i])
                     else:
                         k[s, 0, i] = 0.0
                         k[s, 1, i] = 0.0

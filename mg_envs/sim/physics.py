@@ -9,6 +9,10 @@ droop model with the secondary input u)::
     tau_i omega_dot_i = -omega_i - m_i (P_i - P_ref,i)
     tau_i v_dot_i     = -v_i + V_ref,i + u_i - n_i (Q_i - Q_ref,i)
 
+The voltage-and-frequency task adds the frequency input u_omega,i (rad/s) to the frequency droop,
+tau_i omega_dot_i = -omega_i - m_i (P_i - P_ref,i) + u_omega,i (``u_omega`` below; None, the
+voltage task, computes exactly the arithmetic of the equation without it).
+
 ``physics="paper"`` is the paper's voltage-only equation: the same network with every angle held
 at zero and no omega state, so Q_i = -v_i sum_j v_j B_ij.
 
@@ -25,7 +29,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from mg_envs.sim.droop_law import frequency_law, voltage_law
+from mg_envs.sim.droop_law import frequency_input_law, frequency_law, voltage_law
 
 PHYSICS = ("phasor", "paper")
 
@@ -83,7 +87,7 @@ def voltage_only_rate(v, u, g, b, params: DroopParams):
     return voltage_rate(v, u, q, params)
 
 
-def droop_rhs(zr, zi, omega, v, u, g, b, params: DroopParams, phasor: bool = True):
+def droop_rhs(zr, zi, omega, v, u, g, b, params: DroopParams, phasor: bool = True, u_omega=None):
     """Time derivatives (zr_dot, zi_dot, omega_dot, v_dot) of the droop model, plus (P, Q).
 
     The angle enters through its unit phasor z = e^{j theta}, whose derivative is j omega z; this
@@ -94,7 +98,10 @@ def droop_rhs(zr, zi, omega, v, u, g, b, params: DroopParams, phasor: bool = Tru
     if phasor:
         dzr = -omega * zi
         dzi = omega * zr
-        domega = frequency_law(omega, params.m_rad_s_per_w, p, params.p_ref_w, params.tau_s)
+        if u_omega is None:
+            domega = frequency_law(omega, params.m_rad_s_per_w, p, params.p_ref_w, params.tau_s)
+        else:
+            domega = frequency_input_law(omega, params.m_rad_s_per_w, p, params.p_ref_w, params.tau_s, u_omega)
     else:
         dzr = np.zeros_like(v)
         dzi = np.zeros_like(v)
@@ -103,8 +110,9 @@ def droop_rhs(zr, zi, omega, v, u, g, b, params: DroopParams, phasor: bool = Tru
 
 
 def rk4_step_numpy(zr, zi, omega, v, u, g, b, params: DroopParams, dt_s: float, n_sub: int,
-                   phasor: bool = True):
-    """Advance every row by ``dt_s`` with ``n_sub`` classical RK4 substeps (u held constant).
+                   phasor: bool = True, u_omega=None):
+    """Advance every row by ``dt_s`` with ``n_sub`` classical RK4 substeps (u held constant;
+    ``u_omega`` (n_envs, n_inv) rad/s, the V+f task's frequency input, too, or None).
 
     Returns the new (zr, zi, omega, v), with z renormalised to |z| = 1 at the end of the interval,
     and (P, Q) there.
@@ -112,10 +120,10 @@ def rk4_step_numpy(zr, zi, omega, v, u, g, b, params: DroopParams, dt_s: float, 
     h = dt_s / n_sub
     x = (zr, zi, omega, v)
     for _ in range(n_sub):
-        k1 = droop_rhs(*x, u, g, b, params, phasor)
-        k2 = droop_rhs(*(x[i] + 0.5 * h * k1[i] for i in range(4)), u, g, b, params, phasor)
-        k3 = droop_rhs(*(x[i] + 0.5 * h * k2[i] for i in range(4)), u, g, b, params, phasor)
-        k4 = droop_rhs(*(x[i] + h * k3[i] for i in range(4)), u, g, b, params, phasor)
+        k1 = droop_rhs(*x, u, g, b, params, phasor, u_omega)
+        k2 = droop_rhs(*(x[i] + 0.5 * h * k1[i] for i in range(4)), u, g, b, params, phasor, u_omega)
+        k3 = droop_rhs(*(x[i] + 0.5 * h * k2[i] for i in range(4)), u, g, b, params, phasor, u_omega)
+        k4 = droop_rhs(*(x[i] + h * k3[i] for i in range(4)), u, g, b, params, phasor, u_omega)
         x = tuple(
             x[i] + (h / 6.0) * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i]) for i in range(4)
         )
@@ -150,31 +158,34 @@ def pack_params(params: DroopParams) -> np.ndarray:
 
 
 def rk4_step(zr, zi, omega, v, u, g, b, params: DroopParams, dt_s: float, n_sub: int,
-             phasor: bool = True, backend: str = "auto"):
+             phasor: bool = True, backend: str = "auto", u_omega=None):
     """Same contract as :func:`rk4_step_numpy`; ``backend`` is ``"auto"``, ``"numba"`` or ``"numpy"``."""
     if backend == "numpy" or (backend == "auto" and not HAVE_NUMBA):
-        return rk4_step_numpy(zr, zi, omega, v, u, g, b, params, dt_s, n_sub, phasor)
+        return rk4_step_numpy(zr, zi, omega, v, u, g, b, params, dt_s, n_sub, phasor, u_omega)
     if not HAVE_NUMBA:
         raise ImportError("backend='numba' needs numba: pip install numba")
     zr, zi, omega, v = (np.array(a, dtype=np.float64, order="C") for a in (zr, zi, omega, v))
     p = np.empty_like(v)
     q = np.empty_like(v)
     rk4_step_into(zr, zi, omega, v, np.ascontiguousarray(u, dtype=np.float64), np.ascontiguousarray(g, dtype=np.float64),
-                  np.ascontiguousarray(b, dtype=np.float64), pack_params(params), dt_s, n_sub, phasor, p, q)
+                  np.ascontiguousarray(b, dtype=np.float64), pack_params(params), dt_s, n_sub, phasor, p, q,
+                  u_omega=None if u_omega is None else np.ascontiguousarray(u_omega, dtype=np.float64))
     return zr, zi, omega, v, p, q
 
 
-def rk4_step_into(zr, zi, omega, v, u, g, b, par, dt_s, n_sub, phasor, p_out, q_out, g_t=None, b_t=None) -> None:
+def rk4_step_into(zr, zi, omega, v, u, g, b, par, dt_s, n_sub, phasor, p_out, q_out, g_t=None, b_t=None,
+                  u_omega=None) -> None:
     """The numba RK4 in place: (zr, zi, omega, v) advanced by ``dt_s``; end powers into p_out, q_out.
 
     All arrays C-contiguous float64: state, ``u``, ``p_out``, ``q_out`` (n_rows, n_inv); ``g``, ``b``
     (n_rows, n_inv, n_inv); ``par`` from :func:`pack_params`. ``g_t``, ``b_t`` optionally hold the
     admittances laid out (n_inv, n_inv, n_rows) for the SIMD kernels (the env keeps them so).
-    This is the env's hot path: no copies for small batches.
+    This is the env's hot path: no copies for small batches. ``u_omega`` (n_rows, n_inv): the V+f
+    task's frequency input (rad/s), or None (the voltage task: the kernels' own specialisation).
     """
     rows = v.shape[0]
     if rows < BLOCK_MIN_ROWS:
-        _rk4_rows(zr, zi, omega, v, u, g, b, par, float(dt_s), int(n_sub), bool(phasor), p_out, q_out)
+        _rk4_rows(zr, zi, omega, v, u, g, b, par, float(dt_s), int(n_sub), bool(phasor), p_out, q_out, u_omega)
         return
     # the block kernels want rows innermost: (n_inv, n_rows) state, (n_inv, n_inv, n_rows) admittances
     st = [np.ascontiguousarray(a.T) for a in (zr, zi, omega, v)]
@@ -183,7 +194,8 @@ def rk4_step_into(zr, zi, omega, v, u, g, b, par, dt_s, n_sub, phasor, p_out, q_
     p_t = np.empty_like(st[3])
     q_t = np.empty_like(st[3])
     kernel = _rk4_blocks_parallel if rows >= PARALLEL_MIN_ROWS else _rk4_blocks
-    kernel(*st, np.ascontiguousarray(u.T), g_t, b_t, par, float(dt_s), int(n_sub), bool(phasor), p_t, q_t)
+    uw_t = None if u_omega is None else np.ascontiguousarray(u_omega.T)
+    kernel(*st, np.ascontiguousarray(u.T), g_t, b_t, par, float(dt_s), int(n_sub), bool(phasor), p_t, q_t, uw_t)
     for dst, src in zip((zr, zi, omega, v, p_out, q_out), (*st, p_t, q_t)):
         dst[...] = src.T
 
@@ -211,13 +223,14 @@ def numba_threads() -> int:
 
 
 def rk4_step_sparse(zr, zi, omega, v, u, groups, par, dt_s: float, n_sub: int, phasor: bool, p_out, q_out,
-                    only: np.ndarray | None = None) -> None:
+                    only: np.ndarray | None = None, u_omega=None) -> None:
     """The numba RK4 on factored sparse networks, in place, like :func:`rk4_step_into`.
 
     ``groups`` lists (network, rows) pairs, each network a :class:`mg_envs.grids.sparse_network.SparseNetwork`
     and its rows an int64 index array (:meth:`mg_envs.sim.networks.RowNetworks.groups`); with
     ``only`` just those of the rows. Groups of enough rows run on all threads
-    (:data:`SPARSE_PARALLEL_MIN_WORK`), in chunks of :func:`chunk_width` rows.
+    (:data:`SPARSE_PARALLEL_MIN_WORK`), in chunks of :func:`chunk_width` rows. ``u_omega``: None or
+    the V+f task's frequency input (n_envs, n_inv) (rad/s).
     """
     from mg_envs.sim.sparse_kernels import CHUNK, step_rows
 
@@ -231,7 +244,7 @@ def rk4_step_sparse(zr, zi, omega, v, u, groups, par, dt_s: float, n_sub: int, p
         parallel = rows.size >= 2 and rows.size * n_inv >= SPARSE_PARALLEL_MIN_WORK and threads > 1
         share = -(-rows.size // threads) if parallel else rows.size
         step_rows(zr, zi, omega, v, u, rows, net.ints, net.vals, net.meta, net.n_int, par, dt_s, n_sub, phasor,
-                  p_out, q_out, chunk_width(share, CHUNK), parallel)
+                  p_out, q_out, chunk_width(share, CHUNK), parallel, u_omega)
 
 
 def sparse_bus_powers(zr, zi, omega, v, u, nets, rows, par, phasor: bool, p_out, q_out) -> None:

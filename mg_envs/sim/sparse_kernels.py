@@ -24,7 +24,7 @@ import numba
 import numpy as np
 from numba import types as nt
 
-from mg_envs.sim.kernels import HELPER, _domega, _dv
+from mg_envs.sim.kernels import HELPER, _domega, _domega_u, _dv
 
 #: At most this many rows share one chunk of local buffers.
 CHUNK = 32
@@ -71,7 +71,10 @@ def _rk4_kernel(width: int, parallel: bool):
     :func:`mg_envs.sim.physics.pack_params`. With ``n_sub = 0`` it only evaluates (:func:`evaluate`):
     P and Q of the state as it is, and ``rates`` (3, n_envs, n_inv) receives the droop
     right-hand side there, d(theta)/dt, d(omega)/dt, dV/dt (the first RK4 stage); ``rates`` is
-    not read otherwise (an empty (3, 0, 0) array will do).
+    not read otherwise (an empty (3, 0, 0) array will do). ``uw``: None (the voltage task) or the
+    frequency inputs u_omega (n_envs, n_inv) (rad/s) of the voltage-and-frequency task; numba
+    compiles one specialisation per type and prunes the other's branches, so the voltage task's
+    arithmetic is unchanged and the V+f specialisation compiles only when that task steps.
 
     Each variant is a closure that numba compiles (and caches) on its first call. The network's
     products and solves are written once, at one place in the loop of evaluations, and compiled
@@ -82,7 +85,8 @@ def _rk4_kernel(width: int, parallel: bool):
     variant = (width, parallel)  # both in the closure: numba's cache keys on the closure's values
 
     @numba.njit(cache=True, nogil=True, parallel=parallel, error_model="numpy")
-    def kernel(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, rates, chunk):
+    def kernel(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, rates, chunk,
+               uw=None):
         fixed = variant[0]
         step = fixed if fixed else chunk
         h = dt / n_sub
@@ -116,6 +120,11 @@ def _rk4_kernel(width: int, parallel: bool):
                     s0[2, i, r] = om[row, i]
                     s0[3, i, r] = v[row, i]
                     uu[i, r] = u[row, i]
+            if uw is not None:  # the voltage-and-frequency task's u_omega (pruned for the voltage task)
+                uo = np.empty((n, w))
+                for r in range(w):
+                    for i in range(n):
+                        uo[i, r] = uw[rows[c0 + r], i]
             # every evaluation of the network in one loop: four RK4 stages per substep, then the
             # end of the interval (unit phasor, P and Q there); n_sub = 0: the first stage only
             end = 4 * n_sub
@@ -175,7 +184,10 @@ def _rk4_kernel(width: int, parallel: bool):
                         if phasor:
                             k[s, 0, i, r] = -x[2, i, r] * x[1, i, r]
                             k[s, 1, i, r] = x[2, i, r] * x[0, i, r]
-                            k[s, 2, i, r] = _domega(x[2, i, r], mp[i], p[i, r], p_ref[i], tau[i])
+                            if uw is None:
+                                k[s, 2, i, r] = _domega(x[2, i, r], mp[i], p[i, r], p_ref[i], tau[i])
+                            else:
+                                k[s, 2, i, r] = _domega_u(x[2, i, r], mp[i], p[i, r], p_ref[i], tau[i], uo[i, r])
                         else:
                             k[s, 0, i, r] = 0.0
                             k[s, 1, i, r] = 0.0
@@ -215,32 +227,33 @@ NO_RATES = np.empty((3, 0, 0))
 
 
 def step_rows(zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out, chunk,
-              parallel):
+              parallel, uw=None):
     """Advance ``rows`` (int64 (n_rows,)) in chunks of ``chunk`` rows, the chunks shared among
     threads when ``parallel``; the other arguments as the kernels of :func:`_rk4_kernel` take them.
 
     A chunk of 1, 2 or 4 rows runs the kernel of that literal width; the rows beyond a multiple
     of it run in literal chunks of 2 and 1 (serially: fewer than 4 rows), except in parallel,
     where all rows then run the run-time width. Wider chunks run the run-time width. A row's
-    arithmetic is the same in every kernel and chunk, so the split changes no bit.
+    arithmetic is the same in every kernel and chunk, so the split changes no bit. ``uw``: None or
+    u_omega (n_envs, n_inv), as the kernels take it.
     """
     n_rows = rows.shape[0]
     if chunk not in LITERAL_WIDTHS or (parallel and n_rows % chunk):
         KERNELS[0, parallel](zr, zi, om, v, u, rows, ints, vals, meta, m, par, dt, n_sub, phasor, p_out, q_out,
-                             NO_RATES, chunk)
+                             NO_RATES, chunk, uw)
         return
     start = 0
     for width in LITERAL_WIDTHS:
         full = (n_rows - start) // width * width if width <= chunk else 0
         if full:
             KERNELS[width, parallel](zr, zi, om, v, u, rows[start:start + full], ints, vals, meta, m, par, dt,
-                                     n_sub, phasor, p_out, q_out, NO_RATES, width)
+                                     n_sub, phasor, p_out, q_out, NO_RATES, width, uw)
             start += full
 
 
-def evaluate(zr, zi, om, v, u, rows, ints, vals, meta, m, par, phasor, p_out, q_out, rates) -> None:
+def evaluate(zr, zi, om, v, u, rows, ints, vals, meta, m, par, phasor, p_out, q_out, rates, uw=None) -> None:
     """P and Q (into ``p_out``, ``q_out``) of ``rows`` of the state (n_envs, n_inv) as it is, on the
     factored network, and the droop right-hand side there into ``rates`` (3, n_envs, n_inv):
     d(theta)/dt, d(omega)/dt, dV/dt (the first stage of the RK4 kernel, run with no substep; the
-    reset and the stiffness estimate). The state is not changed."""
-    KERNELS[1, False](zr, zi, om, v, u, rows, ints, vals, meta, m, par, 0.0, 0, phasor, p_out, q_out, rates, 1)
+    reset and the stiffness estimate). The state is not changed. ``uw``: None or u_omega (n_envs, n_inv)."""
+    KERNELS[1, False](zr, zi, om, v, u, rows, ints, vals, meta, m, par, 0.0, 0, phasor, p_out, q_out, rates, 1, uw)
