@@ -76,6 +76,14 @@ def consensus(request: PolicyRequest):
     return consensus_policy()
 
 
+@policy_factory("DAPI (distributed-averaging PI) frequency restoration with active-power sharing and its voltage "
+                "counterpart (voltage-and-frequency task; the secondary variables exchanged through the env's channel)")
+def dapi(request: PolicyRequest):
+    from baselines.dapi import dapi_policy
+
+    return dapi_policy()
+
+
 @policy_factory("Koopman-DMPC, offset-free: one QP per inverter on its identified Koopman model", uses_horizon=True)
 def koopman_dmpc(request: PolicyRequest):
     from baselines.koopman_dmpc import koopman_dmpc_policy

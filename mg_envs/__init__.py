@@ -1,7 +1,8 @@
 """mg-envs: reinforcement-learning and control testbed for voltage control of a droop-controlled
 islanded microgrid (Toro et al., Koopman-based distributed MPC).
 
-Importing the package registers ``mg_envs/Microgrid-v0`` with Gymnasium (``gym.make``,
+Importing the package registers ``mg_envs/Microgrid-v0`` (and the voltage-and-frequency task,
+``mg_envs/MicrogridVF-v0``) with Gymnasium (``gym.make``,
 ``gym.make_vec``) and with PettingZoo (``pettingzoo.make("parallel" | "aec", ...)``). It does
 not import torch, stable-baselines3 or matplotlib.
 """
@@ -11,6 +12,8 @@ from __future__ import annotations
 __version__ = "0.1.0"
 
 ENV_ID = "mg_envs/Microgrid-v0"
+#: The secondary voltage-and-frequency task (``task="voltage_frequency"``, :mod:`mg_envs.sim.vf_task`).
+ENV_ID_VF = "mg_envs/MicrogridVF-v0"
 
 
 def _register() -> None:
@@ -22,6 +25,13 @@ def _register() -> None:
             entry_point="mg_envs.envs.gym_env:MicrogridEnv",
             vector_entry_point="mg_envs.envs.vector_env:MicrogridVectorEnv",
         )
+    if ENV_ID_VF not in gymnasium.registry:
+        gymnasium.register(
+            id=ENV_ID_VF,
+            entry_point="mg_envs.envs.gym_env:MicrogridEnv",
+            vector_entry_point="mg_envs.envs.vector_env:MicrogridVectorEnv",
+            kwargs={"task": "voltage_frequency"},
+        )
     try:
         import pettingzoo
         from pettingzoo.env_registry.registration import aec_registry, parallel_registry
@@ -31,6 +41,10 @@ def _register() -> None:
         pettingzoo.register("parallel", ENV_ID, entry_point="mg_envs.envs.pettingzoo_env:parallel_env")
     if ENV_ID not in aec_registry:
         pettingzoo.register("aec", ENV_ID, entry_point="mg_envs.envs.pettingzoo_env:env")
+    if ENV_ID_VF not in parallel_registry:
+        pettingzoo.register("parallel", ENV_ID_VF, entry_point="mg_envs.envs.pettingzoo_env:parallel_env_vf")
+    if ENV_ID_VF not in aec_registry:
+        pettingzoo.register("aec", ENV_ID_VF, entry_point="mg_envs.envs.pettingzoo_env:env_vf")
 
 
 _register()
@@ -42,6 +56,6 @@ from mg_envs.scenarios.scenario import Scenario  # noqa: E402
 from mg_envs.scenarios.shipped import load_scenario, scenario_path, shipped_scenarios  # noqa: E402
 
 __all__ = [
-    "ENV_ID", "Grid", "load_grid", "PRESETS", "Preset", "get_preset", "Scenario", "load_scenario",
+    "ENV_ID", "ENV_ID_VF", "Grid", "load_grid", "PRESETS", "Preset", "get_preset", "Scenario", "load_scenario",
     "scenario_path", "shipped_scenarios", "__version__",
 ]

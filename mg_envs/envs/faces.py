@@ -11,6 +11,7 @@ from gymnasium import spaces
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import did_you_mean
 from mg_envs.sim.observation import OBS_CLIP, OBS_DIM
+from mg_envs.sim.vf_task import VF_OBS_DIM
 
 #: The keywords every face accepts (those of :class:`MicrogridCore`, plus ``render_mode``).
 CORE_KEYWORDS = tuple(
@@ -45,17 +46,35 @@ def check_render_mode(render_mode) -> None:
         )
 
 
-def agent_observation_space() -> spaces.Box:
-    return spaces.Box(-OBS_CLIP, OBS_CLIP, (OBS_DIM,), np.float32)
+def obs_dim(core: MicrogridCore | None = None) -> int:
+    """Length of one agent's observation: OBS_DIM (9), or VF_OBS_DIM (13) in the V+f task."""
+    return VF_OBS_DIM if core is not None and core.vf else OBS_DIM
 
 
-def agent_action_space() -> spaces.Box:
-    return spaces.Box(-1.0, 1.0, (1,), np.float32)
+def act_dim(core: MicrogridCore | None = None) -> int:
+    """Components of one agent's action: 1 (a_V), or 2 (a_V, a_omega) in the V+f task."""
+    return 2 if core is not None and core.vf else 1
 
 
-def state_space(n_inv: int) -> spaces.Box:
-    """The space of ``state()``: every agent's observation, concatenated, (9 N,) float32."""
-    return spaces.Box(-OBS_CLIP, OBS_CLIP, (n_inv * OBS_DIM,), np.float32)
+def agent_observation_space(core: MicrogridCore | None = None) -> spaces.Box:
+    return spaces.Box(-OBS_CLIP, OBS_CLIP, (obs_dim(core),), np.float32)
+
+
+def agent_action_space(core: MicrogridCore | None = None) -> spaces.Box:
+    return spaces.Box(-1.0, 1.0, (act_dim(core),), np.float32)
+
+
+def state_space(n_inv: int, core: MicrogridCore | None = None) -> spaces.Box:
+    """The space of ``state()``: every agent's observation, concatenated, (9 N,) float32 ((13 N,) V+f)."""
+    return spaces.Box(-OBS_CLIP, OBS_CLIP, (n_inv * obs_dim(core),), np.float32)
+
+
+def joint_names(core: MicrogridCore) -> tuple[str, ...]:
+    """The names of the entries of a joint action (Gymnasium faces): the agents, or in the V+f task
+    ``"<agent> a_V"``, ``"<agent> a_omega"`` per agent (the joint action interleaves them)."""
+    if not core.vf:
+        return core.agents
+    return tuple(f"{a} {c}" for a in core.agents for c in ("a_V", "a_omega"))
 
 
 #: Per-agent info keys and their types (the same on every reset and step, so RL libraries can
@@ -64,6 +83,8 @@ def state_space(n_inv: int) -> spaces.Box:
 #: ``dropped_buses()``.
 INFO_KEYS = {"v": float, "p": float, "q": float, "omega": float, "u": float, "t": float,
              "clipped": bool, "clip_count": int, "event_fired": bool, "failed": bool, "n_dropped_buses": int}
+#: The V+f task's info keys: INFO_KEYS plus ``u_omega`` (rad/s), the frequency input applied.
+VF_INFO_KEYS = {**INFO_KEYS, "u_omega": float}
 
 
 def agent_infos(core: MicrogridCore, r: int, events, clipped) -> list[dict]:
@@ -79,17 +100,21 @@ def agent_infos(core: MicrogridCore, r: int, events, clipped) -> list[dict]:
     fired = bool(events)
     failed = core.failure[r] is not None
     n_dropped = len(core.dropped[r])
-    return [
+    out = [
         {"v": v[i], "p": p[i], "q": q[i], "omega": om[i], "u": u[i], "t": t, "clipped": flags[i],
          "clip_count": counts[i], "event_fired": fired, "failed": failed, "n_dropped_buses": n_dropped}
         for i in range(core.n_inv)
     ]
+    if core.vf:
+        for info, uw in zip(out, core.u_omega[r].tolist()):
+            info["u_omega"] = uw
+    return out
 
 
 def row_info(core: MicrogridCore, r: int, events, clipped) -> dict:
     """The physical signals of row ``r`` as arrays over inverters (Gymnasium face): the keys of
     :data:`INFO_KEYS`, ``v`` ... ``u``, ``clipped`` and ``clip_count`` as (n_inv,) arrays."""
-    return {
+    info = {
         "v": core.v[r].copy(),
         "p": core.p[r].copy(),
         "q": core.q[r].copy(),
@@ -102,3 +127,6 @@ def row_info(core: MicrogridCore, r: int, events, clipped) -> dict:
         "failed": core.failure[r] is not None,
         "n_dropped_buses": len(core.dropped[r]),
     }
+    if core.vf:
+        info["u_omega"] = core.u_omega[r].copy()
+    return info

@@ -5,6 +5,9 @@ Description:
 
 Action space:
     ``Box(-1, 1, (N,), float32)``: one normalised secondary input per inverter (u = u_max * a).
+    ``mg_envs/MicrogridVF-v0`` (``task="voltage_frequency"``): ``Box(-1, 1, (2 N,), float32)``,
+    (a_V, a_omega) of inverter 1, then of inverter 2, ...; observation ``(13 N,)``; ``u_omega``
+    (rad/s) in the infos.
 
 Observation space:
     ``Box(-100, 100, (9 N,), float32)``: the agents' observations concatenated in agent order.
@@ -37,7 +40,7 @@ import numpy as np
 from gymnasium import spaces
 from gymnasium.error import ResetNeeded
 
-from mg_envs.envs.faces import RENDER_MODES, check_keywords, check_render_mode, row_info
+from mg_envs.envs.faces import RENDER_MODES, check_keywords, check_render_mode, joint_names, obs_dim, row_info
 from mg_envs.sim.actions import check_seed, joint_actions
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.sim.fault_channel import fault_status
@@ -90,9 +93,10 @@ class MicrogridEnv(gym.Env):
         self.render_mode = render_mode
         self.core = MicrogridCore(1, **kwargs)
         n = self.core.n_inv
-        self.observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (n * OBS_DIM,), np.float32)
-        self.action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)
+        self.observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (n * obs_dim(self.core),), np.float32)
+        self.action_space = spaces.Box(-1.0, 1.0, (n * (2 if self.core.vf else 1),), np.float32)
         self.agents = self.core.agents
+        self._names = joint_names(self.core)
         self.obs_spec = self.core.obs_spec
         self._history: list[tuple[float, np.ndarray]] = []
         self._last_events: list[str] = []
@@ -111,8 +115,10 @@ class MicrogridEnv(gym.Env):
     def step(self, action):
         if self.core.needs_reset[0]:
             raise ResetNeeded("mg_envs/Microgrid-v0: call reset() before step() (the episode has ended or not started)")
-        a = joint_actions(action, self.agents, (self.core.n_inv,), check_finite=False)  # the core checks NaN/inf
-        rew, term, trunc, events, clipped = self.core.step(a[None, :])
+        a = joint_actions(action, self._names, (len(self._names),), check_finite=False)  # the core checks NaN/inf
+        if self.core.vf:  # (a_V, a_omega) interleaved per inverter
+            a = a.reshape(self.core.n_inv, 2)
+        rew, term, trunc, events, clipped = self.core.step(a[None])
         self._last_events = list(events.get(0, ()))
         info = row_info(self.core, 0, self._last_events, clipped[0])
         if self.render_mode is not None:

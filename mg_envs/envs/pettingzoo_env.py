@@ -12,6 +12,9 @@ Agents:
 
 Action space (per agent):
     ``Box(-1, 1, (1,), float32)``; u_i = u_max * a_i with u_max = 0.1 V_ref (about 17 V).
+    In the voltage-and-frequency task (``task="voltage_frequency"``, registered as
+    ``mg_envs/MicrogridVF-v0``) ``Box(-1, 1, (2,), float32)``: (a_V, a_omega), u_omega = 2 rad/s *
+    a_omega by default (:mod:`mg_envs.sim.vf_task`).
     Out-of-range values are clipped and counted in ``infos[agent]["clip_count"]``; NaN/inf,
     a value that is not a real number (a string, bool, complex number, datetime, object), a
     wrong shape or a missing agent raise :class:`mg_envs.errors.ActionError` and change nothing.
@@ -20,11 +23,14 @@ Action space (per agent):
 Observation space (per agent):
     ``Box(-100, 100, (9,), float32)``: v_dev, p, q, omega, u_last, v_nbr_dev, consensus_err,
     q_share_err, degree (table with units and scales in :mod:`mg_envs.sim.observation` and
-    docs/env_api.md). ``env.obs_spec.decode(obs)`` returns physical quantities.
+    docs/env_api.md). ``env.obs_spec.decode(obs)`` returns physical quantities. The V+f task
+    appends u_omega_last, omega_dev, omega_nbr_dev, p_share_err: ``Box(-100, 100, (13,), float32)``.
 
 Reward (per agent):
     -(Q (V_i - V_ref)^2 + R (u_i - u_i,prev)^2 + S ((L V)_i)^2) / 2.88 V^2, minus 10 while V_i is
-    outside 0.95-1.05 V_ref (:mod:`mg_envs.sim.reward`; weights via ``reward_weights``).
+    outside 0.95-1.05 V_ref (:mod:`mg_envs.sim.reward`; weights via ``reward_weights``). The V+f
+    task's reward adds frequency and sharing terms (:mod:`mg_envs.sim.vf_task`; weights from the
+    scenario's ``task_weights`` or ``reward_weights``).
 
 Termination and truncation:
     Terminated when the state is non-finite or a voltage leaves 0.5-1.5 V_ref
@@ -44,7 +50,8 @@ State:
 Arguments:
     scenario, preset, physics, grid, max_cycles (or its synonym max_episode_steps),
     reward_weights, u_max_frac, max_substep_s ("auto": from the grid's stiffness), backend,
-    network ("auto": the sparse factored network from 10 inverters on),
+    network ("auto": the sparse factored network from 10 inverters on), task ("voltage" or
+    "voltage_frequency"; default: the scenario's, else "voltage"), u_omega_max_rad_s,
     render_mode (see :class:`mg_envs.sim.core.MicrogridCore`). Unknown keywords are an error.
 
 Faults (scenarios with a ``faults`` block or fault events, :mod:`mg_envs.scenarios.faults`):
@@ -72,7 +79,7 @@ from mg_envs.envs.faces import (
     RENDER_MODES, agent_action_space, agent_infos, agent_observation_space, check_keywords,
     check_render_mode, state_space,
 )
-from mg_envs.sim.actions import F32, F64, agent_action, check_seed, show_value
+from mg_envs.sim.actions import F32, F64, agent_action, agent_action_pair, check_seed, show_value
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.errors import ActionError, did_you_mean
 from mg_envs.sim.fault_channel import fault_status
@@ -80,6 +87,8 @@ from mg_envs.scenarios.faults import max_reconnections
 from mg_envs.envs.render import ansi_table, rgb_plot
 
 ENV_ID = "mg_envs/Microgrid-v0"
+#: The voltage-and-frequency task's id: the same env with ``task="voltage_frequency"``.
+ENV_ID_VF = "mg_envs/MicrogridVF-v0"
 
 
 class raw_env(ParallelEnv):
@@ -100,11 +109,13 @@ class raw_env(ParallelEnv):
         self.possible_agents = base + [name for lives in self._lives for name in lives[1:]]
         self.agents: list[str] = []
         self._index = {a: i for i, lives in enumerate(self._lives) for a in lives}
-        self._obs_space = agent_observation_space()
-        self._act_space = agent_action_space()
-        self.state_space = state_space(self.core.n_inv)
+        self._obs_space = agent_observation_space(self.core)
+        self._act_space = agent_action_space(self.core)
+        self.state_space = state_space(self.core.n_inv, self.core)
         self._last_events: list[str] = []
-        self._actions = np.zeros((1, self.core.n_inv))
+        self._actions = np.zeros((1, self.core.n_inv, 2) if self.core.vf else (1, self.core.n_inv))
+        self._take = agent_action_pair if self.core.vf else agent_action
+        self._one = None if self.core.vf else (1,)  # the shape of the voltage task's fast path
         self._history: list[tuple[float, np.ndarray]] = []
         self.obs_spec = self.core.obs_spec
 
@@ -156,7 +167,7 @@ class raw_env(ParallelEnv):
 
     def step(self, actions):
         if self.core.needs_reset[0] or not self.agents:
-            raise ResetNeeded("mg_envs/Microgrid-v0: call reset() before step() (the episode has ended or not started)")
+            raise ResetNeeded(f"{ENV_ID_VF if self.core.vf else ENV_ID}: call reset() before step() (the episode has ended or not started)")
         if not isinstance(actions, dict):
             raise ActionError(f"expected a dict {{agent: action}} for {self.agents}, got {type(actions).__name__}")
         if self.core.faults is not None:
@@ -173,10 +184,10 @@ class raw_env(ParallelEnv):
             except KeyError:
                 raise ActionError(f"missing action for agent {agent!r}; expected one action for each of "
                                   f"{self.agents}") from None
-            if type(a) is np.ndarray and a.shape == (1,) and (a.dtype is F32 or a.dtype is F64):
+            if type(a) is np.ndarray and a.shape == self._one and (a.dtype is F32 or a.dtype is F64):
                 buf[0, i] = a[0]  # the common case; the core refuses a non-finite value
             else:
-                buf[0, i] = agent_action(a, agent)  # refuses "0.5", True, complex, objects by name
+                buf[0, i] = self._take(a, agent)  # refuses "0.5", True, complex, objects by name
         rew, term, trunc, events, clipped = self.core.step(buf)
         obs = self._observe()
         t, tr = bool(term[0]), bool(trunc[0])
@@ -204,7 +215,7 @@ class raw_env(ParallelEnv):
             if agent not in live:
                 raise ActionError(f"action for agent {agent!r}, which is not live{did_you_mean(str(agent), self.agents)}; "
                                   f"live agents are {self.agents}")
-            buf[0, self._index[agent]] = agent_action(a, agent)
+            buf[0, self._index[agent]] = self._take(a, agent)
         for agent in self.agents:
             if agent not in actions:
                 raise ActionError(f"missing action for agent {agent!r}; expected one action for each of {self.agents}")
@@ -251,7 +262,7 @@ class raw_env(ParallelEnv):
         return text
 
     def state(self) -> np.ndarray:
-        """Global state: every agent's observation, concatenated, (9 N,) float32 in ``state_space``."""
+        """Global state: every agent's observation, concatenated, (9 N,) ((13 N,) V+f) float32 in ``state_space``."""
         return self.core.observations()[0].reshape(-1)
 
     # the text behind the infos' flags (kept out of the infos so that every library can batch them)
@@ -273,8 +284,18 @@ class raw_env(ParallelEnv):
 
 
 def parallel_env(**kwargs) -> raw_env:
-    """The PettingZoo ParallelEnv."""
+    """The PettingZoo ParallelEnv; ``task="voltage_frequency"`` gives the V+f task."""
     return raw_env(**kwargs)
+
+
+def parallel_env_vf(**kwargs) -> raw_env:
+    """The PettingZoo ParallelEnv of the voltage-and-frequency task (``mg_envs/MicrogridVF-v0``)."""
+    return raw_env(**{"task": "voltage_frequency", **kwargs})
+
+
+def env_vf(**kwargs):
+    """The AEC form of :func:`parallel_env_vf`."""
+    return env(**{"task": "voltage_frequency", **kwargs})
 
 
 class CheckedAecWrapper(parallel_to_aec_wrapper):
@@ -299,7 +320,7 @@ class CheckedAecWrapper(parallel_to_aec_wrapper):
                 raise ActionError(f"action for agent {agent!r} is {show_value(action)}, but the agent is {ended}; "
                                   "expected None (a terminated or truncated agent steps with None)")
         else:
-            agent_action(action, agent)
+            (agent_action_pair if self.env.core.vf else agent_action)(action, agent)
         super().step(action)
 
 

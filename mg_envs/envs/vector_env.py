@@ -7,6 +7,10 @@ seeds row r with ``s + r``, so row r of the vector env follows exactly the traje
 env reset with seed ``s + r``. ``reset(options={"reset_mask": mask})`` resets only the rows where
 the bool (num_envs,) ``mask`` is True, as Gymnasium's sync vector env (see :meth:`reset`).
 
+The voltage-and-frequency task (``task="voltage_frequency"``, ``mg_envs/MicrogridVF-v0``) takes
+(num_envs, 2 N) actions, (a_V, a_omega) interleaved per inverter, and adds ``u_omega`` (rad/s) to
+the infos.
+
 Infos, on every reset and step: ``v`` (V), ``p`` (W), ``q`` (var), ``omega`` (rad/s), ``u`` (V),
 ``clipped`` (bool), ``clip_count`` (int) as (num_envs, N) arrays; ``t`` (s), ``event_fired``,
 ``failed`` (bool) and ``n_dropped_buses`` (int) as (num_envs,) arrays. The text lives in
@@ -21,7 +25,7 @@ from gymnasium.error import ResetNeeded
 from gymnasium.vector import VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from mg_envs.envs.faces import check_keywords, check_render_mode
+from mg_envs.envs.faces import check_keywords, check_render_mode, joint_names, obs_dim
 from mg_envs.sim.actions import check_seed, joint_actions
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.sim.fault_channel import fault_status
@@ -50,8 +54,9 @@ class MicrogridVectorEnv(VectorEnv):
         self.core = MicrogridCore(num_envs, **kwargs)
         n = self.core.n_inv
         self.num_envs = self.core.n_envs
-        self.single_observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (n * OBS_DIM,), np.float32)
-        self.single_action_space = spaces.Box(-1.0, 1.0, (n,), np.float32)
+        self.single_observation_space = spaces.Box(-OBS_CLIP, OBS_CLIP, (n * obs_dim(self.core),), np.float32)
+        self.single_action_space = spaces.Box(-1.0, 1.0, (n * (2 if self.core.vf else 1),), np.float32)
+        self._names = joint_names(self.core)
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self.agents = self.core.agents
@@ -67,12 +72,15 @@ class MicrogridVectorEnv(VectorEnv):
         self._events = {r: list(labels) for r, labels in events.items() if labels}
         fired = np.zeros(self.num_envs, dtype=bool)
         fired[list(self._events)] = True
-        return {
+        info = {
             "v": c.v.copy(), "p": c.p.copy(), "q": c.q.copy(), "omega": c.omega.copy(), "u": c.u.copy(),
             "t": c.steps * c.dt, "clipped": clipped.copy(), "clip_count": c.clip_total.copy(),
             "event_fired": fired, "failed": np.array([f is not None for f in c.failure], dtype=bool),
             "n_dropped_buses": np.array([len(d) for d in c.dropped], dtype=np.int64),
         }
+        if c.vf:
+            info["u_omega"] = c.u_omega.copy()
+        return info
 
     # the text behind the infos' flags, one entry per row
     def last_events(self) -> tuple[list[str], ...]:
@@ -152,10 +160,12 @@ class MicrogridVectorEnv(VectorEnv):
         if not self._started:
             raise ResetNeeded("mg_envs/Microgrid-v0 (vector): call reset() before step()")
         # real numbers of the right shape; NaN/inf is refused by the core (but ignored in autoreset rows)
-        a = joint_actions(actions, self.agents, (self.num_envs, self.core.n_inv), check_finite=False)
+        a = joint_actions(actions, self._names, (self.num_envs, len(self._names)), check_finite=False)
         autoreset = self.core.needs_reset.copy()
         if autoreset.any():
             a = np.where(autoreset[:, None], 0.0, a)  # ignored rows: keep a NaN there from raising
+        if self.core.vf:  # (a_V, a_omega) interleaved per inverter
+            a = a.reshape(self.num_envs, self.core.n_inv, 2)
         rew, term, trunc, events, clipped = self.core.step(a)
         reward = rew.sum(axis=1)
         rows = np.flatnonzero(autoreset)

@@ -10,7 +10,7 @@ Kron-reduced onto the inverters. Nothing here depends on the scenario's events.
 from __future__ import annotations
 
 from collections.abc import Mapping
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from types import MappingProxyType
 from typing import Any
 
@@ -67,6 +67,9 @@ class PolicyContext:
             settings such as ``horizon``, ``q_weight``, ``v_min_v``); empty when it has none.
         preset_name: ``"paper"``, ``"stressed"`` or a custom preset's name.
         model: the :class:`NominalModel`, or None (given only to policies that ask for it).
+        task: ``"voltage"``, or ``"voltage_frequency"`` (actions (a_V, a_omega) per agent; the
+            observation has the fields of :data:`mg_envs.sim.vf_task.VF_FIELDS` appended).
+        u_omega_max_rad_s: the V+f task's frequency-input scale (rad/s); None in the voltage task.
     """
 
     agents: tuple[str, ...]
@@ -78,6 +81,8 @@ class PolicyContext:
     preset_name: str
     controller: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     model: NominalModel | None = None
+    task: str = "voltage"
+    u_omega_max_rad_s: float | None = None
 
     @property
     def n_agents(self) -> int:
@@ -125,7 +130,9 @@ def make_context(env, with_model: bool = False) -> PolicyContext:
     return PolicyContext(
         agents=tuple(core.agents), control_period_s=float(core.dt), u_max_v=read_only(core.u_max),
         v_ref_v=read_only(core.v_ref), adjacency=read_only(core.adjacency[0]),
-        obs_spec=ObservationSpec(read_only(core.obs_spec.v_ref_v), read_only(core.obs_spec.u_max_v), core.n_inv),
+        obs_spec=replace(core.obs_spec, v_ref_v=read_only(core.obs_spec.v_ref_v),
+                         u_max_v=read_only(core.obs_spec.u_max_v)),
         preset_name=core.preset.name, controller=_frozen(core.scenario.controller or {}),
         model=nominal_model(env) if with_model else None,
+        task=core.task, u_omega_max_rad_s=core.u_omega_max if core.vf else None,
     )

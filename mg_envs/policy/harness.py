@@ -129,14 +129,15 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
     stepper = PolicyStepper(policy, len(agents), PlanChannel(core, 0))
     names = getattr(env, "live_names", lambda: list(agents))
     n_steps = core.max_cycles
-    rows = {k: [] for k in ("v", "p", "q", "omega", "u", "lv")}
+    signals = ("v", "p", "q", "omega", "u") + (("u_omega",) if core.vf else ())
+    rows = {k: [] for k in signals + ("lv",)}
     t_s, actions_log, rewards_log, events, solver_t, cycle_t, fleet_t = [], [], [], [], [], [], []
     per_inverter = isinstance(policy, DistributedPolicy)
     no_times = np.full(len(agents), np.nan)
 
     def record(obs, infos):
         t_s.append(core.time_s(0))
-        for key in ("v", "p", "q", "omega", "u"):
+        for key in signals:
             rows[key].append(getattr(core, key)[0].tolist())
         rows["lv"].append(core.consensus_error()[0].tolist())  # (L V)_i in float64, not the clipped float32 obs
         # events fire at the start of the step that just ended: at (steps - 1) T_s, or 0 at reset
@@ -189,5 +190,6 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         events=events, failure=failure, weights=core.weights,
         solver_time_s=np.array(solver_t).reshape(-1, len(agents)),
         cycle_time_s=np.array(cycle_t).reshape(-1, len(agents)),
-        act_time_fleet_s=np.array(fleet_t, dtype=float),
+        act_time_fleet_s=np.array(fleet_t, dtype=float), task=core.task,
+        m_rad_s_per_w=core.params.m_rad_s_per_w.copy() if core.vf else None,
     )

@@ -119,7 +119,8 @@ class DistributedPolicy:
         n = len(self.agents)
         self.last_cycle_time_s = np.zeros(n)
         self.last_solver_time_s = np.full(n, np.nan)
-        self._out = np.zeros(n)
+        # one action per inverter; two, (a_V, a_omega), in the voltage-and-frequency task
+        self._out = np.zeros((n, 2)) if getattr(context, "task", "voltage") == "voltage_frequency" else np.zeros(n)
         self._off = [False] * n
 
     def set_endpoints(self, endpoints) -> None:
@@ -142,6 +143,8 @@ class DistributedPolicy:
         for i, ctrl in enumerate(self.locals):
             self.last_solver_time_s[i] = getattr(ctrl, "last_solver_time_s", np.nan)
         out = self._out
+        if out.ndim == 2:
+            return {agent: out[i].astype(np.float32) for i, agent in enumerate(self.agents)}
         return {agent: np.array([out[i]], dtype=np.float32) for i, agent in enumerate(self.agents)}
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:

@@ -11,7 +11,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mg_envs.policy.metrics import compute_metrics
+from mg_envs.policy.metrics import compute_metrics, compute_vf_metrics
 from mg_envs.sim.reward import RewardWeights
 
 
@@ -57,6 +57,22 @@ class Trajectory:
     cycle_time_s: np.ndarray | None = None
     act_time_fleet_s: np.ndarray | None = None
     weights: RewardWeights = field(default_factory=RewardWeights)
+    #: the voltage-and-frequency task: ``"voltage_frequency"``, the frequency input u_omega (T + 1,
+    #: n_inv) (rad/s) and the frequency droop gains m (n_inv,) (rad/s per W); None in the voltage task
+    task: str = "voltage"
+    u_omega: np.ndarray | None = None
+    m_rad_s_per_w: np.ndarray | None = None
+
+    def vf_metrics(self) -> dict:
+        """:func:`mg_envs.policy.metrics.compute_vf_metrics` over steps 1..T (the V+f task's metrics)."""
+        if self.u_omega is None:
+            raise ValueError(f"vf_metrics: this trajectory is of task {self.task!r}; the V+f metrics need a "
+                             "rollout of task='voltage_frequency'")
+        return compute_vf_metrics(
+            self.t_s[1:], self.v[1:], self.p[1:], self.q[1:], self.omega[1:], self.u[1:], self.u_omega[1:],
+            self.v_ref_v, self.m_rad_s_per_w, self.n_v_per_var, self.event_times_s,
+            dt_s=float(self.t_s[1] - self.t_s[0]) if len(self.t_s) > 1 else None,
+        )
 
     @property
     def event_times_s(self) -> list[float]:

@@ -54,6 +54,32 @@ def agent_action(value: Any, agent: str) -> float:
     return x
 
 
+def agent_action_pair(value: Any, agent: str) -> np.ndarray:
+    """The action (a_V, a_omega) of one agent of the voltage-and-frequency task as float64 (2,).
+
+    Raises :class:`ActionError` naming the agent for anything but two real numbers (shape (2,)):
+    strings, booleans, objects, a wrong shape; non-finite entries are refused by the core.
+    """
+    if type(value) is np.ndarray and value.shape == (2,) and (value.dtype is F32 or value.dtype is F64):
+        return value.astype(np.float64)
+    if isinstance(value, NOT_REAL) or is_real_scalar(value):
+        raise ActionError(f"action for agent {agent!r} is {show_value(value)} ({_kind_name(value)}); expected two "
+                          "finite numbers (a_V, a_omega) in [-1, 1], shape (2,)")
+    arr = value if isinstance(value, np.ndarray) else _as_array(value, agent)
+    if arr.shape != (2,):
+        raise ActionError(f"action for agent {agent!r} has shape {arr.shape}; expected shape (2,) (a_V, a_omega)")
+    out = np.empty(2)
+    for k in range(2):
+        x = arr[k]
+        if isinstance(x, np.ndarray) and x.ndim == 0 and x.dtype.kind in REAL_KINDS:
+            x = x[()]
+        if not is_real_scalar(x):
+            raise ActionError(f"action for agent {agent!r}, component {('a_V', 'a_omega')[k]}, is {show_value(x)} "
+                              f"({_kind_name(x)}); {EXPECTED}")
+        out[k] = as_float(x, f"agent {agent!r}")
+    return out
+
+
 #: numpy scalars that count as integers (``np.timedelta64`` subclasses ``np.signedinteger``) or
 #: as numbers but are not real numbers
 NOT_REAL = (bool, np.bool_, np.timedelta64, np.datetime64)

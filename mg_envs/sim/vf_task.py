@@ -44,6 +44,7 @@ The task names and :class:`VfWeights` are scenario data (:mod:`mg_envs.scenarios
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 
 import numpy as np
 
@@ -81,6 +82,10 @@ class VfObservationSpec(ObservationSpec):
     def fields(self) -> tuple[str, ...]:
         return OBS_FIELDS + VF_FIELDS
 
+    @cached_property
+    def _voltage_spec(self) -> ObservationSpec:
+        return ObservationSpec(self.v_ref_v, self.u_max_v, self.n_inverters)
+
     def scales(self) -> np.ndarray:
         base = super().scales()
         extra = np.empty((base.shape[0], len(VF_FIELDS)))
@@ -95,7 +100,7 @@ class VfObservationSpec(ObservationSpec):
         if obs.shape[-1] != VF_OBS_DIM:
             raise ValueError(f"expected observations with last dimension {VF_OBS_DIM} (the voltage-and-frequency "
                              f"task) but found shape {obs.shape}")
-        out = super().decode(obs[..., :OBS_DIM], agent_index)
+        out = self._voltage_spec.decode(obs[..., :OBS_DIM], agent_index)
         scales = self.scales()[:, OBS_DIM:]
         if agent_index is not None:
             scales = scales[agent_index]
