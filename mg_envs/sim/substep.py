@@ -215,6 +215,8 @@ def probe_voltages(core, n_sub: int, steps: int) -> np.ndarray:
                        max_cycles=steps, max_substep_s=core.dt / n_sub, backend=core.backend, network=core.network)
     probe.reset_row(0, seed=0)
     actions = np.random.default_rng(0).uniform(-1.0, 1.0, (steps, 1, core.n_inv))
+    if probe.vf:  # a scenario of the V+f task: the same probe, the frequency input held at zero
+        actions = np.stack([actions, np.zeros_like(actions)], axis=-1)
     out = np.empty((steps, core.n_inv))
     for k in range(steps):
         probe.step(actions[k])
