@@ -139,6 +139,16 @@ class DistributedPolicy:
         if self.endpoints:
             self.endpoints[i].outbox = ctrl.plan()
 
+    def _put(self, i: int, value) -> None:
+        """Store inverter i's action. In the voltage-and-frequency task a controller of the voltage
+        task (one number) sets a_V and leaves a_omega at 0: the frequency is left to the droop."""
+        out = self._out
+        if out.ndim == 2 and np.ndim(value) == 0:
+            out[i, 0] = value
+            out[i, 1] = 0.0
+        else:
+            out[i] = value
+
     def _actions(self) -> dict[str, np.ndarray]:
         for i, ctrl in enumerate(self.locals):
             self.last_solver_time_s[i] = getattr(ctrl, "last_solver_time_s", np.nan)
@@ -162,7 +172,7 @@ class DistributedPolicy:
                 continue
             ctrl = self.locals[i]
             t0 = perf_counter()
-            out[i] = ctrl.act(observations[agent])
+            self._put(i, ctrl.act(observations[agent]))
             if exchange:
                 self._send(i, ctrl)
             self.last_cycle_time_s[i] = perf_counter() - t0
@@ -179,7 +189,7 @@ class DistributedPolicy:
                 continue
             inbox = self.endpoints[i].inbox
             t0 = perf_counter()
-            out[i] = ctrl.refine([inbox[j] for j in sorted(inbox)])
+            self._put(i, ctrl.refine([inbox[j] for j in sorted(inbox)]))
             if not last:
                 self._send(i, ctrl)
             self.last_cycle_time_s[i] += perf_counter() - t0
