@@ -8,15 +8,19 @@ inverter i's droop is ``tau omega_dot = -omega - m (P - P_ref) + u_omega`` and
 
 Frequency (the paper's DAPI): u_omega,i = Omega_i, the secondary variable, integrated as
 
-    k_i Omega_dot_i = -omega_i - sum_j a_ij (Omega_i - Omega_j)
+    k_i Omega_dot_i = -omega_i - c sum_j a_ij (Omega_i - Omega_j)
 
-with the neighbours' Omega_j received over the communication graph. Summed over i the coupling
+with the neighbours' Omega_j received over the communication graph and Metropolis weights
+a_ij = 1 / (1 + max(d_i, d_j)) (d the degrees; symmetric, as the paper's analysis assumes, and
+the weighted Laplacian's eigenvalues lie in [0, 2] on every graph, so the discrete integration stays
+stable whatever graph a communication change brings: with unit weights the star graph of
+``comm_change`` on a 13-inverter grid, lambda_max = 13, made it oscillate). Summed over i the coupling
 cancels, so an equilibrium has omega = 0 (frequency restored); then L Omega = 0, every Omega_i
 is the same, and the droop's equilibrium gives m_i (P_i - P_ref,i) = Omega for all i:
 proportional active-power sharing (m_i P_i equal when P_ref,i is proportional to 1 / m_i, as in
 every shipped preset). Each inverter sends its Omega_i as its plan through the message endpoints
-(:mod:`mg_envs.policy.messages`: the env's channel, with its graph, lost links, drops and delays)
-and uses the last value received from each neighbour.
+(:mod:`mg_envs.policy.messages`: the env's channel, with its graph, lost links, drops and delays),
+with its degree for the weights, and uses the last values received from each neighbour.
 
 Voltage (the paper's voltage DAPI, whose gain beta trades regulation against sharing):
 
@@ -29,8 +33,9 @@ the droop puts it; in between, sum_i beta_i (V_i - V_ref,i) = 0 at equilibrium.
 
 Tuning (as the paper does, by time-scale separation from the droop): the aggregate frequency
 mode is tau k s^2 + k s + 1 = 0, critically damped at k = 4 tau = 0.4 s; k = 0.5 s (1 / k = 2 1/s)
-leaves it slightly overdamped, a restoration within about 2 s, and keeps the discrete
-integration (T_s = 0.1 s) stable while T_s sum_j a_ij / k < 1. The voltage loop uses
+leaves it slightly overdamped and restores the frequency within a few seconds; the coupling
+c = 3 (``COUPLING``) makes the averaging as fast as the discrete integration allows with margin
+(T_s c lambda_max / k <= 1.2 < 2). The voltage loop uses
 1 / kappa = 0.5 1/s and beta = 4, the consensus baseline's gains (k_v = 2, k_q = 0.5,
 :mod:`baselines.consensus`). Both integrators saturate at the input scale (anti-windup).
 """
@@ -43,6 +48,8 @@ from mg_envs.policy import DistributedPolicy, PolicyContext
 
 #: 1 / k_i (1/s): the frequency integrator's rate
 OMEGA_RATE = 2.0
+#: c, the gain of the averaging term on the Metropolis-weighted graph
+COUPLING = 3.0
 #: 1 / kappa_i (1/s) and beta_i of the voltage loop
 VOLTAGE_RATE = 0.5
 BETA = 4.0
@@ -75,7 +82,8 @@ class DapiController:
         self.uw_max = float(context.u_omega_max_rad_s)
         self.omega_sec = 0.0  # Omega_i (rad/s)
         self.e = 0.0  # e_i = u_V,i (V)
-        self.held: list[float] = []  # the neighbours' Omega_j last received
+        self.held: list[tuple[float, float]] = []  # the neighbours' (Omega_j, d_j) last received
+        self.degree = 0.0
         self.n_failures = 0
 
     def _action(self) -> np.ndarray:
@@ -85,8 +93,9 @@ class DapiController:
         phys = self.spec.decode(observation, self.index)
         omega = float(phys["omega_dev"])
         dv = float(phys["v"] - self.spec.v_ref_v[self.index])
-        coupling = sum(self.omega_sec - w for w in self.held)
-        d_omega = -omega - coupling
+        self.degree = d = float(phys["degree"])
+        coupling = sum((self.omega_sec - w) / (1.0 + max(d, dj)) for w, dj in self.held)
+        d_omega = -omega - COUPLING * coupling
         d_e = -self.beta * dv - float(phys["q_share_err"])
         if not (np.isfinite(d_omega) and np.isfinite(d_e)):  # hold both inputs, count it
             self.n_failures += 1
@@ -96,12 +105,12 @@ class DapiController:
         return self._action()
 
     def plan(self) -> np.ndarray:
-        """What this inverter sends its neighbours: its secondary variable Omega_i (rad/s)."""
-        return np.array([self.omega_sec])
+        """What this inverter sends its neighbours: its secondary variable Omega_i (rad/s) and its degree."""
+        return np.array([self.omega_sec, self.degree])
 
     def refine(self, neighbour_plans) -> np.ndarray:
-        """Keep the neighbours' Omega_j that arrived (used at the next step); the action stands."""
-        self.held = [float(p[0]) for p in neighbour_plans]
+        """Keep the neighbours' (Omega_j, d_j) that arrived (used at the next step); the action stands."""
+        self.held = [(float(p[0]), float(p[1])) for p in neighbour_plans]
         return self._action()
 
 

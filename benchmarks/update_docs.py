@@ -16,7 +16,7 @@ whole by ``mg-eval reproduce``; the controller-timing block is appended to it wh
 ``reproduce`` has removed it. The blocks' writers live beside their benchmarks
 (``envs_docs.py``, ``baselines_docs.py``, ``bench_dmpc.py``, ``bench_policies.py``,
 ``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``bench_marl.py``, ``agents_results.py``,
-``bench_scale.py``, ``bench_training.py``, ``bench_imitation.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
+``bench_scale.py``, ``bench_training.py``, ``bench_imitation.py``, ``bench_vf.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
 and the registry. Figures (PNG) are drawn by the benchmark scripts, not here.
 """
 
@@ -54,6 +54,7 @@ SOURCES = {
     "ci": "benchmarks/results_ci.json", "first_call": "benchmarks/results_first_call.json",
     "marl": "benchmarks/results_marl.json",
     "imitation": "benchmarks/results_imitation.json",
+    "vf": "benchmarks/results_vf.json",
 }
 
 
@@ -305,6 +306,18 @@ def _imitation(res: dict) -> list[str]:
     return bench_imitation.markdown(res)
 
 
+def _vf(res: dict) -> list[str]:
+    from benchmarks import bench_vf
+
+    return bench_vf.markdown(res)
+
+
+def _vf_tradeoff(res: dict) -> list[str]:
+    from benchmarks import bench_vf
+
+    return bench_vf.tradeoff_markdown(res)
+
+
 ENVS_KEYS, BASELINES_KEYS = envs_docs.BLOCKS, baselines_docs.BLOCKS
 MODEL_KEYS = ("model-dense-cost", "model-dense-or-sparse")
 
@@ -330,6 +343,8 @@ BLOCKS: tuple[Block, ...] = (
     Block("docs/scale-out.md", "sb3-training", ("training",), _sb3_training),
     Block("docs/marl.md", "marl-throughput", ("marl", "training"), _marl),
     *(Block("docs/model.md", k, ("scale",), _model(k)) for k in MODEL_KEYS),
+    Block("docs/voltage-frequency.md", "vf-results", ("vf",), _vf),
+    Block("docs/voltage-frequency.md", "vf-tradeoff", ("vf",), _vf_tradeoff),
 )
 
 
