@@ -47,7 +47,7 @@ def check_render_mode(render_mode) -> None:
 
 
 def obs_dim(core: MicrogridCore | None = None) -> int:
-    """Length of one agent's observation: OBS_DIM (9), or VF_OBS_DIM (13) in the V+f task."""
+    """Length of one agent's observation: OBS_DIM, or VF_OBS_DIM (OBS_DIM + 4) in the V+f task."""
     return VF_OBS_DIM if core is not None and core.vf else OBS_DIM
 
 
@@ -65,7 +65,8 @@ def agent_action_space(core: MicrogridCore | None = None) -> spaces.Box:
 
 
 def state_space(n_inv: int, core: MicrogridCore | None = None) -> spaces.Box:
-    """The space of ``state()``: every agent's observation, concatenated, (9 N,) float32 ((13 N,) V+f)."""
+    """The space of ``state()``: every agent's observation, concatenated, (OBS_DIM N,) float32
+    ((VF_OBS_DIM N,) in the V+f task)."""
     return spaces.Box(-OBS_CLIP, OBS_CLIP, (n_inv * obs_dim(core),), np.float32)
 
 
@@ -78,13 +79,21 @@ def joint_names(core: MicrogridCore) -> tuple[str, ...]:
 
 
 #: Per-agent info keys and their types (the same on every reset and step, so RL libraries can
-#: stack them): the physical signals of the inverter (float, SI units), the clipping flags and
+#: stack them): the physical signals of the inverter (float, SI units), the clipping flags,
 #: three flags/counts whose text lives in the env's ``last_events()``, ``failure_reason()`` and
-#: ``dropped_buses()``.
+#: ``dropped_buses()``, and ``alive`` (False while the inverter is tripped).
 INFO_KEYS = {"v": float, "p": float, "q": float, "omega": float, "u": float, "t": float,
-             "clipped": bool, "clip_count": int, "event_fired": bool, "failed": bool, "n_dropped_buses": int}
+             "clipped": bool, "clip_count": int, "event_fired": bool, "failed": bool, "n_dropped_buses": int,
+             "alive": bool}
 #: The V+f task's info keys: INFO_KEYS plus ``u_omega`` (rad/s), the frequency input applied.
 VF_INFO_KEYS = {**INFO_KEYS, "u_omega": float}
+
+
+def alive_rows(core: MicrogridCore) -> np.ndarray:
+    """(n_envs, n_inv) bool: True where the inverter is connected (all True without faults)."""
+    if core.faults is None:
+        return np.ones((core.n_envs, core.n_inv), dtype=bool)
+    return ~core.faults.tripped
 
 
 def agent_infos(core: MicrogridCore, r: int, events, clipped) -> list[dict]:
@@ -100,9 +109,11 @@ def agent_infos(core: MicrogridCore, r: int, events, clipped) -> list[dict]:
     fired = bool(events)
     failed = core.failure[r] is not None
     n_dropped = len(core.dropped[r])
+    alive = [True] * core.n_inv if core.faults is None else (~core.faults.tripped[r]).tolist()
     out = [
         {"v": v[i], "p": p[i], "q": q[i], "omega": om[i], "u": u[i], "t": t, "clipped": flags[i],
-         "clip_count": counts[i], "event_fired": fired, "failed": failed, "n_dropped_buses": n_dropped}
+         "clip_count": counts[i], "event_fired": fired, "failed": failed, "n_dropped_buses": n_dropped,
+         "alive": alive[i]}
         for i in range(core.n_inv)
     ]
     if core.vf:
@@ -113,7 +124,7 @@ def agent_infos(core: MicrogridCore, r: int, events, clipped) -> list[dict]:
 
 def row_info(core: MicrogridCore, r: int, events, clipped) -> dict:
     """The physical signals of row ``r`` as arrays over inverters (Gymnasium face): the keys of
-    :data:`INFO_KEYS`, ``v`` ... ``u``, ``clipped`` and ``clip_count`` as (n_inv,) arrays."""
+    :data:`INFO_KEYS`, ``v`` ... ``u``, ``clipped``, ``clip_count`` and ``alive`` as (n_inv,) arrays."""
     info = {
         "v": core.v[r].copy(),
         "p": core.p[r].copy(),
@@ -126,6 +137,7 @@ def row_info(core: MicrogridCore, r: int, events, clipped) -> dict:
         "event_fired": bool(events),
         "failed": core.failure[r] is not None,
         "n_dropped_buses": len(core.dropped[r]),
+        "alive": alive_rows(core)[r].copy(),
     }
     if core.vf:
         info["u_omega"] = core.u_omega[r].copy()
