@@ -6,7 +6,7 @@ Description:
 Action space:
     ``Box(-1, 1, (N,), float32)``: one normalised secondary input per inverter (u = u_max * a).
     ``mg_envs/MicrogridVF-v0`` (``task="voltage_frequency"``): ``Box(-1, 1, (2 N,), float32)``,
-    (a_V, a_omega) of inverter 1, then of inverter 2, ...; observation ``(13 N,)``; ``u_omega``
+    (a_V, a_omega) of inverter 1, then of inverter 2, ...; observation ``(14 N,)``; ``u_omega``
     (rad/s) in the infos.
 
 Observation space:

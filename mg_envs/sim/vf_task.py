@@ -22,7 +22,7 @@ Observation per agent: the voltage task's fields (:mod:`mg_envs.sim.observation`
 | D + 2  | omega_nbr_dev  | mean omega of the communication neighbours            | rad/s | 0.1 rad/s      |
 | D + 3  | p_share_err    | (L (m P))_i = sum_j a_ij (m_i P_i - m_j P_j)          | rad/s | 0.1 rad/s      |
 
-D = 9, the voltage task's length. The reactive-power sharing error against the neighbours,
+D = OBS_DIM, the voltage task's length (10: its last field is ``alive``). The reactive-power sharing error against the neighbours,
 (L (n Q))_i, is the voltage task's ``q_share_err``. An inverter without neighbours sees its own
 frequency as the neighbour mean. Proportional active-power sharing means m_i P_i equal for all
 i; the shipped presets set P_ref,i proportional to 1 / m_i, so it is the same as m_i (P_i - P_ref,i)
