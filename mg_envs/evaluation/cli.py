@@ -74,6 +74,7 @@ from mg_envs.evaluation.arguments import (
     PRESET_NAMES, grid_argument, horizon_argument, positive_int, seed_argument, validate_presets, validate_scenarios,
 )
 from mg_envs.evaluation.metrics import METRIC_UNITS, format_table
+from mg_envs.scenarios.task import TASKS
 from mg_envs.evaluation.output import (
     EvaluationError, UsageError, ensure_writable_dir, mean_metrics, one_line, parquet_writer, write_json,
 )
@@ -121,7 +122,7 @@ def _prepare(args, policies: Sequence[str], log) -> tuple[list[PolicySource], li
         ignored = [s.label for s in sources if not s.uses_horizon]
         if ignored:
             log(f"note: --horizon applies to MPC policies only; ignored for {', '.join(ignored)}")
-    runs = [RunSpec(sc, preset, seed, args.physics, args.max_cycles, args.horizon, grid, label)
+    runs = [RunSpec(sc, preset, seed, args.physics, args.max_cycles, args.horizon, grid, label, args.task)
             for sc, label in zip(scenarios, labels) for preset in presets for seed in args.seed]
     args.plots = _can_plot(args.no_plots)
     out = ensure_writable_dir(args.out)
@@ -257,6 +258,9 @@ def _add_common(p: argparse.ArgumentParser) -> None:
     p.add_argument("--seed", nargs="+", type=seed_argument, default=[0], metavar="N", help="reset seeds (default: 0)")
     p.add_argument("--physics", choices=("phasor", "paper"), default="phasor",
                    help="phasor: full droop model (default); paper: the paper's voltage-only model")
+    p.add_argument("--task", choices=TASKS, default=None,
+                   help="the control task: voltage (one input per inverter) or voltage_frequency (a_V and a_omega; "
+                        "the V+f metrics are added); default: the scenario's, else voltage")
     p.add_argument("--out", type=Path, default=Path("results"), metavar="DIR",
                    help="output folder, created if missing (default: results)")
     p.add_argument("--format", choices=("csv", "parquet"), default="csv",

@@ -18,12 +18,18 @@ from mg_envs.policy.metrics import (
     episode_cost, q_sharing_error, settling_times_per_inverter_s, settling_times_s, time_outside_band_s,
     time_outside_box_s, timing_metrics, timing_stats, voltage_max_deviation_pct, voltage_rms_deviation_pct,
 )
+from mg_envs.policy.metrics import (  # the voltage-and-frequency task's
+    VF_METRIC_UNITS, compute_vf_metrics, frequency_deviation_rad_s, frequency_nadir_rad_s,
+    frequency_restoration_times_s, p_sharing_error, vf_episode_cost,
+)
 
 __all__ = [
     "BOX_TOL_V", "METRIC_UNITS", "TIMING_UNITS", "ControlEffort", "compute_metrics", "consensus_error_v",
     "control_effort", "episode_cost", "format_table", "q_sharing_error", "settling_times_per_inverter_s",
     "settling_times_s", "time_outside_band_s", "time_outside_box_s", "timing_metrics", "timing_stats",
-    "voltage_max_deviation_pct", "voltage_rms_deviation_pct",
+    "voltage_max_deviation_pct", "voltage_rms_deviation_pct", "VF_METRIC_UNITS", "compute_vf_metrics",
+    "frequency_deviation_rad_s", "frequency_nadir_rad_s", "frequency_restoration_times_s", "p_sharing_error",
+    "vf_episode_cost",
 ]
 
 
@@ -49,7 +55,8 @@ def format_table(rows: dict[str, dict]) -> str:
     keys = [k for k in METRIC_UNITS if any(k in m for m in rows.values())]
     keys += sorted({k for m in rows.values() for k in m} - set(keys))
     header = ["metric", "unit", *rows]
-    body = [[k, METRIC_UNITS.get(k, ""), *(_cell(k, m[k]) if k in m else "-" for m in rows.values())] for k in keys]
+    units = {**VF_METRIC_UNITS, **METRIC_UNITS}
+    body = [[k, units.get(k, ""), *(_cell(k, m[k]) if k in m else "-" for m in rows.values())] for k in keys]
     widths = [max(len(str(r[c])) for r in [header, *body]) for c in range(len(header))]
     lines = ["  ".join(str(c).ljust(wd) for c, wd in zip(r, widths)).rstrip() for r in [header, *body]]
     lines.insert(1, "  ".join("-" * wd for wd in widths))

@@ -110,12 +110,15 @@ def trajectory_columns(traj) -> tuple[list[str], np.ndarray]:
     """Column names and the (T, n_columns) table of a Trajectory, one row per control step 1..T.
 
     Columns: ``t_s`` (end of step k, s), then per inverter ``v_`` (V), ``p_`` (W), ``q_`` (var),
-    ``omega_`` (rad/s), ``u_`` (V, held during step k), ``action_``, ``reward_`` and ``lv_`` (V).
+    ``omega_`` (rad/s), ``u_`` (V, held during step k), ``action_``, ``reward_`` and ``lv_`` (V);
+    in the voltage-and-frequency task also ``u_omega_`` (rad/s, held during step k).
     """
     n = traj.actions.shape[0]
     blocks = [("v", traj.v[1:n + 1]), ("p", traj.p[1:n + 1]), ("q", traj.q[1:n + 1]),
               ("omega", traj.omega[1:n + 1]), ("u", traj.u[1:n + 1]), ("action", traj.actions),
               ("reward", traj.rewards), ("lv", traj.lv[1:n + 1])]
+    if getattr(traj, "u_omega", None) is not None:  # the voltage-and-frequency task's frequency input
+        blocks.append(("u_omega", traj.u_omega[1:n + 1]))
     names = ["t_s"] + [f"{key}_{agent}" for key, _ in blocks for agent in traj.agents]
     data = np.column_stack([traj.t_s[1:n + 1]] + [arr for _, arr in blocks]) if n else np.zeros((0, len(names)))
     return names, data

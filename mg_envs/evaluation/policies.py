@@ -81,6 +81,8 @@ class RunSpec:
     horizon: int | None = None
     grid: str | None = None
     scenario_label: str | None = None
+    #: the control task (None: the scenario's, else the voltage task; ``mg-eval --task``)
+    task: str | None = None
 
     @property
     def label(self) -> str:

@@ -19,6 +19,7 @@ from typing import Any
 
 from mg_envs import __version__
 from mg_envs.evaluation.metrics import METRIC_UNITS
+from mg_envs.policy.metrics import VF_METRIC_UNITS
 from mg_envs.evaluation.output import (
     EvaluationError, clear_previous_run, json_safe, mean_metrics, one_line, write_json, write_signals,
 )
@@ -33,7 +34,7 @@ def run_record(traj, metrics: dict, *, label: str, spec: str, run: RunSpec, file
     return {
         "policy": label, "policy_spec": spec, "grid": run.grid or "ieee14_paper",
         "scenario": traj.scenario, "scenario_key": run.label, "preset": traj.preset,
-        "physics": traj.physics, "seed": traj.seed, "max_cycles": run.max_cycles,
+        "physics": traj.physics, "task": traj.task, "seed": traj.seed, "max_cycles": run.max_cycles,
         "horizon": run.horizon, "n_steps": int(traj.actions.shape[0]),
         "control_period_s": float(traj.t_s[1] - traj.t_s[0]) if len(traj.t_s) > 1 else None,
         "failure": traj.failure, "events": [{"t_s": t, "label": e} for t, e in traj.events],
@@ -89,8 +90,10 @@ def run_all(sources: list[PolicySource], runs: list[RunSpec], out: Path, *, fmt:
                     policy = first.pop(id(src)) if k == 0 and id(src) in first else src.make(run)
                     traj = rollout(policy, seed=run.seed, progress=progress, scenario=run.scenario,
                                    preset=run.preset, physics=run.physics, max_cycles=run.max_cycles,
-                                   grid=run.grid)
+                                   grid=run.grid, task=run.task)
                     metrics = traj.metrics()
+                    if traj.task == "voltage_frequency":  # the V+f metrics beside (the shared keys agree)
+                        metrics = {**traj.vf_metrics(), **metrics}
                 except EvaluationError:
                     raise
                 except Exception as exc:  # noqa: BLE001 - a policy may fail in any way; say where
@@ -104,7 +107,7 @@ def run_all(sources: list[PolicySource], runs: list[RunSpec], out: Path, *, fmt:
                     files["plot"] = f"{run.stem}.png"
                     plot_trajectory(traj, folder / files["plot"], title=f"{src.label} on {run.key} ({run.physics})")
                 record = run_record(traj, metrics, label=src.label, spec=src.spec, run=run, files=files)
-                write_json(folder / files["metrics"], {**record, "metric_units": METRIC_UNITS})
+                write_json(folder / files["metrics"], {**record, "metric_units": {**VF_METRIC_UNITS, **METRIC_UNITS}})
                 results.append(RunResult(src, run, traj, metrics, record))
                 if bar is not None:
                     bar.update(1)
