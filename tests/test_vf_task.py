@@ -243,3 +243,31 @@ def test_every_shipped_scenario_runs_under_the_vf_task():
         for _ in range(5):
             obs, *_ = env.step({a: np.full(2, 0.1, np.float32) for a in env.agents})
         assert all(o.shape == (VF_OBS_DIM,) and np.all(np.isfinite(o)) for o in obs.values())
+
+
+def test_mg_eval_runs_the_vf_task_and_reports_its_metrics(tmp_path, capsys):
+    from mg_envs.evaluation.cli import main
+
+    out = tmp_path / "res"
+    assert main(["run", "dapi", "--scenario", "load_step", "--task", VF, "--out", str(out), "--quiet",
+                 "--no-plots"]) == 0
+    assert "freq_restoration_time_max_s" in capsys.readouterr().out
+    record = json.loads((out / "dapi" / "load_step_paper_seed0.json").read_text())
+    assert record["task"] == VF and record["metrics"]["freq_restoration_time_max_s"] <= 5.0
+    assert record["metric_units"]["freq_nadir_rad_s"].startswith("rad/s")
+    header = (out / "dapi" / "load_step_paper_seed0.csv").read_text().splitlines()[0].split(",")
+    assert header[-5:] == [f"u_omega_inverter_{i}" for i in range(1, 6)]
+    assert main(["run", "dapi", "--task", "frequency", "--out", str(out)]) == 2
+    assert "invalid choice: 'frequency'" in capsys.readouterr().err
+
+
+def test_the_aec_form_passes_its_check():
+    from pettingzoo.test import api_test
+
+    from mg_envs.envs.pettingzoo_env import env_vf
+
+    aec = env_vf(max_cycles=10)
+    api_test(aec, num_cycles=10)
+    aec.reset(seed=0)
+    with pytest.raises(ActionError, match=r"expected shape \(2,\)"):
+        aec.step(np.zeros(1, np.float32))
