@@ -271,3 +271,30 @@ def test_the_aec_form_passes_its_check():
     aec.reset(seed=0)
     with pytest.raises(ActionError, match=r"expected shape \(2,\)"):
         aec.step(np.zeros(1, np.float32))
+
+
+def test_neighbour_sums_by_lists_equal_those_by_adjacency():
+    from mg_envs.sim.vf_task import neighbour_sums
+
+    rng = np.random.default_rng(0)
+    x = rng.normal(size=(3, 6))
+    a = (rng.random((3, 6, 6)) < 0.4).astype(float)
+    a = np.maximum(a, a.transpose(0, 2, 1)) * (1.0 - np.eye(6))
+    lists = -np.ones((3, 6, int(a.sum(axis=2).max())), dtype=np.int64)
+    for r in range(3):
+        for i in range(6):
+            nb = np.flatnonzero(a[r, i])
+            lists[r, i, :nb.size] = nb
+    np.testing.assert_allclose(neighbour_sums(x, a, lists), np.einsum("bij,bj->bi", a, x), rtol=1e-14)
+
+
+def test_the_vf_fields_on_the_sparse_network_match_the_dense_one():
+    dense = MicrogridCore(2, grid="cigre_mv", task=VF, network="dense")
+    sparse = MicrogridCore(2, grid="cigre_mv", task=VF, network="sparse")
+    act = np.random.default_rng(2).uniform(-1, 1, (2, dense.n_inv, 2))
+    for core in (dense, sparse):
+        core.reset_rows([0, 1], [0, 1])
+        for _ in range(5):
+            core.step(act)
+    np.testing.assert_allclose(sparse.observations()[..., -len(VF_FIELDS):], dense.observations()[..., -len(VF_FIELDS):],
+                               atol=1e-4)

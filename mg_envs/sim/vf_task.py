@@ -114,8 +114,8 @@ def neighbour_sums(x, adjacency, neighbour_lists=None) -> np.ndarray:
     """sum_j a_ij x_j per row and inverter, (n_envs, n_inv): by the adjacency (n_envs, n, n), or by
     neighbour lists (n_envs, n, max_degree) padded with -1 when their last axis is not empty."""
     if neighbour_lists is not None and neighbour_lists.shape[-1] > 0:
-        idx = np.maximum(neighbour_lists, 0)
-        vals = np.take_along_axis(x[:, None, :].repeat(idx.shape[1], axis=1), idx, axis=2)
+        rows = np.arange(x.shape[0])[:, None, None]
+        vals = x[rows, np.maximum(neighbour_lists, 0)]  # (n_envs, n_inv, max_degree): O(edges), not O(n^2)
         return np.where(neighbour_lists >= 0, vals, 0.0).sum(axis=2)
     return np.einsum("bij,bj->bi", adjacency, x)
 
