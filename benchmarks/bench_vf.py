@@ -4,7 +4,7 @@
 Run from the repository root::
 
     OPENBLAS_NUM_THREADS=1 PYTHONPATH=. python benchmarks/bench_vf.py --out benchmarks/results_vf.json
-    PYTHONPATH=. python benchmarks/bench_vf.py --quick --out /tmp/results_vf.json      # a smoke test
+    PYTHONPATH=. python benchmarks/bench_vf.py --quick --no-figures --out /tmp/results_vf.json   # a smoke test
     PYTHONPATH=. python benchmarks/bench_vf.py --docs-from benchmarks/results_vf.json  # the block only
 
 For every shipped grid it rolls out, under ``task="voltage_frequency"``, droop alone, the
@@ -232,6 +232,7 @@ def main(argv=None) -> int:
     parser.add_argument("--out", type=Path, default=ROOT / "benchmarks" / "results_vf.json")
     parser.add_argument("--seeds", type=int, default=20, help="episodes of random_test per controller (default 20)")
     parser.add_argument("--quick", action="store_true", help="one scenario, 3 seeds, 3 gains: a smoke test")
+    parser.add_argument("--no-figures", action="store_true", help="draw no figures (the committed ones stay)")
     parser.add_argument("--docs-from", type=Path, help="print the docs blocks of this results file and exit")
     args = parser.parse_args(argv)
     if args.docs_from:
@@ -239,7 +240,7 @@ def main(argv=None) -> int:
         print("\n".join(markdown(res) + [""] + tradeoff_markdown(res)))
         return 0
     res = run(3 if args.quick else args.seeds, args.quick)
-    res["figures"] = figures(res)
+    res["figures"] = [] if args.no_figures else figures(res)
     args.out.write_text(json.dumps(res, indent=1, allow_nan=True) + "\n")
     log(f"wrote {args.out} and {len(res['figures'])} figures in {res['wall_s']:.0f} s")
     return 0

@@ -248,7 +248,7 @@ def _sharing_error(x: np.ndarray, adjacency) -> tuple[float, float]:
         sq_spread = np.var(x, axis=1) if x.size else np.zeros(0)
     else:
         a = np.asarray(adjacency, dtype=float)
-        if a.shape != (q.shape[1],) * 2:
+        if a.shape != (x.shape[1],) * 2:
             raise ValueError(f"expected adjacency with shape {(x.shape[1],) * 2} but found {a.shape}")
         w = np.triu((a + a.T) / 2.0, k=1)
         if not w.sum() > 0:
