@@ -90,15 +90,19 @@ def run_one(policy, grid, scenario: str, seed: int, max_cycles: int | None = Non
 
 
 def ci95(values) -> dict:
+    """Mean and 95 % half-width (Student's t) over the finite values; ``n`` of ``n_total`` were finite
+    (a restoration time is infinite in an episode that never restores its frequency)."""
+    values = list(values)
     x = np.asarray([v for v in values if math.isfinite(v)], dtype=float)
-    if x.size == 0:
-        return {"mean": math.nan, "half_width": math.nan, "n": 0}
+    out = {"mean": math.nan, "half_width": math.nan, "n": int(x.size), "n_total": len(values)}
     if x.size == 1:
-        return {"mean": float(x[0]), "half_width": math.nan, "n": 1}
-    from scipy.stats import t
+        out["mean"] = float(x[0])
+    elif x.size > 1:
+        from scipy.stats import t
 
-    return {"mean": float(x.mean()), "half_width": float(t.ppf(0.975, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size)),
-            "n": int(x.size)}
+        out["mean"] = float(x.mean())
+        out["half_width"] = float(t.ppf(0.975, x.size - 1) * x.std(ddof=1) / math.sqrt(x.size))
+    return out
 
 
 def run(seeds: int, quick: bool) -> dict:
@@ -184,7 +188,11 @@ def markdown(res: dict) -> list[str]:
     """The ``vf-results`` block of docs/voltage-frequency.md."""
     lines = [f"From `benchmarks/results_vf.json` (`benchmarks/bench_vf.py`, {res['generated']}; {res['nproc']} cores, "
              f"load average {res['load_average_start'][0]:g} at the start, {res['load_average_end'][0]:g} at the end; "
-             "controller times are medians per step of the whole fleet's `act`, on that machine).", ""]
+             "controller times are medians per step of the whole fleet's `act`, on that machine). Restoration: the "
+             "last event's restoration time to within 1e-3 rad/s (∞: not restored by the end); nadir: the lowest "
+             "frequency deviation after an event; the sharing errors and `final max abs(omega)` over the last second; "
+             "`cost` minus the summed V+f reward. The `random_test` rows average the episodes with finite values and "
+             "count those restored.", ""]
     if res.get("quick"):
         lines += ["> **Quick run**: fewer scenarios, seeds and gains; a check that the benchmark runs, not a "
                   "measurement.", ""]
@@ -201,8 +209,9 @@ def markdown(res: dict) -> list[str]:
                              f"{_f(100 * r['p_sharing_err_final_rel'])} | {_f(100 * r['q_sharing_err_final_rel'])} | "
                              f"{_f(r['v_max_dev_pct'])} | {_f(r['cost'])} | {_f(1e3 * r['act_time_median_s'], '.2g')} |")
         for c, r in g["random_test"].items():
+            rt = r["freq_restoration_time_max_s"]
             lines.append(f"| `random_test` ({res['seeds']} seeds, mean ± 95 % CI) | {c} | "
-                         f"{_ci(r['freq_restoration_time_max_s'])} | {_ci(r['freq_nadir_rad_s'])} | "
+                         f"{_ci(rt)} (restored in {rt['n']} of {rt['n_total']}) | {_ci(r['freq_nadir_rad_s'])} | "
                          f"{_ci(r['freq_final_max_dev_rad_s'])} | {_ci(r['p_sharing_err_final_rel'], 100)} | "
                          f"{_ci(r['q_sharing_err_final_rel'], 100)} | {_ci(r['v_max_dev_pct'])} | {_ci(r['cost'])} | — |")
         lines.append("")
