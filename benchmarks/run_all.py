@@ -95,6 +95,8 @@ STEPS = (
          (f"{B}/bench_grid_character.py", "--out", "{tmp}/results_grid_character.json")),
     Step("rk4", (f"{B}/bench_rk4.py", "--out", _r("rk4")),
          (f"{B}/bench_rk4.py", "--quick", "--out", "{tmp}/results_rk4.json")),
+    Step("vf", (f"{B}/bench_vf.py", "--out", _r("vf")),
+         (f"{B}/bench_vf.py", "--quick", "--no-figures", "--out", "{tmp}/results_vf.json")),
     Step("rllib", (f"{B}/bench_rllib.py", "--out", _r("rllib")),
          (f"{B}/bench_rllib.py", "--quick", "--out", "{tmp}/results_rllib.json"), python=RLLIB_PYTHON),
     Step("soak", (f"{B}/bench_soak.py", "--out", _r("soak")),

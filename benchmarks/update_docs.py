@@ -17,7 +17,7 @@ whole by ``mg-eval reproduce``; the controller-timing block is appended to it wh
 (``envs_docs.py``, ``baselines_docs.py``, ``bench_dmpc.py``, ``bench_policies.py``,
 ``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``marl_docs.py``, ``agents_results.py``,
 ``bench_scale.py``, ``training_docs.py``, ``bench_imitation.py``, ``bench_rk4.py``, ``bench_grid_character.py``,
-``grid_agents.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
+``grid_agents.py``, ``bench_vf.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
 and the registry. Figures (PNG) are drawn by the benchmark scripts, not here.
 """
 
@@ -57,6 +57,7 @@ SOURCES = {
     "imitation": "benchmarks/results_imitation.json", "grid_agents": "benchmarks/results_grid_agents.json",
     "rk4": "benchmarks/results_rk4.json",
     "grid_character": "benchmarks/results_grid_character.json",
+    "vf": "benchmarks/results_vf.json",
 }
 
 
@@ -309,6 +310,18 @@ def _imitation(res: dict) -> list[str]:
     return bench_imitation.markdown(res)
 
 
+def _vf(res: dict) -> list[str]:
+    from benchmarks import bench_vf
+
+    return bench_vf.markdown(res)
+
+
+def _vf_tradeoff(res: dict) -> list[str]:
+    from benchmarks import bench_vf
+
+    return bench_vf.tradeoff_markdown(res)
+
+
 ENVS_KEYS, BASELINES_KEYS = envs_docs.BLOCKS, baselines_docs.BLOCKS
 MODEL_KEYS = ("model-dense-cost", "model-dense-or-sparse")
 
@@ -337,6 +350,8 @@ BLOCKS: tuple[Block, ...] = (
     *(Block("docs/model.md", k, ("scale",), _model(k)) for k in MODEL_KEYS),
     Block("docs/model.md", "model-rk4-error", ("rk4",), _rk4),
     Block("docs/model.md", "model-grid-character", ("grid_character",), _grid_character),
+    Block("docs/voltage-frequency.md", "vf-results", ("vf",), _vf),
+    Block("docs/voltage-frequency.md", "vf-tradeoff", ("vf",), _vf_tradeoff),
 )
 
 

@@ -20,6 +20,7 @@ from mg_envs.policy.trajectory import Trajectory
 
 #: the action a rollout gives a tripped inverter (the env ignores it)
 _IGNORED = np.zeros(1, dtype=np.float32)
+_IGNORED_VF = np.zeros(2, dtype=np.float32)  # the voltage-and-frequency task's (a_V, a_omega)
 
 
 class PolicyStepper:
@@ -133,7 +134,8 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
     stepper = PolicyStepper(policy, len(agents), PlanChannel(core, 0))
     names = getattr(env, "live_names", lambda: list(agents))
     n_steps = core.max_cycles
-    rows = {k: [] for k in ("v", "p", "q", "omega", "u", "lv")}
+    signals = ("v", "p", "q", "omega", "u") + (("u_omega",) if core.vf else ())
+    rows = {k: [] for k in signals + ("lv",)}
     loading = [] if core.s_rated is not None else None
     t_s, actions_log, rewards_log, events, solver_t, cycle_t, fleet_t = [], [], [], [], [], [], []
     per_inverter = isinstance(policy, DistributedPolicy)
@@ -141,7 +143,7 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
 
     def record(obs, infos):
         t_s.append(core.time_s(0))
-        for key in ("v", "p", "q", "omega", "u"):
+        for key in signals:
             rows[key].append(getattr(core, key)[0].tolist())
         rows["lv"].append(core.consensus_error()[0].tolist())  # (L V)_i in float64, not the clipped float32 obs
         if loading is not None:
@@ -171,8 +173,9 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         current, live = names(), set(env.agents)
         # a tripped inverter's action is ignored by the env: it gets a zero, never a policy's NaN
         off = core.faults.tripped[0] if core.faults is not None else np.zeros(len(agents), dtype=bool)
+        ignored = _IGNORED_VF if core.vf else _IGNORED
         obs, rew, term, trunc, infos = env.step(
-            {name: (_IGNORED if off[i] else act[a]) for i, (name, a) in enumerate(zip(current, agents))
+            {name: (ignored if off[i] else act[a]) for i, (name, a) in enumerate(zip(current, agents))
              if name in live})
         # the message layer's notification: read from the links in force now, never the schedule
         if callable(notify) and not np.array_equal(core.adjacency[0], graph):
@@ -199,6 +202,7 @@ def rollout(policy: Policy, env=None, *, seed: int | None = 0, progress: bool = 
         events=events, failure=failure, weights=core.weights,
         solver_time_s=np.array(solver_t).reshape(-1, len(agents)),
         cycle_time_s=np.array(cycle_t).reshape(-1, len(agents)),
-        act_time_fleet_s=np.array(fleet_t, dtype=float),
+        act_time_fleet_s=np.array(fleet_t, dtype=float), task=core.task,
+        m_rad_s_per_w=core.params.m_rad_s_per_w.copy() if core.vf else None,
         loading=None if loading is None else np.array(loading, dtype=float),
     )

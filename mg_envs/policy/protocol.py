@@ -119,7 +119,8 @@ class DistributedPolicy:
         n = len(self.agents)
         self.last_cycle_time_s = np.zeros(n)
         self.last_solver_time_s = np.full(n, np.nan)
-        self._out = np.zeros(n)
+        # one action per inverter; two, (a_V, a_omega), in the voltage-and-frequency task
+        self._out = np.zeros((n, 2)) if getattr(context, "task", "voltage") == "voltage_frequency" else np.zeros(n)
         self._off = [False] * n
 
     def set_endpoints(self, endpoints) -> None:
@@ -138,10 +139,22 @@ class DistributedPolicy:
         if self.endpoints:
             self.endpoints[i].outbox = ctrl.plan()
 
+    def _put(self, i: int, value) -> None:
+        """Store inverter i's action. In the voltage-and-frequency task a controller of the voltage
+        task (one number) sets a_V and leaves a_omega at 0: the frequency is left to the droop."""
+        out = self._out
+        if out.ndim == 2 and np.ndim(value) == 0:
+            out[i, 0] = value
+            out[i, 1] = 0.0
+        else:
+            out[i] = value
+
     def _actions(self) -> dict[str, np.ndarray]:
         for i, ctrl in enumerate(self.locals):
             self.last_solver_time_s[i] = getattr(ctrl, "last_solver_time_s", np.nan)
         out = self._out
+        if out.ndim == 2:
+            return {agent: out[i].astype(np.float32) for i, agent in enumerate(self.agents)}
         return {agent: np.array([out[i]], dtype=np.float32) for i, agent in enumerate(self.agents)}
 
     def act(self, observations: dict[str, np.ndarray]) -> dict[str, np.ndarray]:
@@ -159,7 +172,7 @@ class DistributedPolicy:
                 continue
             ctrl = self.locals[i]
             t0 = perf_counter()
-            out[i] = ctrl.act(observations[agent])
+            self._put(i, ctrl.act(observations[agent]))
             if exchange:
                 self._send(i, ctrl)
             self.last_cycle_time_s[i] = perf_counter() - t0
@@ -176,7 +189,7 @@ class DistributedPolicy:
                 continue
             inbox = self.endpoints[i].inbox
             t0 = perf_counter()
-            out[i] = ctrl.refine([inbox[j] for j in sorted(inbox)])
+            self._put(i, ctrl.refine([inbox[j] for j in sorted(inbox)]))
             if not last:
                 self._send(i, ctrl)
             self.last_cycle_time_s[i] += perf_counter() - t0
