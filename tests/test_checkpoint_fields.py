@@ -2,7 +2,8 @@
 
 The shipped checkpoints were trained on the nine base fields, before ``alive`` was appended: their
 actions on fixed rollouts are pinned (hashes recorded with the nine-field observation, before the
-field was added, ``tests/data/shipped_checkpoint_actions.json``) and must not move. A checkpoint
+field was added, ``tests/data/shipped_checkpoint_actions.json``) and must not move
+(``ppo-shared-faults-paper`` was retrained since, with the field: its pins were dropped). A checkpoint
 that records its fields gets exactly those columns, in its order.
 """
 

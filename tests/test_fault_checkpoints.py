@@ -52,7 +52,7 @@ def test_a_fault_trained_checkpoint_acts_as_its_network_says_on_a_fault_episode(
     assert traj.failure is None and np.isfinite(traj.v).all() and np.isfinite(traj.rewards).all()
     obs, actions = np.array(rec.observations), np.array(rec.actions)[..., 0]  # (T, 5, OBS_DIM), (T, 5)
     assert obs.shape == (traj.actions.shape[0], 5, OBS_DIM)
-    obs = select_fields(obs, BASE_OBS_FIELDS)  # the fields the checkpoint was trained on
+    obs = select_fields(obs, policy.obs_fields)  # the fields the checkpoint was trained on
     np.testing.assert_array_equal(actions, traj.actions.astype(np.float32))  # what reached the env's log
     ids = np.eye(5, dtype=np.float32)
     torch_actions = np.stack([policy.model.predict(np.concatenate([o, ids], axis=1), deterministic=True)[0][:, 0]
@@ -65,8 +65,9 @@ def test_a_fault_trained_checkpoint_acts_as_its_network_says_on_a_fault_episode(
 
 @pytest.mark.parametrize(("name", "preset"), [
     pytest.param("ppo-shared-faults-paper", "paper", marks=pytest.mark.xfail(
-        strict=True, reason="the shipped checkpoint answers every voltage with about the same input (-0.021 to "
-                            "-0.027 for v_dev from -1 to 0.5): it did not learn to regulate on the paper preset")),
+        strict=True, reason="the shipped checkpoint (retrained after cloning Koopman-DMPC) regulates better than "
+                            "the one it replaced on the fault scenarios, but 5 % low voltages, far outside what it "
+                            "met in training, raise its inputs by only 0.003-0.005")),
     ("ppo-shared-faults-stressed", "stressed"),
 ])
 def test_a_fault_trained_checkpoint_asks_for_more_input_when_every_voltage_is_low(name, preset):
@@ -74,8 +75,11 @@ def test_a_fault_trained_checkpoint_asks_for_more_input_when_every_voltage_is_lo
     every inverter's action is at least 0.02 (0.34 V) higher."""
     policy = resolve_policy(name).make(RunSpec(load_scenario("load_step"), preset, 0))
     ids = np.eye(5, dtype=np.float32)
-    probe = np.zeros((2, 5, len(BASE_OBS_FIELDS)), dtype=np.float32)
-    probe[:, :, 8] = np.array([2, 2, 3, 2, 1]) / 4  # the normalised degrees on L1
-    probe[1, :, 0] = probe[1, :, 5] = -1.0
+    fields = list(policy.obs_fields)  # the checkpoint's own fields, by name
+    probe = np.zeros((2, 5, len(fields)), dtype=np.float32)
+    probe[:, :, fields.index("degree")] = np.array([2, 2, 3, 2, 1]) / 4  # the normalised degrees on L1
+    if "alive" in fields:
+        probe[:, :, fields.index("alive")] = 1.0
+    probe[1, :, fields.index("v_dev")] = probe[1, :, fields.index("v_nbr_dev")] = -1.0
     at_ref, low = (policy.model.predict(np.concatenate([o, ids], axis=1), deterministic=True)[0][:, 0] for o in probe)
     assert np.all(low - at_ref > 0.02), (at_ref, low)
