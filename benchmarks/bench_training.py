@@ -255,7 +255,7 @@ def bench_lean(args: TrainArgs, fast_tanh: bool, trials: int, trial_steps: int) 
 
     torch.set_num_threads(args.torch_threads)
     env = SharedPolicyVecEnv(args.n_grids, global_state=args.critic == "central", scenario=args.scenario,
-                             preset=args.preset, reward_weights={"r": args.r_weight})
+                             preset=args.preset_name, reward_weights={"r": args.r_weight})
     env.seed(args.seed)
     model = make_model(args, env)
     lean = LeanPPO(model, env, seed=args.seed, fast_tanh=fast_tanh)
@@ -304,7 +304,7 @@ def learning(configs: dict[str, tuple[TrainArgs, str]], seeds: int, steps: int) 
                 model = make_model(args, env)
                 model.learn(steps)
             else:
-                env = SharedPolicyVecEnv(args.n_grids, scenario=args.scenario, preset=args.preset,
+                env = SharedPolicyVecEnv(args.n_grids, scenario=args.scenario, preset=args.preset_name,
                                          reward_weights={"r": args.r_weight})
                 env.seed(seed)
                 model = make_model(args, env)

@@ -12,7 +12,7 @@ consensus voltage baseline (a voltage-task controller: a_omega = 0, the frequenc
 droop) and DAPI (:mod:`baselines.dapi`) on ``load_step``, ``line_switch``, ``comm_change`` and
 ``faults/trip`` (seed 0), and on ``--seeds`` episodes of ``random_test`` (seeds 0, 1, ...; mean and
 the half-width of the 95 % confidence interval, Student's t). The metrics are those of
-:func:`mg_envs.policy.metrics.compute_vf_metrics`, the cost the V+f reward's (minus the summed
+:func:`mg_envs.policy.vf_metrics.compute_vf_metrics`, the cost the V+f reward's (minus the summed
 reward), the controller time the fleet's ``act`` per step (median; under the machine's load at
 the time, which the JSON records).
 

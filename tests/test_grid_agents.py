@@ -89,8 +89,11 @@ def test_a_grid_checkpoint_runs_its_grid_and_pushes_low_voltages_up(name):
     assert traj.u.shape[1] == g.n_inverters and np.isfinite(traj.u).all()
     n = g.n_inverters
     ids = np.eye(n, dtype=np.float32)
-    probe = np.zeros((2, n, 9), dtype=np.float32)
-    probe[:, :, 8] = 0.5  # half the largest degree: a typical neighbourhood
-    probe[1, :, 0] = probe[1, :, 5] = -1.0
+    fields = list(policy.obs_fields)  # the checkpoint's own fields, by name
+    probe = np.zeros((2, n, len(fields)), dtype=np.float32)
+    probe[:, :, fields.index("degree")] = 0.5  # half the largest degree: a typical neighbourhood
+    if "alive" in fields:
+        probe[:, :, fields.index("alive")] = 1.0
+    probe[1, :, fields.index("v_dev")] = probe[1, :, fields.index("v_nbr_dev")] = -1.0
     at_ref, low = (policy.model.predict(np.concatenate([o, ids], axis=1), deterministic=True)[0][:, 0] for o in probe)
     assert np.median(low - at_ref) > 0.0, (at_ref, low)

@@ -21,7 +21,7 @@ TINY = TrainArgs(n_grids=4, n_steps=32, batch_size=640, n_epochs=2, pretrain="dm
 
 
 def lean_of(args: TrainArgs, seed: int = 0) -> LeanPPO:
-    env = SharedPolicyVecEnv(args.n_grids, scenario=args.scenario, preset=args.preset,
+    env = SharedPolicyVecEnv(args.n_grids, scenario=args.scenario, preset=args.preset_name,
                              reward_weights={"r": args.r_weight})
     env.seed(seed)
     return LeanPPO(make_model(replace(args, seed=seed), env), env, seed=seed)

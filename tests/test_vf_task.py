@@ -13,9 +13,8 @@ from mg_envs.errors import ActionError, ScenarioError
 from mg_envs.envs.pettingzoo_env import parallel_env
 from mg_envs.grids.grid_io import shipped_grids
 from mg_envs.policy import rollout
-from mg_envs.policy.metrics import (
-    frequency_nadir_rad_s, frequency_restoration_times_s, p_sharing_error, vf_episode_cost,
-)
+from mg_envs.policy.metrics import p_sharing_error
+from mg_envs.policy.vf_metrics import frequency_nadir_rad_s, frequency_restoration_times_s, vf_episode_cost
 from mg_envs.scenarios.reader import scenario_from_dict
 from mg_envs.scenarios.shipped import load_scenario
 from mg_envs.sim.core import MicrogridCore

@@ -18,7 +18,7 @@ from mg_envs.policy.metrics import (
     episode_cost, loading_metrics, q_sharing_error, settling_times_per_inverter_s, settling_times_s, time_outside_band_s,
     time_outside_box_s, timing_metrics, timing_stats, voltage_max_deviation_pct, voltage_rms_deviation_pct,
 )
-from mg_envs.policy.metrics import (  # the voltage-and-frequency task's
+from mg_envs.policy.vf_metrics import (  # the voltage-and-frequency task's
     VF_METRIC_UNITS, compute_vf_metrics, frequency_deviation_rad_s, frequency_nadir_rad_s,
     frequency_restoration_times_s, p_sharing_error, vf_episode_cost,
 )

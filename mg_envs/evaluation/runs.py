@@ -19,7 +19,7 @@ from typing import Any
 
 from mg_envs import __version__
 from mg_envs.evaluation.metrics import METRIC_UNITS
-from mg_envs.policy.metrics import VF_METRIC_UNITS
+from mg_envs.policy.vf_metrics import VF_METRIC_UNITS
 from mg_envs.evaluation.output import (
     EvaluationError, clear_previous_run, json_safe, mean_metrics, one_line, write_json, write_signals,
 )

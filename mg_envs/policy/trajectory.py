@@ -11,7 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from mg_envs.policy.metrics import compute_metrics, compute_vf_metrics
+from mg_envs.policy.metrics import compute_metrics
+from mg_envs.policy.vf_metrics import compute_vf_metrics
 from mg_envs.sim.reward import RewardWeights
 
 
@@ -66,7 +67,7 @@ class Trajectory:
     m_rad_s_per_w: np.ndarray | None = None
 
     def vf_metrics(self) -> dict:
-        """:func:`mg_envs.policy.metrics.compute_vf_metrics` over steps 1..T (the V+f task's metrics)."""
+        """:func:`mg_envs.policy.vf_metrics.compute_vf_metrics` over steps 1..T (the V+f task's metrics)."""
         if self.u_omega is None:
             raise ValueError(f"vf_metrics: this trajectory is of task {self.task!r}; the V+f metrics need a "
                              "rollout of task='voltage_frequency'")

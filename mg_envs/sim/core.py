@@ -3,42 +3,38 @@
 A face only converts between its library's API and these arrays: the dynamics, events,
 observation, reward and termination are computed here once, for ``n_envs`` rows at a time. The
 core holds the state and steps it; the network in force in each row is :mod:`mg_envs.sim.networks`,
-each row's episode bookkeeping (its scenario draw, next event, end) :mod:`mg_envs.sim.rows`, its
-substep count :mod:`mg_envs.sim.row_substeps`, the fault models :mod:`mg_envs.sim.fault_channel`.
+each row's episode bookkeeping (its scenario draw, reset, events, end) :mod:`mg_envs.sim.rows`, its
+substep count :mod:`mg_envs.sim.row_substeps` and the rows a batched step must redo
+:mod:`mg_envs.sim.uneven_rows`, the keywords' checks :mod:`mg_envs.sim.settings`, the fault models
+:mod:`mg_envs.sim.fault_channel`, the voltage-and-frequency task :mod:`mg_envs.sim.vf_core`.
 """
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 
-from mg_envs.errors import ActionError, did_you_mean
+from mg_envs.errors import ActionError
 from mg_envs.grids.grid import Grid
 from mg_envs.grids.grid_io import load_grid
 from mg_envs.grids.presets import Preset, get_preset
 from mg_envs.scenarios.faults import has_faults, may_trip
 from mg_envs.scenarios.scenario import Scenario
-from mg_envs.scenarios.schedule import CompiledScenario, NetworkConfig, apply_event, compile_scenario
+from mg_envs.scenarios.schedule import CompiledScenario, NetworkConfig, compile_scenario
 from mg_envs.scenarios.shipped import load_scenario
 from mg_envs.sim import rows as row_book
-from mg_envs.sim.actions import REAL_KINDS, check_entropy, joint_actions
-from mg_envs.sim.current_limit import limited_powers, rk4_step_limited
+from mg_envs.sim.actions import REAL_KINDS, joint_actions
+from mg_envs.sim.current_limit import rk4_step_limited
 from mg_envs.sim.fault_channel import FaultRuntime
-from mg_envs.sim.networks import NETWORKS, RowNetworks, auto_network
+from mg_envs.sim.networks import RowNetworks
 from mg_envs.sim.observation import (
-    LOADING, OBS_CLIP, OBS_DIM, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR, ObservationSpec, loading_column,
-    observe_numpy,
+    OBS_CLIP, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR, ObservationSpec, observe_numpy, post_step_numba,
 )
-from mg_envs.sim.physics import (
-    HAVE_NUMBA, PHYSICS, DroopParams, bus_powers, pack_params, rk4_step, rk4_step_into, rk4_step_sparse,
-    sparse_bus_powers,
-)
+from mg_envs.sim.physics import HAVE_NUMBA, DroopParams, pack_params, rk4_step, rk4_step_into, rk4_step_sparse
 from mg_envs.sim.reward import RewardWeights, reward
 from mg_envs.sim.row_substeps import RowSubsteps
 from mg_envs.sim.substep import fastest_eigenvalue, fastest_eigenvalue_sparse, refine_substep, substep_for
-from mg_envs.sim import vf_task
-from mg_envs.validate import MAX_SUBSTEPS, check_core_keywords, checked_substeps, substep_count
+from mg_envs.sim import settings, uneven_rows, vf_core, vf_task
+from mg_envs.validate import checked_substeps, substep_count
 
 
 class MicrogridCore:
@@ -78,24 +74,7 @@ class MicrogridCore:
                  grid=None, max_cycles=None, max_episode_steps=None, reward_weights=None,
                  u_max_frac=None, max_substep_s="auto", backend="auto", network="auto", current_limit=False,
                  task=None, u_omega_max_rad_s=None):
-        check_core_keywords(n_envs, u_max_frac, max_substep_s, physics=physics, backend=backend, network=network)
-        if not isinstance(current_limit, (bool, np.bool_)):
-            raise ValueError(f"current_limit={current_limit!r}; expected True or False")
-        if not (isinstance(n_envs, (int, np.integer)) and n_envs >= 1):
-            raise ValueError(f"n_envs={n_envs!r}: expected an integer >= 1")
-        if physics not in PHYSICS:
-            raise ValueError(f"physics={physics!r}{did_you_mean(str(physics), PHYSICS)}; expected one of {PHYSICS}")
-        if backend not in ("auto", "numba", "numpy"):
-            raise ValueError(f"backend={backend!r}; expected 'auto', 'numba' or 'numpy'")
-        if network not in NETWORKS:
-            raise ValueError(f"network={network!r}{did_you_mean(str(network), NETWORKS)}; expected one of {NETWORKS}")
-        if network == "sparse" and (backend == "numpy" or not HAVE_NUMBA):
-            raise ValueError(f"network='sparse' runs on the numba kernels; backend={backend!r} "
-                             f"(numba installed: {HAVE_NUMBA}) cannot run it: use network='dense'")
-        if max_substep_s != "auto" and not (
-            isinstance(max_substep_s, (int, float)) and math.isfinite(max_substep_s) and max_substep_s > 0
-        ):
-            raise ValueError(f"max_substep_s={max_substep_s!r}: expected 'auto' or a positive number of seconds")
+        settings.check_keywords(n_envs, u_max_frac, max_substep_s, physics, backend, network, current_limit)
         self.n_envs = int(n_envs)
         self.grid: Grid = load_grid(grid)
         self.preset: Preset = get_preset(preset, self.grid)
@@ -105,7 +84,7 @@ class MicrogridCore:
         self.physics = physics
         self.phasor = physics == "phasor"
         self.backend = backend
-        self.task = _task_of(task, self.scenario)
+        self.task = vf_core.task_of(task, self.scenario)
         #: True in the voltage-and-frequency task: actions (n_envs, n_inv, 2), the frequency input u_omega
         self.vf = self.task == vf_task.VOLTAGE_FREQUENCY
         if u_omega_max_rad_s is not None and not self.vf:
@@ -123,25 +102,8 @@ class MicrogridCore:
         #: None for an unrated preset / with the limit off
         self.s_rated = ip.s_rated_va
         self.current_limit = bool(current_limit)
-        self.i_max = None
-        if self.current_limit:
-            if self.vf:
-                raise ValueError("current_limit=True runs the voltage task only; task='voltage_frequency' with the "
-                                 "current limit is not built yet: use current_limit=False")
-            if ip.s_rated_va is None:
-                raise ValueError(f"current_limit=True needs inverter ratings, but preset {self.preset.name!r} has "
-                                 "no s_rated_va; give one (VA, one value or one per inverter)")
-            if network == "sparse":
-                raise ValueError("current_limit=True runs on the dense network; network='sparse' cannot run it: "
-                                 "use network='dense' or 'auto'")
-            network = "dense"
-            self.i_max = ip.i_max_pu * ip.i_rated
-        trips = may_trip(self.scenario)  # a tripped inverter's network is dense (grids.network.reduce_without)
-        if network == "auto":
-            network = auto_network(n, HAVE_NUMBA and backend != "numpy" and not trips)
-        elif network == "sparse" and trips:
-            raise ValueError(f"network='sparse' cannot run scenario {self.scenario.name!r}: it trips inverters, "
-                             "whose reduced network is dense; use network='dense' or 'auto'")
+        network, self.i_max = settings.network_and_limit(network, n, backend, may_trip(self.scenario), self.current_limit,
+                                                         self.vf, ip, self.preset.name, self.scenario.name)
         #: the fault models (noise, delays, faulty channel, trips), None without faults
         self.faults: FaultRuntime | None = None
         self.network = network
@@ -176,14 +138,7 @@ class MicrogridCore:
         self.n_sub = substep_count(self.dt, self.max_substep_s, self.fastest_eigenvalue if auto else None)
         #: the probe's error estimate (V) of the chosen n_sub (None unless max_substep_s="auto")
         self.substep_probe_error_v: float | None = None
-        if max_episode_steps is not None:
-            if max_cycles is not None and max_cycles != max_episode_steps:
-                raise ValueError(
-                    f"max_cycles={max_cycles!r} and max_episode_steps={max_episode_steps!r} disagree; "
-                    "they are the same setting, give one"
-                )
-            max_cycles = max_episode_steps
-        self.max_cycles = max_cycles
+        self.max_cycles = settings.episode_steps(max_cycles, max_episode_steps)
         shape = (self.n_envs, n)
         # the state (zr, zi, omega, v, p, q) as views of one block, so that a step saves its start in
         # one copy (the numba kernels step in place; the numpy backend's step returns new arrays)
@@ -286,64 +241,7 @@ class MicrogridCore:
         Returns the labels of the t = 0 events of every reset row. Rows that share a compiled
         scenario are configured together (one network lookup, one assignment).
         """
-        rows = np.asarray(rows, dtype=np.int64).reshape(-1)
-        # every seed is checked before any row is re-seeded or redrawn (all rows reset, or none)
-        seeds = [None] * len(rows) if seeds is None else [
-            check_entropy(s, f"reset(seed=...) for row {r}") for r, s in zip(rows.tolist(), seeds)]
-        groups: dict[int, tuple[CompiledScenario, list[int]]] = {}
-        for r, seed in zip(rows.tolist(), seeds):
-            if seed is not None:
-                self.seed_row(r, seed)
-            compiled = row_book.episode_scenario(self.scenario, self.grid, self.preset, self._fixed, self.rngs[r])
-            groups.setdefault(id(compiled), (compiled, []))[1].append(r)
-        for compiled, members in groups.values():
-            for r in members:
-                self.compiled[r] = compiled
-        labels = {}
-        for compiled, members in groups.values():
-            idx = np.array(members)
-            self._set_config(idx, compiled.initial)
-            sc = compiled.scenario
-            if sc.initial_voltage == "uniform":
-                lo, hi = sc.initial_voltage_frac
-                for r in members:
-                    self.v[r] = self.rngs[r].uniform(lo, hi, self.n_inv) * self.v_ref
-            else:
-                self.v[idx] = self.v_ref
-            band = sc.failure_band_frac
-            self.band_lo[idx], self.band_hi[idx] = (-np.inf, np.inf) if band is None else band
-            self.next_event[idx] = row_book.next_event_step(compiled)
-            for r in members:
-                labels[r] = list(compiled.initial_labels)
-                self.failure[r] = None
-        self.zr[rows] = 1.0
-        self.zi[rows] = 0.0
-        self.omega[rows] = 0.0
-        self.u[rows] = 0.0
-        self.u_prev[rows] = 0.0
-        if self.vf:
-            self.u_omega[rows] = 0.0
-            self.u_omega_prev[rows] = 0.0
-        self.steps[rows] = 0
-        self.clip_total[rows] = 0
-        self.needs_reset[rows] = False
-        if self.current_limit:
-            p, q, i_mag, _ = limited_powers(self.zr[rows], self.zi[rows], self.v[rows], self.g[rows], self.b[rows],
-                                            self.i_max)
-            self.p[rows], self.q[rows], self._i_mag[rows] = p, q, i_mag
-        elif self.sparse:
-            sparse_bus_powers(self.zr, self.zi, self.omega, self.v, self.u, self.networks.nets, rows.tolist(),
-                              self._par, self.phasor, self.p, self.q)
-        else:
-            p, q = bus_powers(self.zr[rows], self.zi[rows], self.v[rows], self.g[rows], self.b[rows])
-            self.p[rows] = p
-            self.q[rows] = q
-        if self.faults is not None:
-            self.faults.reset_rows(rows)
-        if self.substeps.pending:
-            self.substeps.flush()
-        self._last_obs = None
-        return labels
+        return row_book.reset_rows(self, rows, seeds)
 
     def check_actions(self, actions: np.ndarray) -> None:
         """Raise :class:`ActionError` for a wrong shape or a non-finite entry, naming the agent."""
@@ -371,7 +269,7 @@ class MicrogridCore:
         """
         a_omega = clipped_omega = None
         if self.vf:
-            actions, a_omega, clipped_omega = self._split_vf_actions(actions)
+            actions, a_omega, clipped_omega = vf_core.split_actions(self, actions)
         if type(actions) is not np.ndarray or actions.dtype.kind not in REAL_KINDS or actions.dtype.itemsize > 8:
             # "0.5", True, objects, longdouble beyond float64
             actions = joint_actions(actions, self.agents, (self.n_envs, self.n_inv), check_finite=False)
@@ -385,23 +283,7 @@ class MicrogridCore:
             a, clipped = self.faults.ignore_tripped(a, clipped)
             if a_omega is not None:
                 a_omega = np.where(self.faults.tripped, 0.0, a_omega)
-        events: dict[int, list[str]] = {}
-        # rows that share configuration, scenario and step share the event's result: group them
-        groups: dict[tuple, list[int]] = {}
-        for r in np.flatnonzero(self.steps == self.next_event).tolist():
-            key = (id(self.config[r]), id(self.compiled[r]), int(self.steps[r]))
-            groups.setdefault(key, []).append(r)
-        for members in groups.values():
-            r0 = members[0]
-            config = self.config[r0]
-            fired = []
-            for ev in self.compiled[r0].events_by_step[int(self.steps[r0])]:
-                config = apply_event(config, ev, self.grid, self.preset)
-                fired.append(ev.label)
-            self._set_config(np.array(members), config)
-            self.next_event[members] = row_book.next_event_step(self.compiled[r0], int(self.steps[r0]))
-            for r in members:
-                events[r] = list(fired)
+        events = row_book.fire_events(self)
         if self.substeps.pending:  # the networks the events moved rows to
             self.substeps.flush()
         self.u_prev[:] = self.u
@@ -428,7 +310,7 @@ class MicrogridCore:
                 self.dt, self.n_sub, self.phasor, self.backend, u_omega=self.u_omega,
             )
         if self.substeps.uneven:
-            self._rerun_uneven_rows()
+            uneven_rows.rerun_uneven_rows(self)
         self.steps += 1
         self.clip_total += clipped  # counted only once the step has run (a refused step counts nothing)
         if self._fast:
@@ -443,9 +325,9 @@ class MicrogridCore:
             terminated, failures = self.failures()
             rew = np.where(np.isfinite(rew), rew, -1e6)
         if self.substeps.uneven or failures.count(None) != self.n_envs:
-            self._end_failed_rows(terminated, failures)
+            uneven_rows.end_failed_rows(self, terminated, failures)
         if self.vf:
-            rew = self._vf_reward()
+            rew = vf_core.reward(self)
         if self.current_limit:  # the band penalty covers loading above the rating too
             rew = rew - self.weights.band_penalty * (self.loading() > 1.0)
         if self.faults is not None:
@@ -454,39 +336,6 @@ class MicrogridCore:
         self.needs_reset |= terminated | truncated
         self.failure = failures
         return rew, terminated, truncated, events, clipped
-
-    def _rerun_uneven_rows(self) -> None:
-        """Step again, from the saved start of the step, the rows whose ``row_sub`` is not ``n_sub``
-        (the batch ran them with n_sub): each group of equal counts in one kernel call, a row alone
-        giving the same numbers as inside a batch. Rows beyond MAX_SUBSTEPS keep the start state."""
-        rows = np.flatnonzero(self.row_sub != self.n_sub)
-        subs = self.row_sub[rows]
-        pre = self._pre
-        for k, a in enumerate((self.zr, self.zi, self.omega, self.v, self.p, self.q)):
-            a[rows] = pre[k, rows]
-        for n in np.unique(subs).tolist():
-            sel = rows[subs == n]
-            if n > MAX_SUBSTEPS:
-                continue
-            if self.current_limit:
-                self._step_limited(sel, n)
-                continue
-            if self.sparse:
-                rk4_step_sparse(self.zr, self.zi, self.omega, self.v, self.u, self.networks.groups(), self._par,
-                                self.dt, n, self.phasor, self.p, self.q, only=sel, u_omega=self.u_omega)
-                continue
-            zr, zi, om, v = (np.ascontiguousarray(a[sel]) for a in (self.zr, self.zi, self.omega, self.v))
-            u, g, b = (np.ascontiguousarray(a[sel]) for a in (self.u, self.g, self.b))
-            uw = None if self.u_omega is None else np.ascontiguousarray(self.u_omega[sel])
-            if self._fast:
-                p, q = np.empty_like(v), np.empty_like(v)
-                rk4_step_into(zr, zi, om, v, u, g, b, self._par, self.dt, n, self.phasor, p, q,
-                              np.ascontiguousarray(self.g_t[:, :, sel]), np.ascontiguousarray(self.b_t[:, :, sel]),
-                              u_omega=uw)
-            else:
-                zr, zi, om, v, p, q = rk4_step(zr, zi, om, v, u, g, b, self.params, self.dt, n, self.phasor,
-                                               self.backend, u_omega=uw)
-            self.zr[sel], self.zi[sel], self.omega[sel], self.v[sel], self.p[sel], self.q[sel] = zr, zi, om, v, p, q
 
     def _step_limited(self, rows, n_sub: int) -> None:
         """RK4 of ``rows`` (a slice or an index array) with the current limit, in place."""
@@ -510,42 +359,9 @@ class MicrogridCore:
             return self._i_mag.copy()
         return np.hypot(self.p, self.q) / np.abs(self.v)
 
-    def _end_failed_rows(self, terminated: np.ndarray, failures: list) -> None:
-        """Rows whose network needs more than MAX_SUBSTEPS end here (their state is the start of the
-        step); rows that diverged get the start-of-step state back, so that infos and observations
-        stay finite (in place on ``terminated`` and ``failures``)."""
-        for r in np.flatnonzero(self.row_sub > MAX_SUBSTEPS).tolist():
-            terminated[r] = True
-            failures[r] = row_book.too_stiff_reason(self.row_sub[r], self.dt)
-        rows = np.flatnonzero(terminated)
-        state = (self.zr, self.zi, self.omega, self.v, self.p, self.q)
-        bad = rows[~np.all([np.isfinite(a[rows]).all(axis=1) for a in state], axis=0)] if rows.size else rows
-        if bad.size:
-            for k, a in enumerate(state):
-                a[bad] = self._pre[k, bad]
-            if self.current_limit:  # the limited currents of the restored state
-                self._i_mag[bad] = limited_powers(self.zr[bad], self.zi[bad], self.v[bad], self.g[bad], self.b[bad],
-                                                  self.i_max)[2]
-            for r in bad.tolist():
-                failures[r] = (failures[r] or row_book.DIVERGED) + row_book.KEPT_START
-            self._last_obs = self._post_step_numba()[0] if self._fast else None
-
     def _post_step_numba(self):
-        """(obs, reward, (L V), bad codes) from the numba kernel (see :func:`mg_envs.sim.kernels.post_step`)."""
-        from mg_envs.sim.kernels import post_step
-
-        nb, n = self.v.shape
-        obs = np.empty((nb, n, OBS_DIM), dtype=np.float32)
-        rew = np.empty((nb, n))
-        lv = np.empty((nb, n))
-        bad = np.empty(nb, dtype=np.int8)
-        # the sparse network reads neighbour lists; the dense one the adjacency (empty lists)
-        net = self.networks
-        post_step(self.v, self.p, self.q, self.omega, self.u, self.u_prev, net.adjacency, net.neighbour_lists(), net.degree,
-                  self.params.n_v_per_var, self.v_ref, self.u_max, self._post_consts,
-                  self.band_lo, self.band_hi, obs, rew, lv, bad)
-        obs[..., LOADING] = loading_column(self.p, self.q, self.s_rated)
-        return obs, rew, lv, bad
+        """(obs, reward, (L V), bad codes) from the numba kernel (:func:`mg_envs.sim.observation.post_step_numba`)."""
+        return post_step_numba(self)
 
     def _reasons(self, bad: np.ndarray) -> list[str | None]:
         """Each row's reason from the post-step kernel's codes (:func:`mg_envs.sim.rows.kernel_reasons`)."""
@@ -568,7 +384,7 @@ class MicrogridCore:
         obs = self._voltage_observations()
         if not self.vf:
             return obs
-        return np.concatenate([obs, self._vf_fields()], axis=2)
+        return np.concatenate([obs, vf_core.fields(self)], axis=2)
 
     def _voltage_observations(self) -> np.ndarray:
         if self.faults is not None:
@@ -592,69 +408,6 @@ class MicrogridCore:
         """(L V)_i per row and inverter (V), float64."""
         return np.einsum("bij,bj->bi", self.lap, self.v)
 
-    # ------------------------------------------------------------------ the voltage-and-frequency task
-    def _split_vf_actions(self, actions):
-        """(a_V (n_envs, n_inv), a_omega clipped to [-1, 1], a_omega's clipping flags) of V+f ``actions``
-        (n_envs, n_inv, 2), checked (shape, real and finite entries, naming the agent) before any state changes."""
-        shape = (self.n_envs, self.n_inv, 2)
-        if type(actions) is not np.ndarray or actions.dtype.kind not in REAL_KINDS or actions.dtype.itemsize > 8:
-            actions = joint_actions(actions, self.agents, shape, check_finite=False)
-        actions = np.asarray(actions, dtype=np.float64)
-        if actions.shape != shape:
-            raise ActionError(f"expected actions of shape {shape} (n_envs, n_inverters, 2: a_V and a_omega) of "
-                              f"task='voltage_frequency' but found {actions.shape}")
-        bad = ~np.isfinite(actions)
-        if bad.any():
-            r, i, k = map(int, np.argwhere(bad)[0])
-            where = f"row {r}, " if self.n_envs > 1 else ""
-            raise ActionError(f"action for {where}agent {self.agents[i]!r}, component {('a_V', 'a_omega')[k]}, is "
-                              f"{float(actions[r, i, k])!r}; expected a finite number in [-1, 1]")
-        a_omega = actions[..., 1]
-        return np.ascontiguousarray(actions[..., 0]), np.clip(a_omega, -1.0, 1.0), np.abs(a_omega) > 1.0
-
     def sharing_terms(self):
         """((L m P)_i in rad/s, (L n Q)_i in V), each (n_envs, n_inv), of the true state on the graph in force."""
-        net = self.networks
-        lists = net.neighbour_lists()
-        mp = self.params.m_rad_s_per_w * self.p
-        nq = self.params.n_v_per_var * self.q
-        deg = net.degree
-        p_share = deg * mp - vf_task.neighbour_sums(mp, net.adjacency, lists)
-        q_share = deg * nq - vf_task.neighbour_sums(nq, net.adjacency, lists)
-        return p_share, q_share
-
-    def _vf_reward(self) -> np.ndarray:
-        """The V+f reward (n_envs, n_inv) of :func:`mg_envs.sim.vf_task.vf_stage_cost` on the true state."""
-        p_share, q_share = self.sharing_terms()
-        cost = vf_task.vf_stage_cost(self.omega, p_share, self.v, self.v_ref, q_share, self.u - self.u_prev,
-                                     self.u_omega - self.u_omega_prev, self.u_max, self.u_omega_max, self.vf_weights)
-        return vf_task.vf_reward(cost, self.v, self.v_ref, self.vf_weights)
-
-    def _vf_fields(self) -> np.ndarray:
-        """The V+f task's extra observation fields (n_envs, n_inv, 4): from the true state, or, in a
-        fault scenario, from the measurements and what the channel delivered (as the voltage fields)."""
-        net, m = self.networks, self.params.m_rad_s_per_w
-        f = self.faults
-        if f is None:
-            lists = net.neighbour_lists()
-            s_om = vf_task.neighbour_sums(self.omega, net.adjacency, lists)
-            s_mp = vf_task.neighbour_sums(m * self.p, net.adjacency, lists)
-            return vf_task.vf_fields(self.u_omega, self.omega, self.p, m, net.degree, s_om, s_mp, self.u_omega_max)
-        a = net.adjacency
-        deg = a.sum(axis=2)
-        s_om = np.einsum("bij,bij->bi", a, f.recv[..., 2])
-        s_mp = np.einsum("bij,bij->bi", a, f.recv[..., 3])
-        out = vf_task.vf_fields(self.u_omega, f.meas[..., 3], f.meas[..., 1], m, deg, s_om, s_mp, self.u_omega_max)
-        out[f.tripped] = 0.0
-        return out
-
-
-def _task_of(task, scenario: Scenario) -> str:
-    """The task of an env: the keyword, else the scenario's, else the voltage task; they must agree."""
-    if task is not None:
-        vf_task.check_task(task)
-        if scenario.task is not None and scenario.task != task:
-            raise ValueError(f"task={task!r} but scenario {scenario.name!r} is written for task={scenario.task!r}; "
-                             "leave task out or pass the scenario's")
-        return task
-    return scenario.task or vf_task.VOLTAGE
+        return vf_core.sharing_terms(self)

@@ -3,7 +3,9 @@
 Every row of :class:`mg_envs.sim.core.MicrogridCore` runs its own episode: at reset it gets a
 compiled scenario (the fixed one, or a fresh draw of a randomized scenario from the row's own
 generator), during the episode the step of its next event, and at the end the reason why it
-ended. These functions hold that bookkeeping; they take the arrays they need and change nothing.
+ended. These functions hold that bookkeeping; most take the arrays they need and change nothing,
+and two act on the core's arrays in place: :func:`reset_rows` (a new episode in some rows) and
+:func:`fire_events` (the events due at the start of a step).
 """
 
 from __future__ import annotations
@@ -14,7 +16,10 @@ from mg_envs.grids.grid import Grid
 from mg_envs.grids.presets import Preset
 from mg_envs.scenarios.sampling import sample_scenario
 from mg_envs.scenarios.scenario import Scenario
-from mg_envs.scenarios.schedule import CompiledScenario, compile_scenario
+from mg_envs.scenarios.schedule import CompiledScenario, apply_event, compile_scenario
+from mg_envs.sim.actions import check_entropy
+from mg_envs.sim.current_limit import limited_powers
+from mg_envs.sim.physics import bus_powers, sparse_bus_powers
 from mg_envs.validate import MAX_SUBSTEPS
 
 #: The next-event step of a row that has no event left.
@@ -78,3 +83,91 @@ def too_stiff_reason(row_sub: int, dt_s: float) -> str:
     return (f"the network in force {need} per control step of {dt_s:g} s (more than "
             f"{MAX_SUBSTEPS}): it is too stiff to simulate, so the episode ends; the infos hold "
             "the state at the start of the step")
+
+
+def fire_events(core) -> dict[int, list[str]]:
+    """Apply the events due at the start of this step in every row of ``core`` (a
+    :class:`~mg_envs.sim.core.MicrogridCore`): the new network configuration and each row's next
+    event step. Returns row -> the labels of its events (rows without events are absent). Rows
+    that share configuration, scenario and step share the event's result: they are configured
+    together."""
+    events: dict[int, list[str]] = {}
+    groups: dict[tuple, list[int]] = {}
+    for r in np.flatnonzero(core.steps == core.next_event).tolist():
+        key = (id(core.config[r]), id(core.compiled[r]), int(core.steps[r]))
+        groups.setdefault(key, []).append(r)
+    for members in groups.values():
+        r0 = members[0]
+        config = core.config[r0]
+        fired = []
+        for ev in core.compiled[r0].events_by_step[int(core.steps[r0])]:
+            config = apply_event(config, ev, core.grid, core.preset)
+            fired.append(ev.label)
+        core._set_config(np.array(members), config)
+        core.next_event[members] = next_event_step(core.compiled[r0], int(core.steps[r0]))
+        for r in members:
+            events[r] = list(fired)
+    return events
+
+
+def reset_rows(core, rows, seeds=None) -> dict[int, list[str]]:
+    """Reset ``rows`` of ``core`` (a :class:`~mg_envs.sim.core.MicrogridCore`): :meth:`~mg_envs.sim.core.MicrogridCore.reset_rows`."""
+    rows = np.asarray(rows, dtype=np.int64).reshape(-1)
+    # every seed is checked before any row is re-seeded or redrawn (all rows reset, or none)
+    seeds = [None] * len(rows) if seeds is None else [
+        check_entropy(s, f"reset(seed=...) for row {r}") for r, s in zip(rows.tolist(), seeds)]
+    groups: dict[int, tuple[CompiledScenario, list[int]]] = {}
+    for r, seed in zip(rows.tolist(), seeds):
+        if seed is not None:
+            core.seed_row(r, seed)
+        compiled = episode_scenario(core.scenario, core.grid, core.preset, core._fixed, core.rngs[r])
+        groups.setdefault(id(compiled), (compiled, []))[1].append(r)
+    for compiled, members in groups.values():
+        for r in members:
+            core.compiled[r] = compiled
+    labels = {}
+    for compiled, members in groups.values():
+        idx = np.array(members)
+        core._set_config(idx, compiled.initial)
+        sc = compiled.scenario
+        if sc.initial_voltage == "uniform":
+            lo, hi = sc.initial_voltage_frac
+            for r in members:
+                core.v[r] = core.rngs[r].uniform(lo, hi, core.n_inv) * core.v_ref
+        else:
+            core.v[idx] = core.v_ref
+        band = sc.failure_band_frac
+        core.band_lo[idx], core.band_hi[idx] = (-np.inf, np.inf) if band is None else band
+        core.next_event[idx] = next_event_step(compiled)
+        for r in members:
+            labels[r] = list(compiled.initial_labels)
+            core.failure[r] = None
+    core.zr[rows] = 1.0
+    core.zi[rows] = 0.0
+    core.omega[rows] = 0.0
+    core.u[rows] = 0.0
+    core.u_prev[rows] = 0.0
+    if core.vf:
+        core.u_omega[rows] = 0.0
+        core.u_omega_prev[rows] = 0.0
+    core.steps[rows] = 0
+    core.clip_total[rows] = 0
+    core.needs_reset[rows] = False
+    if core.current_limit:
+        p, q, i_mag, _ = limited_powers(core.zr[rows], core.zi[rows], core.v[rows], core.g[rows], core.b[rows],
+                                        core.i_max)
+        core.p[rows], core.q[rows], core._i_mag[rows] = p, q, i_mag
+    elif core.sparse:
+        sparse_bus_powers(core.zr, core.zi, core.omega, core.v, core.u, core.networks.nets, rows.tolist(),
+                          core._par, core.phasor, core.p, core.q)
+    else:
+        p, q = bus_powers(core.zr[rows], core.zi[rows], core.v[rows], core.g[rows], core.b[rows])
+        core.p[rows] = p
+        core.q[rows] = q
+    if core.faults is not None:
+        core.faults.reset_rows(rows)
+    if core.substeps.pending:
+        core.substeps.flush()
+    core._last_obs = None
+    return labels
+

@@ -137,7 +137,7 @@ def vf_stage_cost(omega, p_share, v, v_ref, q_share, du, du_omega, u_max, u_omeg
     """The V+f stage cost per inverter (dimensionless), elementwise on (..., n_inv) arrays:
     ``p_share`` = (L m P)_i (rad/s), ``q_share`` = (L n Q)_i (V), ``du``, ``du_omega`` the input
     changes over the step (V, rad/s). One definition: the env's reward and the metrics' episode
-    cost (:func:`mg_envs.policy.metrics.vf_episode_cost`) both call it."""
+    cost (:func:`mg_envs.policy.vf_metrics.vf_episode_cost`) both call it."""
     vs = COST_V_FRAC * v_ref
     return (w.w_freq * (omega / COST_OMEGA_RAD_S) ** 2 + w.w_p_share * (p_share / COST_OMEGA_RAD_S) ** 2
             + w.w_volt * ((v - v_ref) / vs) ** 2 + w.w_q_share * (q_share / vs) ** 2
