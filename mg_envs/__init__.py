@@ -2,8 +2,10 @@
 islanded microgrid (Toro et al., Koopman-based distributed MPC).
 
 Importing the package registers ``mg_envs/Microgrid-v0`` with Gymnasium (``gym.make``,
-``gym.make_vec``) and with PettingZoo (``pettingzoo.make("parallel" | "aec", ...)``). It does
-not import torch, stable-baselines3 or matplotlib.
+``gym.make_vec``) and with PettingZoo (``pettingzoo.make("parallel" | "aec", ...)``), and
+``mg_envs/MicrogridRL-v0`` (the same env with keyword defaults under which library-default RL
+learns, :mod:`mg_envs.envs.rl_preset`) with Gymnasium. It does not import torch,
+stable-baselines3 or matplotlib.
 """
 
 from __future__ import annotations
@@ -11,6 +13,7 @@ from __future__ import annotations
 __version__ = "0.1.0"
 
 ENV_ID = "mg_envs/Microgrid-v0"
+RL_ENV_ID = "mg_envs/MicrogridRL-v0"
 
 
 def _register() -> None:
@@ -21,6 +24,12 @@ def _register() -> None:
             id=ENV_ID,
             entry_point="mg_envs.envs.gym_env:MicrogridEnv",
             vector_entry_point="mg_envs.envs.vector_env:MicrogridVectorEnv",
+        )
+    if RL_ENV_ID not in gymnasium.registry:
+        gymnasium.register(
+            id=RL_ENV_ID,
+            entry_point="mg_envs.envs.rl_preset:make_env",
+            vector_entry_point="mg_envs.envs.rl_preset:make_vector_env",
         )
     try:
         import pettingzoo
@@ -42,6 +51,6 @@ from mg_envs.scenarios.scenario import Scenario  # noqa: E402
 from mg_envs.scenarios.shipped import load_scenario, scenario_path, shipped_scenarios  # noqa: E402
 
 __all__ = [
-    "ENV_ID", "Grid", "load_grid", "PRESETS", "Preset", "get_preset", "Scenario", "load_scenario",
+    "ENV_ID", "RL_ENV_ID", "Grid", "load_grid", "PRESETS", "Preset", "get_preset", "Scenario", "load_scenario",
     "scenario_path", "shipped_scenarios", "__version__",
 ]
