@@ -91,6 +91,8 @@ STEPS = (
          (f"{B}/bench_marl.py", "--quick", "--out", "{tmp}/results_marl.json")),
     Step("imitation", (f"{B}/bench_imitation.py", "--no-docs", "--out", _r("imitation")),
          (f"{B}/bench_imitation.py", "--quick", "--figure", "", "--out", "{tmp}/results_imitation.json")),
+    Step("defaults", (f"{B}/bench_defaults.py", "--jobs", "2", "--out", _r("defaults")),
+         (f"{B}/bench_defaults.py", "--quick", "--out", "{tmp}/results_defaults.json")),
     Step("rllib", (f"{B}/bench_rllib.py", "--out", _r("rllib")),
          (f"{B}/bench_rllib.py", "--quick", "--out", "{tmp}/results_rllib.json"), python=RLLIB_PYTHON),
     Step("soak", (f"{B}/bench_soak.py", "--out", _r("soak")),

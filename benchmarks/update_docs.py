@@ -16,7 +16,7 @@ whole by ``mg-eval reproduce``; the controller-timing block is appended to it wh
 ``reproduce`` has removed it. The blocks' writers live beside their benchmarks
 (``envs_docs.py``, ``baselines_docs.py``, ``bench_dmpc.py``, ``bench_policies.py``,
 ``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``bench_marl.py``, ``agents_results.py``,
-``bench_scale.py``, ``bench_training.py``, ``bench_imitation.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
+``bench_scale.py``, ``bench_training.py``, ``bench_imitation.py``, ``bench_defaults.py``); this file holds the controller comparison's writer (:func:`timing_markdown`)
 and the registry. Figures (PNG) are drawn by the benchmark scripts, not here.
 """
 
@@ -54,6 +54,7 @@ SOURCES = {
     "ci": "benchmarks/results_ci.json", "first_call": "benchmarks/results_first_call.json",
     "marl": "benchmarks/results_marl.json",
     "imitation": "benchmarks/results_imitation.json",
+    "defaults": "benchmarks/results_defaults.json",
 }
 
 
@@ -305,6 +306,18 @@ def _imitation(res: dict) -> list[str]:
     return bench_imitation.markdown(res)
 
 
+def _defaults(res: dict) -> list[str]:
+    from benchmarks import bench_defaults
+
+    return bench_defaults.markdown(res)
+
+
+def _defaults_readme(res: dict) -> list[str]:
+    from benchmarks import bench_defaults
+
+    return bench_defaults.readme_markdown(res)
+
+
 ENVS_KEYS, BASELINES_KEYS = envs_docs.BLOCKS, baselines_docs.BLOCKS
 MODEL_KEYS = ("model-dense-cost", "model-dense-or-sparse")
 
@@ -314,6 +327,7 @@ BLOCKS: tuple[Block, ...] = (
     Block("README.md", TIMING, ("controllers",), lambda r: timing_markdown(r)),
     Block("README.md", "scale-headline", ("scale_controllers",), _scale_headline),
     Block("README.md", "ci-times", ("ci",), _ci_times),
+    Block("README.md", "defaults-learn-summary", ("defaults",), _defaults_readme),
     Block("docs/results.md", TIMING, ("controllers",), lambda r: timing_markdown(r)),
     *(Block("docs/performance.md", k, ("envs", "scale"), _envs(k)) for k in ENVS_KEYS),
     Block("docs/performance.md", "first-call", ("first_call",), _first_call),
@@ -326,6 +340,7 @@ BLOCKS: tuple[Block, ...] = (
     Block("docs/agents.md", "rl-results", ("agents",), _rl_results),
     Block("docs/agents.md", "sb3-training", ("training",), _sb3_training),
     Block("docs/agents.md", "imitation", ("imitation",), _imitation),
+    Block("docs/agents.md", "defaults-learn", ("defaults",), _defaults),
     Block("docs/scale-out.md", "rllib-throughput", ("rllib", "training"), _rllib),
     Block("docs/scale-out.md", "sb3-training", ("training",), _sb3_training),
     Block("docs/marl.md", "marl-throughput", ("marl", "training"), _marl),
