@@ -137,6 +137,19 @@ def test_per_inverter_on_a_remote_env_runner(local_ray, workdir):
     other.reset(seed=0)
     with pytest.raises(ValueError, match=r"one network per inverter for \['inverter_1'.*but this env's agents are"):
         policy.reset(make_context(other))
+    # without mg_envs.json the modules are matched by name, the same policy
+    plain = _plain_copy(out, workdir / "own_plain")
+    again = rollout(load_policy(plain), scenario="load_step", preset="paper", seed=0)
+    np.testing.assert_array_equal(again.actions, traj.actions)
+    # a module not named after an inverter cannot be matched: the error names what to write
+    modules = plain.joinpath("learner_group", "learner", "rl_module")
+    (modules / "inverter_1").rename(modules / "p1")
+    renamed = load_policy(plain)
+    env = parallel_env(scenario="load_step")
+    env.reset(seed=0)
+    with pytest.raises(ValueError, match=r"no mg_envs\.json and the modules 'inverter_2' .*; no module is named after "
+                                         r"\['inverter_1'\]\. .*write mg_envs\.json beside the checkpoint"):
+        renamed.reset(make_context(env))
 
 
 def test_env_runners_replay_no_other_runners_episodes():
@@ -175,11 +188,81 @@ def test_cli_refuses_bad_policies_mode(capsys):
     assert "--policies 'each': expected one of shared, per-inverter" in capsys.readouterr().err
 
 
-def test_folder_without_metadata_is_refused(tmp_path):
-    with pytest.raises(ValueError, match=r"has no mg_envs\.json; save RLlib checkpoints with"):
+def test_folder_without_metadata_or_modules_is_refused(tmp_path):
+    with pytest.raises(ValueError, match=r"has neither mg_envs\.json \(written by python -m agents\.rllib_train\) "
+                                         r"nor RLlib's module folders learner_group/learner/rl_module/<module id>"):
         load_policy(tmp_path)
     (tmp_path / "mg_envs.json").write_text(json.dumps({"format": "sb3"}))
     with pytest.raises(ValueError, match=r"has format 'sb3', expected 'rllib'"):
         load_policy(tmp_path)
     with pytest.raises(ValueError, match="is not an RLlib checkpoint folder"):
         load_policy(tmp_path / "mg_envs.json")
+
+
+def _plain_copy(checkpoint: Path, where: Path) -> Path:
+    """A copy of ``checkpoint`` without mg_envs.json: what a user's own algo.save() leaves."""
+    shutil.copytree(checkpoint, where)
+    (where / "mg_envs.json").unlink()
+    return where
+
+
+def test_mg_eval_runs_a_plain_shared_checkpoint(shared_ckpt, workdir, tmp_path):
+    from mg_envs.evaluation.cli import main as mg_eval
+
+    plain = _plain_copy(shared_ckpt, workdir / "my_rllib_run")
+    policy = load_policy(plain)
+    assert policy.name == "my_rllib_run" and policy.agent_modules is None
+    env = parallel_env(scenario="load_step", preset="paper")
+    obs, _ = env.reset(seed=0)
+    policy.reset(make_context(env))
+    with_meta = load_policy(shared_ckpt)
+    with_meta.reset(make_context(env))
+    assert all(np.array_equal(policy.act(obs)[a], with_meta.act(obs)[a]) for a in env.possible_agents)
+    # the one shared module drives any grid's inverters
+    assert mg_eval(["run", str(plain), "--grid", "small6", "--scenario", "load_step", "--seed", "0",
+                    "--out", str(tmp_path), "--no-plots", "--quiet"]) == 0
+    (metrics_file,) = (tmp_path / "my_rllib_run").glob("*load_step*seed0.json")
+    expected = rollout(load_policy(plain), grid="small6", scenario="load_step", seed=0).metrics()["v_max_dev_pct"]
+    got = json.loads(metrics_file.read_text())
+    assert got.get("metrics", got)["v_max_dev_pct"] == pytest.approx(expected, rel=1e-12)
+
+
+def test_a_users_own_single_agent_checkpoint(local_ray, workdir, tmp_path, capsys):
+    """PPO on the Gymnasium face from RLlib's own API, saved with algo.save(): one joint module."""
+    import gymnasium as gym
+    from ray.rllib.algorithms.ppo import PPOConfig
+    from ray.tune.registry import register_env
+
+    from mg_envs.evaluation.cli import main as mg_eval
+
+    register_env("user_microgrid", lambda config: gym.make("mg_envs/Microgrid-v0", **config))
+    config = (PPOConfig().environment("user_microgrid", env_config={"scenario": "load_step"})
+              .env_runners(num_env_runners=0, num_envs_per_env_runner=1)
+              .training(train_batch_size_per_learner=200, minibatch_size=100, num_epochs=1)
+              .debugging(seed=0, log_level="ERROR"))
+    algo = config.build_algo()
+    try:
+        algo.train()
+        algo.save(str(workdir / "user_gym"))
+    finally:
+        algo.stop()
+    policy = load_policy(workdir / "user_gym")
+    (module,) = policy.modules.values()
+    env = parallel_env(scenario="load_step")
+    obs, _ = env.reset(seed=0)
+    policy.reset(make_context(env))
+    assert policy.joint
+    actions = policy.act(obs)
+    joint = torch.from_numpy(np.concatenate([obs[a] for a in env.possible_agents])[None, :])
+    with torch.no_grad():
+        out = module.forward_inference({"obs": joint})["action_dist_inputs"][0, :N_INV].numpy()
+    np.testing.assert_allclose([actions[a][0] for a in env.possible_agents], np.clip(out, -1, 1), rtol=0, atol=1e-6)
+    assert mg_eval(["run", str(workdir / "user_gym"), "--scenario", "load_step", "--seed", "0",
+                    "--out", str(tmp_path), "--no-plots", "--quiet"]) == 0
+    # on a grid of 13 inverters the joint module (45 values in, 5 out) does not fit: the error says so
+    capsys.readouterr()
+    assert mg_eval(["run", str(workdir / "user_gym"), "--grid", "cigre_lv", "--scenario", "load_step",
+                    "--seed", "0", "--out", str(tmp_path), "--no-plots", "--quiet"]) != 0
+    err = capsys.readouterr().err
+    assert "the modules 'default_policy' (observation 45, action 5)" in err
+    assert "all of them (117 values, 13 actions): evaluate it on the grid it was trained on (mg-eval --grid)" in err
