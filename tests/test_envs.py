@@ -99,6 +99,7 @@ def test_gym_make_and_make_vec():
     assert obs.shape == (3, 45)
 
 
+@pytest.mark.skipif(not hasattr(pettingzoo, "make"), reason="PettingZoo < 1.27 has no registry (pettingzoo.make)")
 def test_pettingzoo_make():
     par = pettingzoo.make("parallel", ENV_ID, preset="stressed")
     assert isinstance(par, microgrid_v0.raw_env) and par.core.preset.name == "stressed"

@@ -178,8 +178,10 @@ def test_every_dependency_is_pinned_by_the_constraints_files_within_pyproject(co
             f"constraints/{constraints} pins {req.name}=={pins[name]}, outside pyproject's {req}; run "
             "bash .ci/refresh-constraints")
     assert Version(pins["torch"]).base_version == "2.13.0" and "pip" in pins
-    if constraints == "rllib.txt":
+    if constraints == "rllib.txt":  # the lowest Gymnasium and PettingZoo: .ci/test runs the env tests on them
         assert pins["gymnasium"] == "1.2.2"
+        (floor,) = [r for r in reqs if r.name == "pettingzoo"]
+        assert str(floor.specifier) == f">={pins['pettingzoo']}", (floor, pins["pettingzoo"])
 
 
 def test_the_ci_scripts_install_from_the_constraints_files():
