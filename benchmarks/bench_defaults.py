@@ -134,7 +134,7 @@ def train_and_score(arm: str, scenario: str, seed: int, timesteps: int, episodes
         def _on_rollout_end(self) -> None:
             logged = self.model.logger.name_to_value
             diagnostics.append({"timesteps": int(self.num_timesteps),
-                                "sigma": float(torch.exp(self.model.policy.log_std).mean()),
+                                "sigma": float(torch.exp(self.model.policy.log_std.detach()).mean()),
                                 "value_loss": _finite(logged.get("train/value_loss")),
                                 "explained_variance": _finite(logged.get("train/explained_variance"))})
 
@@ -146,7 +146,7 @@ def train_and_score(arm: str, scenario: str, seed: int, timesteps: int, episodes
     wall = time.perf_counter() - t0
     scores = score(JointPolicy(model), env_kwargs(arm, scenario), eval_seeds(scenario, episodes))
     return {"arm": arm, "scenario": scenario, "seed": seed, "train_wall_s": wall, "timesteps": int(model.num_timesteps),
-            "sigma_end": float(torch.exp(model.policy.log_std).mean()), "diagnostics": diagnostics,
+            "sigma_end": float(torch.exp(model.policy.log_std.detach()).mean()), "diagnostics": diagnostics,
             "load_after": load(), **scores}
 
 
