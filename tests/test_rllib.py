@@ -25,6 +25,7 @@ from agents.rllib_policy import load_policy, read_meta  # noqa: E402
 from agents.rllib_train import RLlibTrainArgs, check_args, init_ray, main as train_main, train  # noqa: E402
 from mg_envs.microgrid_v0 import parallel_env  # noqa: E402
 from mg_envs.policy import make_context, rollout  # noqa: E402
+from mg_envs.sim.observation import OBS_DIM  # noqa: E402
 
 N_INV = 5  # inverters of the paper's grid
 #: one tiny PPO update: 200 env steps = 1000 agent-steps, two minibatches, one epoch
@@ -259,10 +260,11 @@ def test_a_users_own_single_agent_checkpoint(local_ray, workdir, tmp_path, capsy
     np.testing.assert_allclose([actions[a][0] for a in env.possible_agents], np.clip(out, -1, 1), rtol=0, atol=1e-6)
     assert mg_eval(["run", str(workdir / "user_gym"), "--scenario", "load_step", "--seed", "0",
                     "--out", str(tmp_path), "--no-plots", "--quiet"]) == 0
-    # on a grid of 13 inverters the joint module (45 values in, 5 out) does not fit: the error says so
+    # on a grid of 13 inverters the joint module (5 inverters' observations in, 5 actions out) does not fit
     capsys.readouterr()
     assert mg_eval(["run", str(workdir / "user_gym"), "--grid", "cigre_lv", "--scenario", "load_step",
                     "--seed", "0", "--out", str(tmp_path), "--no-plots", "--quiet"]) != 0
     err = capsys.readouterr().err
-    assert "the modules 'default_policy' (observation 45, action 5)" in err
-    assert "all of them (117 values, 13 actions): evaluate it on the grid it was trained on (mg-eval --grid)" in err
+    assert f"the modules 'default_policy' (observation {N_INV * OBS_DIM}, action {N_INV})" in err
+    assert (f"all of them ({13 * OBS_DIM} values, 13 actions): evaluate it on the grid it was trained on "
+            "(mg-eval --grid)") in err
