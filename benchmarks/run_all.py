@@ -97,6 +97,8 @@ STEPS = (
          (f"{B}/bench_rk4.py", "--quick", "--out", "{tmp}/results_rk4.json")),
     Step("vf", (f"{B}/bench_vf.py", "--out", _r("vf")),
          (f"{B}/bench_vf.py", "--quick", "--no-figures", "--out", "{tmp}/results_vf.json")),
+    Step("defaults", (f"{B}/bench_defaults.py", "--jobs", "2", "--out", _r("defaults")),
+         (f"{B}/bench_defaults.py", "--quick", "--out", "{tmp}/results_defaults.json")),
     Step("rllib", (f"{B}/bench_rllib.py", "--out", _r("rllib")),
          (f"{B}/bench_rllib.py", "--quick", "--out", "{tmp}/results_rllib.json"), python=RLLIB_PYTHON),
     Step("soak", (f"{B}/bench_soak.py", "--out", _r("soak")),

@@ -17,7 +17,7 @@ whole by ``mg-eval reproduce``; the controller-timing block is appended to it wh
 (``envs_docs.py``, ``baselines_docs.py``, ``bench_dmpc.py``, ``bench_policies.py``,
 ``make_scale_figures.py``, ``bench_soak.py``, ``bench_rllib.py``, ``marl_docs.py``, ``agents_results.py``,
 ``bench_scale.py``, ``training_docs.py``, ``bench_imitation.py``, ``bench_rk4.py``, ``bench_grid_character.py``,
-``grid_agents.py``, ``bench_vf.py``); the controller comparison's is ``controllers_docs.py``; this file holds only
+``grid_agents.py``, ``bench_vf.py``, ``bench_defaults.py``); the controller comparison's is ``controllers_docs.py``; this file holds only
 the registry. Figures (PNG) are drawn by the benchmark scripts, not here.
 """
 
@@ -56,6 +56,7 @@ SOURCES = {
     "rk4": "benchmarks/results_rk4.json",
     "grid_character": "benchmarks/results_grid_character.json",
     "vf": "benchmarks/results_vf.json",
+    "defaults": "benchmarks/results_defaults.json",
 }
 
 
@@ -217,6 +218,18 @@ def _vf_tradeoff(res: dict) -> list[str]:
     return bench_vf.tradeoff_markdown(res)
 
 
+def _defaults(res: dict) -> list[str]:
+    from benchmarks import bench_defaults
+
+    return bench_defaults.markdown(res)
+
+
+def _defaults_readme(res: dict) -> list[str]:
+    from benchmarks import bench_defaults
+
+    return bench_defaults.readme_markdown(res)
+
+
 ENVS_KEYS, BASELINES_KEYS = envs_docs.BLOCKS, baselines_docs.BLOCKS
 MODEL_KEYS = ("model-dense-cost", "model-dense-or-sparse")
 
@@ -226,6 +239,7 @@ BLOCKS: tuple[Block, ...] = (
     Block("README.md", TIMING, ("controllers",), lambda r: timing_markdown(r)),
     Block("README.md", "scale-headline", ("scale_controllers",), _scale_headline),
     Block("README.md", "ci-times", ("ci",), _ci_times),
+    Block("README.md", "defaults-learn-summary", ("defaults",), _defaults_readme),
     Block("docs/results.md", TIMING, ("controllers",), lambda r: timing_markdown(r)),
     *(Block("docs/performance.md", k, ("envs", "scale"), _envs(k)) for k in ENVS_KEYS),
     Block("docs/performance.md", "first-call", ("first_call",), _first_call),
@@ -239,6 +253,7 @@ BLOCKS: tuple[Block, ...] = (
     Block("docs/agents.md", "sb3-training", ("training",), _sb3_training),
     Block("docs/agents.md", "imitation", ("imitation",), _imitation),
     Block("docs/agents.md", "grid-agents", ("grid_agents",), _grid_agents),
+    Block("docs/agents.md", "defaults-learn", ("defaults",), _defaults),
     Block("docs/scale-out.md", "rllib-throughput", ("rllib", "training"), _rllib),
     Block("docs/scale-out.md", "sb3-training", ("training",), _sb3_training),
     Block("docs/marl.md", "marl-throughput", ("marl", "training"), _marl),
