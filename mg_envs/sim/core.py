@@ -27,8 +27,9 @@ from mg_envs.sim.current_limit import rk4_step_limited
 from mg_envs.sim.fault_channel import FaultRuntime
 from mg_envs.sim.networks import RowNetworks
 from mg_envs.sim.observation import (
-    OBS_CLIP, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR, ObservationSpec, observe_numpy, post_step_numba,
+    OBS_CLIP, OMEGA_SCALE_RAD_S, P_SCALE_W, Q_SCALE_VAR, ObservationSpec, observe_numpy,
 )
+from mg_envs.sim.post_step import post_step_numba
 from mg_envs.sim.physics import HAVE_NUMBA, DroopParams, pack_params, rk4_step, rk4_step_into, rk4_step_sparse
 from mg_envs.sim.reward import RewardWeights, reward
 from mg_envs.sim.row_substeps import RowSubsteps
@@ -360,7 +361,7 @@ class MicrogridCore:
         return np.hypot(self.p, self.q) / np.abs(self.v)
 
     def _post_step_numba(self):
-        """(obs, reward, (L V), bad codes) from the numba kernel (:func:`mg_envs.sim.observation.post_step_numba`)."""
+        """(obs, reward, (L V), bad codes) from the numba kernel (:func:`mg_envs.sim.post_step.post_step_numba`)."""
         return post_step_numba(self)
 
     def _reasons(self, bad: np.ndarray) -> list[str | None]:

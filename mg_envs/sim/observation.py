@@ -173,21 +173,3 @@ def observe_numpy(v, p, q, omega, u, adjacency, lap, degree, n_v_per_var, v_ref_
     np.nan_to_num(obs, copy=False, nan=0.0, posinf=OBS_CLIP, neginf=-OBS_CLIP)
     np.clip(obs, -OBS_CLIP, OBS_CLIP, out=obs)
     return obs.astype(np.float32)
-def post_step_numba(core):
-    """(obs, reward, (L V), bad codes) of a :class:`~mg_envs.sim.core.MicrogridCore`'s state from the
-    numba kernel (:func:`mg_envs.sim.kernels.post_step`), the loading column filled after it."""
-    from mg_envs.sim.kernels import post_step
-
-    nb, n = core.v.shape
-    obs = np.empty((nb, n, OBS_DIM), dtype=np.float32)
-    rew = np.empty((nb, n))
-    lv = np.empty((nb, n))
-    bad = np.empty(nb, dtype=np.int8)
-    # the sparse network reads neighbour lists; the dense one the adjacency (empty lists)
-    net = core.networks
-    post_step(core.v, core.p, core.q, core.omega, core.u, core.u_prev, net.adjacency, net.neighbour_lists(), net.degree,
-              core.params.n_v_per_var, core.v_ref, core.u_max, core._post_consts,
-              core.band_lo, core.band_hi, obs, rew, lv, bad)
-    obs[..., LOADING] = loading_column(core.p, core.q, core.s_rated)
-    return obs, rew, lv, bad
-
