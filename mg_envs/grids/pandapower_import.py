@@ -45,6 +45,8 @@ import numpy as np
 from mg_envs import validate as check
 from mg_envs.errors import GridError
 from mg_envs.grids.grid import MAX_F0_HZ, MIN_F0_HZ, Grid, Line, check_grid_name, electrical_neighbours
+from mg_envs.grids.pandapower_branches import nearest_tree, pandapower_index, trafo_pi
+from mg_envs.grids.pandapower_branches import value as _value
 from mg_envs.grids.presets import Preset
 
 
@@ -72,24 +74,6 @@ def _element(table: str, idx, row) -> str:
     """``line 3 ('L3')``: an element as pandapower numbers and names it."""
     name = row.get("name") if hasattr(row, "get") else None
     return f"{table} {idx}" + (f" ({name!r})" if isinstance(name, str) else "")
-
-
-def _value(row, key: str, where: str, *, minimum: float | None = None, positive: bool = False,
-           maximum: float | None = None) -> float:
-    """The column ``key`` of an element's row as a finite float in range, else GridError naming
-    the element in pandapower's numbering."""
-    value = row[key]
-    try:
-        x = float(value)
-    except (TypeError, ValueError):
-        x = math.nan
-    ok = (math.isfinite(x) and not isinstance(value, (bool, np.bool_))
-          and (minimum is None or x >= minimum) and (not positive or x > 0) and (maximum is None or x <= maximum))
-    if not ok:
-        need = " > 0" if positive else (f" >= {minimum:g}" if minimum is not None else "")
-        need += f" and <= {maximum:g}" if maximum is not None else ""
-        raise GridError(f"pandapower net: {where} has {key}={value!r}; expected a finite number{need}")
-    return x
 
 
 def _merge_buses(net) -> dict[int, int]:
@@ -225,7 +209,7 @@ def from_pandapower(
     else:
         if not isinstance(inverter_buses, (list, tuple, np.ndarray)):
             raise GridError(f"inverter_buses={inverter_buses!r}; expected a list of bus indices or 'der'")
-        pp_buses = [_index(b, f"inverter_buses[{k}]") for k, b in enumerate(inverter_buses)]
+        pp_buses = [pandapower_index(b, f"inverter_buses[{k}]") for k, b in enumerate(inverter_buses)]
         labels = [f"bus {b}" for b in pp_buses]
     if not pp_buses:
         raise GridError("inverter_buses is empty; a microgrid needs one inverter")
@@ -295,7 +279,7 @@ def from_pandapower(
         if not x > 0:
             raise GridError(f"pandapower net: {where} has no reactance (vk_percent={vk:g}, vkr_percent={vkr:g}); "
                             "expected vk_percent > vkr_percent")
-        x, r, y_sh = _trafo_pi(tr, where, complex(r, x), sn, vn_lv, refer(vn_lv))
+        x, r, y_sh = trafo_pi(tr, where, complex(r, x), sn, vn_lv, refer(vn_lv))
         branches.append((f"T{idx}", ends, x, r, y_sh, bool(tr.in_service) and idx not in open_trafo_sw, "both"))
 
     # the grid's buses: the merged buses a branch or an inverter touches (a bus left with neither,
@@ -319,7 +303,7 @@ def from_pandapower(
     n_net = len(reps)
     load_p = np.zeros(n_net)
     load_q = np.zeros(n_net)
-    drop = {_index(i, f"drop_loads[{k}]") for k, i in enumerate(drop_loads)}
+    drop = {pandapower_index(i, f"drop_loads[{k}]") for k, i in enumerate(drop_loads)}
     unknown = sorted(drop - {int(i) for i in net.load.index})
     if unknown:
         raise GridError(f"drop_loads names loads {unknown} that the net does not have; its loads are "
@@ -359,7 +343,7 @@ def from_pandapower(
     # all adjacent to each other, which would make the graph complete)
     net_lines = lines[: len(lines) - (0 if coupling_x_pu is None else n_inv)]
     adjacent = electrical_neighbours(n_net, net_lines, inv_net_bus)
-    electrical = _nearest_tree(n_net, net_lines, inv_net_bus, adjacent, omega0)
+    electrical = nearest_tree(n_net, net_lines, inv_net_bus, adjacent, omega0)
     star = tuple((1, k) for k in range(2, n_inv + 1))
     chain = tuple((k, k + 1) for k in range(1, n_inv))
     share = ratings / ratings.sum()
@@ -383,75 +367,3 @@ def from_pandapower(
         v_base_v=v_base, bus_names=tuple(bus_names), presets={preset_name: preset},
         default_preset=preset_name,
     )
-
-
-def _trafo_pi(tr, where: str, z_ohm: complex, sn_mva: float, vn_lv_kv: float, refer_lv: float):
-    """(x, r, whole shunt admittance) of a transformer's pi model, referred to v_base.
-
-    pandapower's T model has half the leakage impedance ``z_ohm`` on each side of the magnetising
-    admittance ``y_m = g + j b`` (g from ``pfe_kw``, b = -sqrt((i0 S)^2 - pfe^2) / V^2, inductive);
-    the star-delta transformation gives the series impedance ``z_a z_b / z_m + z_a + z_b`` and equal
-    shunts ``z_b / sum`` at both ends (z_a = z_b = z / 2, z_m = 1 / y_m), as in pandapower's power flow."""
-    pfe = _value(tr, "pfe_kw", where, minimum=0.0) * 1e-3 if "pfe_kw" in tr else 0.0
-    i0 = _value(tr, "i0_percent", where, minimum=0.0) if "i0_percent" in tr else 0.0
-    if pfe == 0.0 and i0 == 0.0:
-        return z_ohm.imag, z_ohm.real, 0j
-    for key in ("leakage_resistance_ratio_hv", "leakage_reactance_ratio_hv"):
-        ratio = tr.get(key) if hasattr(tr, "get") else None
-        if ratio is not None and np.isfinite(float(ratio)) and float(ratio) != 0.5:
-            raise GridError(f"pandapower net: {where} has {key}={float(ratio):g}; only the symmetric T model "
-                            "(0.5) is converted")
-    b_mva = -math.sqrt(max((i0 / 100 * sn_mva) ** 2 - pfe**2, 0.0))
-    y_m = complex(pfe, b_mva) / vn_lv_kv**2 / refer_lv            # S, referred to v_base
-    za = zb = 0.5 * z_ohm
-    zm = 1.0 / y_m
-    total = za * zb + za * zm + zb * zm
-    series = total / zm
-    return series.imag, series.real, 2.0 / (total / zb)
-
-
-def _index(value, where: str) -> int:
-    """A pandapower element index: an int (a numpy integer too), never a bool or 1.5."""
-    if not isinstance(value, (float, np.floating)):
-        try:
-            return check.integer(value, where, GridError, minimum=0)
-        except GridError:
-            pass
-    raise GridError(f"{where}={value!r}; expected an integer pandapower index >= 0")
-
-
-def _nearest_tree(n_buses, lines, inv_buses, edges, omega0):
-    """The minimum spanning tree of ``edges`` weighted by the impedance distance between the
-    inverters' buses (resistance distance of the network with weights |y| of closed lines)."""
-    lap = np.zeros((n_buses, n_buses))
-    for ln in lines:
-        if not ln.normally_open:
-            a, b = ln.from_bus - 1, ln.to_bus - 1
-            y = 1.0 / abs(complex(ln.r_ohm, omega0 * ln.l_mh * 1e-3))
-            lap[a, a] += y
-            lap[b, b] += y
-            lap[a, b] -= y
-            lap[b, a] -= y
-    pinv = np.linalg.pinv(lap)
-    bus = [b - 1 for b in inv_buses]
-
-    def dist(i, j):
-        a, b = bus[i - 1], bus[j - 1]
-        return pinv[a, a] + pinv[b, b] - 2 * pinv[a, b]
-
-    # Kruskal on the candidate edges; ties broken by the edge order
-    parent = list(range(len(inv_buses) + 1))
-
-    def find(x):
-        while parent[x] != x:
-            parent[x] = parent[parent[x]]
-            x = parent[x]
-        return x
-
-    tree = []
-    for i, j in sorted(edges, key=lambda e: (round(dist(*e), 12), e)):
-        ri, rj = find(i), find(j)
-        if ri != rj:
-            parent[ri] = rj
-            tree.append((i, j))
-    return tuple(sorted(tree))
