@@ -20,6 +20,7 @@ from hypothesis import HealthCheck, given, settings, strategies as st
 
 import mg_envs
 import mg_envs.sim.core as core_module
+import mg_envs.sim.rows as rows_module
 import mg_envs.sim.row_substeps as row_substeps
 from mg_envs import microgrid_v0
 from mg_envs.sim.core import MicrogridCore
@@ -291,7 +292,7 @@ def test_a_step_that_fails_mid_way_counts_no_clipped_action(monkeypatch):
     def broken(*args, **kwargs):
         raise RuntimeError("event failed")
 
-    monkeypatch.setattr(core_module, "apply_event", broken)
+    monkeypatch.setattr(rows_module, "apply_event", broken)  # the events fire in sim.rows
     acts = zeros()
     acts["inverter_1"] = np.array([5.0], np.float32)
     with pytest.raises(RuntimeError, match="event failed"):
