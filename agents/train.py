@@ -179,6 +179,20 @@ def _chunk(args: TrainArgs, done: int) -> int:
     return min(left, args.eval_every - done % args.eval_every)
 
 
+def _pretrain(args: TrainArgs, model, lean, progress: Progress, evaluate: Evaluator | None) -> dict:
+    """The DMPC pretraining through ``lean``'s collection, evaluated after each phase; its record."""
+    from agents.imitation import pretrain
+
+    def after_phase(record: dict) -> None:
+        if evaluate is not None:
+            evaluate(model, record["phase"])
+
+    record = pretrain(lean, args, on_step=progress.steps, on_phase=progress.phase, log=after_phase,
+                      on_rollout_end=progress.rollout_end)
+    progress.phase(None)
+    return record
+
+
 def _train_lean(args: TrainArgs, model, env, progress: Progress, evaluate: Evaluator | None) -> dict:
     """PPO with :class:`agents.lean_ppo.LeanPPO` (after the DMPC pretraining when asked); the summary's extras."""
     from agents.lean_ppo import LeanPPO
@@ -188,15 +202,7 @@ def _train_lean(args: TrainArgs, model, env, progress: Progress, evaluate: Evalu
     if evaluate is not None:
         evaluate(model, "start")
     if args.pretrain == "dmpc":
-        from agents.imitation import pretrain
-
-        def after_phase(record: dict) -> None:
-            if evaluate is not None:
-                evaluate(model, record["phase"])
-
-        extra["pretrain"] = pretrain(lean, args, on_step=progress.steps, on_phase=progress.phase, log=after_phase,
-                                     on_rollout_end=progress.rollout_end)
-        progress.phase(None)
+        extra["pretrain"] = _pretrain(args, model, lean, progress, evaluate)
     while model.num_timesteps < args.timesteps:
         chunk = _chunk(args, model.num_timesteps)
         lean.learn(chunk, on_step=progress.steps, on_rollout_end=progress.rollout_end)
@@ -212,16 +218,9 @@ def _train_sb3(args: TrainArgs, model, env, progress: Progress, evaluate: Evalua
     if evaluate is not None:
         evaluate(model, "start")
     if args.pretrain == "dmpc":
-        from agents.imitation import pretrain
         from agents.lean_ppo import LeanPPO
 
-        def after_phase(record: dict) -> None:
-            if evaluate is not None:
-                evaluate(model, record["phase"])
-
-        extra["pretrain"] = pretrain(LeanPPO(model, env.venv, seed=args.seed), args, on_step=progress.steps,
-                                     on_phase=progress.phase, log=after_phase, on_rollout_end=progress.rollout_end)
-        progress.phase(None)
+        extra["pretrain"] = _pretrain(args, model, LeanPPO(model, env.venv, seed=args.seed), progress, evaluate)
     callback = _sb3_callback(progress)
     while model.num_timesteps < args.timesteps:
         chunk = _chunk(args, model.num_timesteps)

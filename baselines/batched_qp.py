@@ -37,7 +37,7 @@ from typing import NamedTuple
 
 import numpy as np
 
-from baselines.batched_qp_kernel import INF_BOUND, SOLVED, STATUS_NAMES, _solve_range, gi_solve
+from baselines.batched_qp_kernel import INF_BOUND, SOLVED, STATUS_NAMES, solve_range, gi_solve
 from baselines.numba_runtime import compile_notice, run_chunks
 
 __all__ = ["INF_BOUND", "STATUS_NAMES", "BatchSolution", "BatchedDenseQp", "factor_hessian", "gi_solve"]
@@ -174,6 +174,6 @@ class BatchedDenseQp:
             self._active = np.zeros((n_qp, self.n_vars), dtype=np.int64)
             self._n_active = np.zeros(n_qp, dtype=np.int64)
         with compile_notice("batched QP solver"):
-            run_chunks(_solve_range, n_qp, kinds, self._J0, self._A, self._ok, arrays["q"], arrays["l"], arrays["u"],
+            run_chunks(solve_range, n_qp, kinds, self._J0, self._A, self._ok, arrays["q"], arrays["l"], arrays["u"],
                        x, status, iterations, self._active, self._n_active, warm, self.tol, self.max_iter)
         return BatchSolution(x, status, iterations, self._n_active.copy())

@@ -1,7 +1,7 @@
 """The compiled dual active-set (Goldfarb-Idnani) solve of one small dense QP, and of a range of them.
 
 The algorithm of :mod:`baselines.batched_qp` (whose docstring explains the method and the problem
-form): :func:`gi_solve` solves one problem from its factored Hessian ``J0 = L^-T``; ``_solve_range``
+form): :func:`gi_solve` solves one problem from its factored Hessian ``J0 = L^-T``; ``solve_range``
 solves problems ``i0:i1`` of a batch, each with its kind's ``J0`` and ``A``. The status codes and
 tolerances below are shared with the Python face and with :mod:`baselines.batched_dmpc_kernel`,
 which calls :func:`gi_solve` inside its own kernel.
@@ -259,7 +259,7 @@ def gi_solve(J0, A, q, lo, hi, x, J, R, d, z, r, mult, active, n_warm, tol, max_
 
 
 @numba.njit(cache=True, nogil=True, error_model="numpy")
-def _solve_range(i0, i1, kinds, J0s, As, ok, q, lo, hi, x, status, iterations, active_sets, n_active, warm, tol,
+def solve_range(i0, i1, kinds, J0s, As, ok, q, lo, hi, x, status, iterations, active_sets, n_active, warm, tol,
                  max_iter):
     n = q.shape[1]
     J = np.empty((n, n))

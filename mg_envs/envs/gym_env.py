@@ -46,7 +46,7 @@ from mg_envs.sim.actions import check_seed, joint_actions
 from mg_envs.sim.core import MicrogridCore
 from mg_envs.sim.fault_channel import fault_status
 from mg_envs.sim.observation import OBS_CLIP, OBS_DIM, OBS_FIELDS
-from mg_envs.envs.render import ansi_table, rgb_plot
+from mg_envs.envs.render import render_face
 
 
 def time_limit_of_make(depth: int = 8) -> int | None:
@@ -132,18 +132,7 @@ class MicrogridEnv(gym.Env):
                 bool(trunc[0]), info)
 
     def render(self):
-        if self.render_mode is None:
-            gym.logger.warn("render() called without a render_mode; pass render_mode='ansi', 'human' or 'rgb_array'")
-            return None
-        if self.core.compiled[0] is None:
-            raise ResetNeeded("call reset() before render()")
-        if self.render_mode == "rgb_array":
-            return rgb_plot(self.core, self._history)
-        text = ansi_table(self.core)
-        if self.render_mode == "human":
-            print(text, end="")
-            return None
-        return text
+        return render_face(self.core, self.render_mode, self._history)
 
     # the text behind the info's flags, as in the PettingZoo face
     def last_events(self) -> list[str]:

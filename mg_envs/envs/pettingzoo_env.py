@@ -102,7 +102,7 @@ from mg_envs.errors import ActionError, did_you_mean
 from mg_envs.sim.fault_channel import fault_status
 from mg_envs.sim.observation import OBS_FIELDS
 from mg_envs.scenarios.faults import max_reconnections
-from mg_envs.envs.render import ansi_table, rgb_plot
+from mg_envs.envs.render import render_face
 
 ENV_ID = "mg_envs/Microgrid-v0"
 #: The voltage-and-frequency task's id: the same env with ``task="voltage_frequency"``.
@@ -278,20 +278,7 @@ class raw_env(ParallelEnv):
         return obs, rewards, terminations, truncations, infos
 
     def render(self):
-        if self.render_mode is None:
-            import gymnasium
-
-            gymnasium.logger.warn("render() called without a render_mode; pass render_mode='ansi', 'human' or 'rgb_array'")
-            return None
-        if self.core.compiled[0] is None:
-            raise ResetNeeded("call reset() before render()")
-        if self.render_mode == "rgb_array":
-            return rgb_plot(self.core, self._history)
-        text = ansi_table(self.core)
-        if self.render_mode == "human":
-            print(text, end="")
-            return None
-        return text
+        return render_face(self.core, self.render_mode, self._history)
 
     def state(self) -> np.ndarray:
         """Global state: every agent's observation, concatenated, (OBS_DIM N,) ((VF_OBS_DIM N,) V+f) float32 in

@@ -51,3 +51,23 @@ def rgb_plot(core, history: list[tuple[float, np.ndarray]], row: int = 0) -> np.
     fig.canvas.draw()
     image = np.asarray(fig.canvas.buffer_rgba())[..., :3].copy()
     return image
+
+
+def render_face(core, render_mode, history):
+    """``render()`` of a face over ``core``: the text table (returned for ``"ansi"``, printed for
+    ``"human"``), the plot of ``history`` for ``"rgb_array"``; a warning and None without a mode."""
+    import gymnasium
+    from gymnasium.error import ResetNeeded
+
+    if render_mode is None:
+        gymnasium.logger.warn("render() called without a render_mode; pass render_mode='ansi', 'human' or 'rgb_array'")
+        return None
+    if core.compiled[0] is None:
+        raise ResetNeeded("call reset() before render()")
+    if render_mode == "rgb_array":
+        return rgb_plot(core, history)
+    text = ansi_table(core)
+    if render_mode == "human":
+        print(text, end="")
+        return None
+    return text

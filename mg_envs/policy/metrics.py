@@ -35,21 +35,21 @@ from mg_envs.policy.timing import TIMING_UNITS, timing_metrics, timing_stats  # 
 from mg_envs.sim.reward import RewardWeights, outside_band, stage_cost
 
 
-def _as_2d(name: str, x) -> np.ndarray:
+def check_2d(name: str, x) -> np.ndarray:
     a = np.asarray(x, dtype=float)
     if a.ndim != 2:
         raise ValueError(f"expected {name} with 2 dims (T, n_inv) but found {a.ndim}")
     return a
 
 
-def _like(name: str, x, ref: np.ndarray) -> np.ndarray:
-    a = _as_2d(name, x)
+def check_like(name: str, x, ref: np.ndarray) -> np.ndarray:
+    a = check_2d(name, x)
     if a.shape != ref.shape:
         raise ValueError(f"expected {name} with shape {ref.shape} (T, n_inv) like v_v but found {a.shape}")
     return a
 
 
-def _per_inverter(name: str, x, n_inv: int, allow_scalar: bool = True) -> np.ndarray:
+def check_per_inverter(name: str, x, n_inv: int, allow_scalar: bool = True) -> np.ndarray:
     a = np.asarray(x, dtype=float)
     if not ((allow_scalar and a.ndim == 0) or a.shape == (n_inv,)):
         found = a.shape if a.ndim else "a scalar"
@@ -58,14 +58,14 @@ def _per_inverter(name: str, x, n_inv: int, allow_scalar: bool = True) -> np.nda
     return np.broadcast_to(a, (n_inv,))
 
 
-def _v_ref(v_ref_v, n_inv: int) -> np.ndarray:
-    ref = _per_inverter("v_ref_v", v_ref_v, n_inv)
+def v_ref_per_inverter(v_ref_v, n_inv: int) -> np.ndarray:
+    ref = check_per_inverter("v_ref_v", v_ref_v, n_inv)
     if not np.all(np.isfinite(ref) & (ref > 0)):
         raise ValueError(f"expected v_ref_v finite and > 0 but found {ref}")
     return ref
 
 
-def _times(t_s, n_rows: int) -> np.ndarray:
+def check_times(t_s, n_rows: int) -> np.ndarray:
     t = np.asarray(t_s, dtype=float)
     if t.shape != (n_rows,):
         raise ValueError(f"expected t_s with shape ({n_rows},) like v_v's rows but found {t.shape}")
@@ -76,7 +76,7 @@ def _times(t_s, n_rows: int) -> np.ndarray:
     return t
 
 
-def _control_period_s(t: np.ndarray) -> float:
+def control_period_s(t: np.ndarray) -> float:
     if t.size < 2:
         raise ValueError(f"cannot infer the control period from t_s with {t.size} sample(s); pass dt_s")
     steps = np.diff(t)
@@ -88,7 +88,7 @@ def _control_period_s(t: np.ndarray) -> float:
     return dt
 
 
-def _rms(x, axis=None):
+def rms_of(x, axis=None):
     x = np.asarray(x, dtype=float)
     if x.size == 0:
         return math.nan if axis is None else np.full(np.delete(x.shape, axis), np.nan)
@@ -96,8 +96,8 @@ def _rms(x, axis=None):
 
 
 def _deviation_pct(v_v, v_ref_v) -> np.ndarray:
-    v = _as_2d("v_v", v_v)
-    ref = _v_ref(v_ref_v, v.shape[1])
+    v = check_2d("v_v", v_v)
+    ref = v_ref_per_inverter(v_ref_v, v.shape[1])
     return (v - ref) / ref * 100.0
 
 
@@ -107,7 +107,7 @@ def voltage_rms_deviation_pct(v_v, v_ref_v, axis: int | None = None):
     ``axis=None`` averages over time and inverters (a float); ``axis=0`` over time only, giving
     one value per inverter (n_inv,). NaN in ``v_v`` gives NaN; an empty record gives NaN.
     """
-    return _rms(_deviation_pct(v_v, v_ref_v), axis=axis)
+    return rms_of(_deviation_pct(v_v, v_ref_v), axis=axis)
 
 
 def voltage_max_deviation_pct(v_v, v_ref_v, axis: int | None = None):
@@ -117,7 +117,7 @@ def voltage_max_deviation_pct(v_v, v_ref_v, axis: int | None = None):
     """
     dev = np.abs(_deviation_pct(v_v, v_ref_v))
     if dev.size == 0:
-        return _rms(dev, axis=axis)  # NaN of the right shape
+        return rms_of(dev, axis=axis)  # NaN of the right shape
     return float(np.max(dev)) if axis is None else np.max(dev, axis=axis)
 
 
@@ -135,18 +135,18 @@ def settling_times_per_inverter_s(t_s, v_v, v_ref_v, event_times_s: Sequence[flo
     (an event after the record's end, or two events within one control period).
     Event times must be non-decreasing, in s.
     """
-    v = _as_2d("v_v", v_v)
-    t, ref = _times(t_s, v.shape[0]), _v_ref(v_ref_v, v.shape[1])
-    return _settling_of(t, np.abs(v - ref) <= tol_frac * ref, event_times_s, window_end_s)
+    v = check_2d("v_v", v_v)
+    t, ref = check_times(t_s, v.shape[0]), v_ref_per_inverter(v_ref_v, v.shape[1])
+    return settling_after_events(t, np.abs(v - ref) <= tol_frac * ref, event_times_s, window_end_s)
 
 
-def _settling_of(t: np.ndarray, inside: np.ndarray, event_times_s, window_end_s) -> np.ndarray:
+def settling_after_events(t: np.ndarray, inside: np.ndarray, event_times_s, window_end_s) -> np.ndarray:
     """The windows and settling instants of :func:`settling_times_per_inverter_s` for any
     (T, n_inv) ``inside`` mask (the frequency restoration uses it with its own band)."""
     events = np.asarray(event_times_s, dtype=float).ravel()
     if np.any(np.diff(events) < 0) or not np.all(np.isfinite(events)):
         raise ValueError(f"expected finite, non-decreasing event_times_s but found {events.tolist()}")
-    eps = 1e-6 * (_control_period_s(t) if t.size > 1 else 1.0)
+    eps = 1e-6 * (control_period_s(t) if t.size > 1 else 1.0)
     end = t.size if window_end_s is None else int(np.searchsorted(t, window_end_s + eps, side="right"))
     starts = np.searchsorted(t, events - eps, side="left")
     out = np.full((events.size, inside.shape[1]), np.nan)
@@ -183,9 +183,9 @@ def time_outside_band_s(t_s, v_v, v_ref_v, band_frac: float = 0.05, dt_s: float 
     where ANY inverter is outside (a float), or per inverter (n_inv,) with ``per_inverter=True``.
     A non-finite voltage counts as outside.
     """
-    v = _as_2d("v_v", v_v)
-    t, ref = _times(t_s, v.shape[0]), _v_ref(v_ref_v, v.shape[1])
-    dt = _control_period_s(t) if dt_s is None else float(dt_s)
+    v = check_2d("v_v", v_v)
+    t, ref = check_times(t_s, v.shape[0]), v_ref_per_inverter(v_ref_v, v.shape[1])
+    dt = control_period_s(t) if dt_s is None else float(dt_s)
     out = outside_band(v, ref, band_frac) | ~np.isfinite(v)
     return np.sum(out, axis=0) * dt if per_inverter else float(np.sum(out.any(axis=1)) * dt)
 
@@ -206,15 +206,15 @@ def time_outside_box_s(t_s, v_v, v_min_v, v_max_v, tol_v: float = BOX_TOL_V, dt_
     ``t_s`` if None): the samples where ANY inverter is outside (a float), or per inverter
     (n_inv,) with ``per_inverter=True``.
     """
-    v = _as_2d("v_v", v_v)
-    t = _times(t_s, v.shape[0])
-    lo, hi = _per_inverter("v_min_v", v_min_v, v.shape[1]), _per_inverter("v_max_v", v_max_v, v.shape[1])
+    v = check_2d("v_v", v_v)
+    t = check_times(t_s, v.shape[0])
+    lo, hi = check_per_inverter("v_min_v", v_min_v, v.shape[1]), check_per_inverter("v_max_v", v_max_v, v.shape[1])
     if not (math.isfinite(float(tol_v)) and float(tol_v) >= 0.0):
         raise ValueError(f"tol_v={tol_v!r}: expected a finite tolerance >= 0 V")
     if not np.all(np.isfinite(lo) & np.isfinite(hi) & (lo <= hi)):
         raise ValueError(f"expected a box with finite v_min_v <= v_max_v but found v_min_v={lo.tolist()}, "
                          f"v_max_v={hi.tolist()}")
-    dt = _control_period_s(t) if dt_s is None else float(dt_s)
+    dt = control_period_s(t) if dt_s is None else float(dt_s)
     with np.errstate(invalid="ignore"):
         out = (v < lo - tol_v) | (v > hi + tol_v) | ~np.isfinite(v)
     return np.sum(out, axis=0) * dt if per_inverter else float(np.sum(out.any(axis=1)) * dt)
@@ -230,8 +230,8 @@ def q_sharing_error(q_var, n_v_per_var, adjacency=None) -> tuple[float, float]:
     the RMS over time of the spread; the relative error divides it by mean_{k,i} |x_ki| (0.0 when
     that mean is 0, which implies x == 0). NaN in ``q_var`` gives NaN; empty gives NaN.
     """
-    q = _as_2d("q_var", q_var)
-    return _sharing_error(q * _per_inverter("n_v_per_var", n_v_per_var, q.shape[1], allow_scalar=False), adjacency)
+    q = check_2d("q_var", q_var)
+    return _sharing_error(q * check_per_inverter("n_v_per_var", n_v_per_var, q.shape[1], allow_scalar=False), adjacency)
 
 
 def p_sharing_error(p_w, m_rad_s_per_w, adjacency=None) -> tuple[float, float]:
@@ -240,8 +240,8 @@ def p_sharing_error(p_w, m_rad_s_per_w, adjacency=None) -> tuple[float, float]:
     The definition of :func:`q_sharing_error` on x_i = m_i P_i (rad/s): proportional sharing
     means m_i P_i equal for all i (P_i in W, m_i the frequency droop gains in rad/s per W).
     """
-    p = _as_2d("p_w", p_w)
-    return _sharing_error(p * _per_inverter("m_rad_s_per_w", m_rad_s_per_w, p.shape[1], allow_scalar=False),
+    p = check_2d("p_w", p_w)
+    return _sharing_error(p * check_per_inverter("m_rad_s_per_w", m_rad_s_per_w, p.shape[1], allow_scalar=False),
                           adjacency)
 
 
@@ -265,7 +265,7 @@ def _sharing_error(x: np.ndarray, adjacency) -> tuple[float, float]:
 
 def consensus_error_v(lv_v, axis: int | None = None):
     """RMS of the consensus error (L V)_i in V, over everything or along ``axis`` (0: per inverter)."""
-    return _rms(_as_2d("lv_v", lv_v), axis=axis)
+    return rms_of(check_2d("lv_v", lv_v), axis=axis)
 
 
 class ControlEffort(NamedTuple):
@@ -282,10 +282,10 @@ def control_effort(u_v, dt_s: float, u_initial_v=0.0) -> ControlEffort:
     ``u_v`` (T, n_inv) in V, ``dt_s`` the control period in s. Increments are u_k - u_{k-1} with
     u_{-1} = ``u_initial_v`` (scalar or (n_inv,), V), as in the cost's ``delta_u`` term.
     """
-    u = _as_2d("u_v", u_v)
+    u = check_2d("u_v", u_v)
     per_inverter = np.sum(u * u, axis=0) * float(dt_s)
-    du = np.diff(u, axis=0, prepend=_per_inverter("u_initial_v", u_initial_v, u.shape[1])[None, :])
-    return ControlEffort(per_inverter, float(np.sum(per_inverter)), float(_rms(du)))
+    du = np.diff(u, axis=0, prepend=check_per_inverter("u_initial_v", u_initial_v, u.shape[1])[None, :])
+    return ControlEffort(per_inverter, float(np.sum(per_inverter)), float(rms_of(du)))
 
 
 def episode_cost(v_v, u_v, lv_v, v_ref_v, weights: RewardWeights | dict | None = None, u_initial_v=0.0) -> float:
@@ -294,10 +294,10 @@ def episode_cost(v_v, u_v, lv_v, v_ref_v, weights: RewardWeights | dict | None =
     Step k uses v_v[k], u_v[k], lv_v[k] and u_prev = u_v[k-1] (``u_initial_v`` for k = 0). The
     band penalty and ``cost_scale_v2`` of the reward are not included. NaN propagates.
     """
-    v = _as_2d("v_v", v_v)
-    u, lv = _like("u_v", u_v, v), _like("lv_v", lv_v, v)
-    u_prev = np.concatenate([_per_inverter("u_initial_v", u_initial_v, v.shape[1])[None, :], u[:-1]])
-    cost = stage_cost(v, u, u_prev, lv, _v_ref(v_ref_v, v.shape[1]), RewardWeights.from_any(weights))
+    v = check_2d("v_v", v_v)
+    u, lv = check_like("u_v", u_v, v), check_like("lv_v", lv_v, v)
+    u_prev = np.concatenate([check_per_inverter("u_initial_v", u_initial_v, v.shape[1])[None, :], u[:-1]])
+    cost = stage_cost(v, u, u_prev, lv, v_ref_per_inverter(v_ref_v, v.shape[1]), RewardWeights.from_any(weights))
     return float(np.sum(cost))
 
 
@@ -305,8 +305,8 @@ def loading_metrics(t_s, loading, dt_s: float | None = None) -> dict[str, float]
     """``max_loading`` (the largest |S| / S_n of any inverter) and ``time_over_rating_s`` (the time
     any inverter is loaded above its rating, loading > 1) of a (T, n_inv) record. A non-finite
     sample counts as over the rating; an empty record gives NaN and 0."""
-    x = _as_2d("loading", loading)
-    dt = _control_period_s(_times(t_s, x.shape[0])) if dt_s is None else float(dt_s)
+    x = check_2d("loading", loading)
+    dt = control_period_s(check_times(t_s, x.shape[0])) if dt_s is None else float(dt_s)
     finite = x[np.all(np.isfinite(x), axis=1)]
     over = ~np.all(np.isfinite(x) & (x <= 1.0), axis=1)
     return {"max_loading": float(np.max(finite)) if finite.size else math.nan,
@@ -348,12 +348,12 @@ def compute_metrics(t_s, v_v, q_var, u_v, lv_v, v_ref_v, n_v_per_var, event_time
     ``inf``); the other metrics use the finite prefix (the rows before the first non-finite value
     of v_v, q_var, u_v or lv_v; ``failed`` is True if there is one) and are NaN if it is empty.
     """
-    v = _as_2d("v_v", v_v)
-    q, u, lv = _like("q_var", q_var, v), _like("u_v", u_v, v), _like("lv_v", lv_v, v)
-    t, ref = _times(t_s, v.shape[0]), _v_ref(v_ref_v, v.shape[1])
-    gains = _per_inverter("n_v_per_var", n_v_per_var, v.shape[1], allow_scalar=False)
+    v = check_2d("v_v", v_v)
+    q, u, lv = check_like("q_var", q_var, v), check_like("u_v", u_v, v), check_like("lv_v", lv_v, v)
+    t, ref = check_times(t_s, v.shape[0]), v_ref_per_inverter(v_ref_v, v.shape[1])
+    gains = check_per_inverter("n_v_per_var", n_v_per_var, v.shape[1], allow_scalar=False)
     w = RewardWeights.from_any(weights)
-    dt = _control_period_s(t) if dt_s is None else float(dt_s)
+    dt = control_period_s(t) if dt_s is None else float(dt_s)
     bad = ~np.all(np.isfinite(v) & np.isfinite(q) & np.isfinite(u) & np.isfinite(lv), axis=1)
     n = int(np.argmax(bad)) if bad.any() else v.shape[0]
     settling = settling_times_s(t, v, ref, event_times_s)
@@ -374,6 +374,6 @@ def compute_metrics(t_s, v_v, q_var, u_v, lv_v, v_ref_v, n_v_per_var, event_time
         "control_effort_v2s": effort.total_v2s if n else math.nan,
         "du_rms_v": effort.du_rms_v,
         "episode_cost": episode_cost(v[:n], u[:n], lv[:n], ref, w) if n else math.nan,
-        **({} if loading is None else loading_metrics(t, _like("loading", loading, v), dt)),
+        **({} if loading is None else loading_metrics(t, check_like("loading", loading, v), dt)),
         **timing_metrics(act_time_fleet_s, cycle_time_per_inverter_s, solver_time_per_inverter_s),
     }

@@ -14,9 +14,11 @@ from collections.abc import Sequence
 
 import numpy as np
 
-from mg_envs.policy.metrics import (_as_2d, _control_period_s, _like, _per_inverter, _rms, _settling_of, _times,
-                                    _v_ref, control_effort, p_sharing_error, q_sharing_error,
-                                    voltage_max_deviation_pct, voltage_rms_deviation_pct)
+from mg_envs.policy.metrics import (
+    check_2d, check_like, check_per_inverter, check_times, control_effort, control_period_s, p_sharing_error,
+    q_sharing_error, rms_of, settling_after_events, v_ref_per_inverter, voltage_max_deviation_pct,
+    voltage_rms_deviation_pct,
+)
 from mg_envs.sim.vf_task import VfWeights, vf_stage_cost
 
 #: Frequency restoration band (rad/s): restored means |omega_i| <= this for every inverter.
@@ -27,10 +29,10 @@ FINAL_WINDOW_S = 1.0
 
 def frequency_deviation_rad_s(omega_rad_s) -> tuple[float, float]:
     """(RMS, max) of |omega_i| over samples and inverters (rad/s). NaN propagates; empty gives NaN."""
-    om = _as_2d("omega_rad_s", omega_rad_s)
+    om = check_2d("omega_rad_s", omega_rad_s)
     if not om.size:
         return math.nan, math.nan
-    return float(_rms(om)), float(np.max(np.abs(om)))
+    return float(rms_of(om)), float(np.max(np.abs(om)))
 
 
 def frequency_restoration_times_s(t_s, omega_rad_s, event_times_s: Sequence[float], tol_rad_s: float = FREQ_TOL_RAD_S,
@@ -39,11 +41,11 @@ def frequency_restoration_times_s(t_s, omega_rad_s, event_times_s: Sequence[floa
     instant from which every |omega_i| <= ``tol_rad_s`` until the window's end (the windows and edge
     cases of :func:`settling_times_per_inverter_s`: 0.0 if no sample leaves the band, ``inf`` if
     one is outside at the window's end, a non-finite sample is outside)."""
-    om = _as_2d("omega_rad_s", omega_rad_s)
-    t = _times(t_s, om.shape[0])
+    om = check_2d("omega_rad_s", omega_rad_s)
+    t = check_times(t_s, om.shape[0])
     with np.errstate(invalid="ignore"):
         inside = np.abs(om) <= tol_rad_s
-    per_inverter = _settling_of(t, inside, event_times_s, window_end_s)
+    per_inverter = settling_after_events(t, inside, event_times_s, window_end_s)
     return np.max(per_inverter, axis=1) if per_inverter.shape[1] else np.zeros(per_inverter.shape[0])
 
 
@@ -52,10 +54,10 @@ def frequency_nadir_rad_s(t_s, omega_rad_s, event_times_s: Sequence[float]) -> n
     in the event's window (the windows of :func:`frequency_restoration_times_s`; NaN for an empty
     window). A load step up dips the frequency, so its nadir is negative; the peak of a load step
     down is the negated nadir of -omega."""
-    om = _as_2d("omega_rad_s", omega_rad_s)
-    t = _times(t_s, om.shape[0])
+    om = check_2d("omega_rad_s", omega_rad_s)
+    t = check_times(t_s, om.shape[0])
     events = np.asarray(event_times_s, dtype=float).ravel()
-    eps = 1e-6 * (_control_period_s(t) if t.size > 1 else 1.0)
+    eps = 1e-6 * (control_period_s(t) if t.size > 1 else 1.0)
     starts = np.searchsorted(t, events - eps, side="left")
     out = np.full(events.size, np.nan)
     for e, a in enumerate(starts):
@@ -70,17 +72,17 @@ def vf_episode_cost(v_v, p_w, q_var, omega_rad_s, u_v, u_omega_rad_s, v_ref_v, m
     """Sum over steps and inverters of :func:`mg_envs.sim.vf_task.vf_stage_cost` (the V+f reward's
     cost, without its band penalty) on a fixed communication graph ``adjacency`` (n_inv, n_inv);
     step k's input change is u_k - u_{k-1}, u_{-1} = 0."""
-    v = _as_2d("v_v", v_v)
-    p, q, om = _like("p_w", p_w, v), _like("q_var", q_var, v), _like("omega_rad_s", omega_rad_s, v)
-    u, uw = _like("u_v", u_v, v), _like("u_omega_rad_s", u_omega_rad_s, v)
+    v = check_2d("v_v", v_v)
+    p, q, om = check_like("p_w", p_w, v), check_like("q_var", q_var, v), check_like("omega_rad_s", omega_rad_s, v)
+    u, uw = check_like("u_v", u_v, v), check_like("u_omega_rad_s", u_omega_rad_s, v)
     a = np.asarray(adjacency, dtype=float)
     lap = np.diag(a.sum(axis=1)) - a
-    mp = p * _per_inverter("m_rad_s_per_w", m_rad_s_per_w, v.shape[1], allow_scalar=False)
-    nq = q * _per_inverter("n_v_per_var", n_v_per_var, v.shape[1], allow_scalar=False)
+    mp = p * check_per_inverter("m_rad_s_per_w", m_rad_s_per_w, v.shape[1], allow_scalar=False)
+    nq = q * check_per_inverter("n_v_per_var", n_v_per_var, v.shape[1], allow_scalar=False)
     du = np.diff(u, axis=0, prepend=0.0)
     duw = np.diff(uw, axis=0, prepend=0.0)
-    cost = vf_stage_cost(om, mp @ lap.T, v, _v_ref(v_ref_v, v.shape[1]), nq @ lap.T, du, duw,
-                         _per_inverter("u_max_v", u_max_v, v.shape[1]), float(u_omega_max_rad_s),
+    cost = vf_stage_cost(om, mp @ lap.T, v, v_ref_per_inverter(v_ref_v, v.shape[1]), nq @ lap.T, du, duw,
+                         check_per_inverter("u_max_v", u_max_v, v.shape[1]), float(u_omega_max_rad_s),
                          VfWeights.from_any(weights))
     return float(np.sum(cost))
 
@@ -95,11 +97,11 @@ def compute_vf_metrics(t_s, v_v, p_w, q_var, omega_rad_s, u_v, u_omega_rad_s, v_
     event, active and reactive sharing errors (:func:`p_sharing_error`, :func:`q_sharing_error`),
     voltage RMS/max deviation, the effort of both inputs; and the same errors over the last
     ``final_window_s`` (the steady state a trade-off curve compares)."""
-    v = _as_2d("v_v", v_v)
-    p, q, om = _like("p_w", p_w, v), _like("q_var", q_var, v), _like("omega_rad_s", omega_rad_s, v)
-    u, uw = _like("u_v", u_v, v), _like("u_omega_rad_s", u_omega_rad_s, v)
-    t, ref = _times(t_s, v.shape[0]), _v_ref(v_ref_v, v.shape[1])
-    dt = _control_period_s(t) if dt_s is None else float(dt_s)
+    v = check_2d("v_v", v_v)
+    p, q, om = check_like("p_w", p_w, v), check_like("q_var", q_var, v), check_like("omega_rad_s", omega_rad_s, v)
+    u, uw = check_like("u_v", u_v, v), check_like("u_omega_rad_s", u_omega_rad_s, v)
+    t, ref = check_times(t_s, v.shape[0]), v_ref_per_inverter(v_ref_v, v.shape[1])
+    dt = control_period_s(t) if dt_s is None else float(dt_s)
     bad = ~np.all(np.isfinite(v) & np.isfinite(p) & np.isfinite(q) & np.isfinite(om), axis=1)
     n = int(np.argmax(bad)) if bad.any() else v.shape[0]
     tail = slice(max(0, n - max(1, int(round(final_window_s / dt)))), n)

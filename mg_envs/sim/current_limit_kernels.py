@@ -9,7 +9,7 @@ kernels, which stay bit for bit as they were: this one runs only with ``current_
 import numba
 import numpy as np
 
-from mg_envs.sim.kernels import HELPER, _domega, _dv
+from mg_envs.sim.kernels import HELPER, domega_dt, dv_dt
 
 
 @HELPER
@@ -126,11 +126,11 @@ def rk4_kernel_rows_limited(zr, zi, om, v, u, g, b, par, i_max, dt, n_sub, phaso
                         x[3, i] = v[r, i] + c * k[s - 1, 3, i]
                 _limited_row_powers(x, g[r], b[r], i_max, e, cur, fixed, lim, idx, mat, rhs, p, q, i_mag)
                 for i in range(n):
-                    k[s, 3, i] = _dv(x[3, i], v_ref[i], u[r, i], nq[i], q[i], q_ref[i], tau[i])
+                    k[s, 3, i] = dv_dt(x[3, i], v_ref[i], u[r, i], nq[i], q[i], q_ref[i], tau[i])
                     if phasor:
                         k[s, 0, i] = -x[2, i] * x[1, i]
                         k[s, 1, i] = x[2, i] * x[0, i]
-                        k[s, 2, i] = _domega(x[2, i], m[i], p[i], p_ref[i], tau[i])
+                        k[s, 2, i] = domega_dt(x[2, i], m[i], p[i], p_ref[i], tau[i])
                     else:
                         k[s, 0, i] = 0.0
                         k[s, 1, i] = 0.0

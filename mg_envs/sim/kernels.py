@@ -60,9 +60,9 @@ HELPER = partial(numba.njit, cache=True, nogil=True, error_model="numpy", forcei
                  no_cpython_wrapper=True, no_cfunc_wrapper=True)
 _cost = HELPER(quadratic_cost)
 _reward = HELPER(scaled_reward)
-_dv = HELPER(voltage_law)
-_domega = HELPER(frequency_law)
-_domega_u = HELPER(frequency_input_law)
+dv_dt = HELPER(voltage_law)
+domega_dt = HELPER(frequency_law)
+domega_u_dt = HELPER(frequency_input_law)
 
 BLOCK = 64
 
@@ -101,20 +101,20 @@ def _block(r0, r1, zr, zi, om, v, u, g, b, p_ref, q_ref, m, nq, v_ref, tau, h, n
             _powers(x, g, b, r0, w, er, ei, ir, ii, p, q)
             for i in range(n):
                 for r in range(w):
-                    k[s, 3, i, r] = _dv(x[3, i, r], v_ref[i], u[i, r0 + r], nq[i], q[i, r], q_ref[i], tau[i])
+                    k[s, 3, i, r] = dv_dt(x[3, i, r], v_ref[i], u[i, r0 + r], nq[i], q[i, r], q_ref[i], tau[i])
             if phasor:
                 if uw is None:  # the voltage task (numba prunes the other branch per signature)
                     for i in range(n):
                         for r in range(w):
                             k[s, 0, i, r] = -x[2, i, r] * x[1, i, r]
                             k[s, 1, i, r] = x[2, i, r] * x[0, i, r]
-                            k[s, 2, i, r] = _domega(x[2, i, r], m[i], p[i, r], p_ref[i], tau[i])
+                            k[s, 2, i, r] = domega_dt(x[2, i, r], m[i], p[i, r], p_ref[i], tau[i])
                 else:  # the voltage-and-frequency task: u_omega in the frequency droop
                     for i in range(n):
                         for r in range(w):
                             k[s, 0, i, r] = -x[2, i, r] * x[1, i, r]
                             k[s, 1, i, r] = x[2, i, r] * x[0, i, r]
-                            k[s, 2, i, r] = _domega_u(x[2, i, r], m[i], p[i, r], p_ref[i], tau[i], uw[i, r0 + r])
+                            k[s, 2, i, r] = domega_u_dt(x[2, i, r], m[i], p[i, r], p_ref[i], tau[i], uw[i, r0 + r])
             else:
                 for i in range(n):
                     for r in range(w):
@@ -233,14 +233,14 @@ def rk4_kernel_rows(zr, zi, om, v, u, g, b, par, dt, n_sub, phasor, p_out, q_out
                         x[3, i] = v[r, i] + c * k[s - 1, 3, i]
                 _row_powers(x, g[r], b[r], er, ei, p, q)
                 for i in range(n):
-                    k[s, 3, i] = _dv(x[3, i], v_ref[i], u[r, i], nq[i], q[i], q_ref[i], tau[i])
+                    k[s, 3, i] = dv_dt(x[3, i], v_ref[i], u[r, i], nq[i], q[i], q_ref[i], tau[i])
                     if phasor:
                         k[s, 0, i] = -x[2, i] * x[1, i]
                         k[s, 1, i] = x[2, i] * x[0, i]
                         if uw is None:  # the voltage task (numba prunes the other branch per signature)
-                            k[s, 2, i] = _domega(x[2, i], m[i], p[i], p_ref[i], tau[i])
+                            k[s, 2, i] = domega_dt(x[2, i], m[i], p[i], p_ref[i], tau[i])
                         else:  # the voltage-and-frequency task
-                            k[s, 2, i] = _domega_u(x[2, i], m[i], p[i], p_ref[i], tau[i], uw[r, i])
+                            k[s, 2, i] = domega_u_dt(x[2, i], m[i], p[i], p_ref[i], tau[i], uw[r, i])
                     else:
                         k[s, 0, i] = 0.0
                         k[s, 1, i] = 0.0

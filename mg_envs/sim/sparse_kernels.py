@@ -24,7 +24,7 @@ import numba
 import numpy as np
 from numba import types as nt
 
-from mg_envs.sim.kernels import HELPER, _domega, _domega_u, _dv
+from mg_envs.sim.kernels import HELPER, domega_dt, domega_u_dt, dv_dt
 
 #: At most this many rows share one chunk of local buffers.
 CHUNK = 32
@@ -180,14 +180,14 @@ def _rk4_kernel(width: int, parallel: bool):
                     break
                 for i in range(n):
                     for r in range(w):
-                        k[s, 3, i, r] = _dv(x[3, i, r], v_ref[i], uu[i, r], nq[i], q[i, r], q_ref[i], tau[i])
+                        k[s, 3, i, r] = dv_dt(x[3, i, r], v_ref[i], uu[i, r], nq[i], q[i, r], q_ref[i], tau[i])
                         if phasor:
                             k[s, 0, i, r] = -x[2, i, r] * x[1, i, r]
                             k[s, 1, i, r] = x[2, i, r] * x[0, i, r]
                             if uw is None:
-                                k[s, 2, i, r] = _domega(x[2, i, r], mp[i], p[i, r], p_ref[i], tau[i])
+                                k[s, 2, i, r] = domega_dt(x[2, i, r], mp[i], p[i, r], p_ref[i], tau[i])
                             else:
-                                k[s, 2, i, r] = _domega_u(x[2, i, r], mp[i], p[i, r], p_ref[i], tau[i], uo[i, r])
+                                k[s, 2, i, r] = domega_u_dt(x[2, i, r], mp[i], p[i, r], p_ref[i], tau[i], uo[i, r])
                         else:
                             k[s, 0, i, r] = 0.0
                             k[s, 1, i, r] = 0.0
